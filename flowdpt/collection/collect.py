@@ -1,0 +1,202 @@
+"""Continuous Noise Distillation: one long history per task whose actions go from random to demonstrator.
+
+Executed action a = clip((1 - eps) * demo(s) + eps * u), u ~ U(action box), eps decaying over the history;
+every step also stores demo(s) for the visited state (the DPT target). Tasks run in parallel processes; a
+task counts as done only once its metadata JSON, written last and atomically, says so.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+import zlib
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from .. import __version__
+from ..data.format import history_files, metadata_path, read_layout, write_history, write_json_atomic
+from ..errors import FlowDPTError
+from ..tasks import Task, get_task, load_plugins, select_tasks
+from .schedules import make_schedule
+
+
+@dataclass
+class CollectConfig:
+    episodes: int = 200            # episodes per history
+    histories: int = 1             # history files per task
+    schedule: str = "power"        # noise schedule name (see schedules.py)
+    schedule_kwargs: dict[str, float] = field(default_factory=lambda: {"p": 1.0})
+    score_episodes: int = 20       # rollouts for random_score and demonstrator_score
+    seed: int = 0
+    workers: int = 0               # 0: one per CPU core, at most one per task
+
+
+def task_dir(out: str | Path, task: Task) -> Path:
+    return Path(out) / task.domain / task.short_name.replace("/", "_")
+
+
+def _seed(cfg: CollectConfig, task: Task, *extra: int) -> np.random.SeedSequence:
+    return np.random.SeedSequence([cfg.seed, zlib.crc32(task.name.encode()), *extra])
+
+
+def _rollouts(task: Task, policy: str, episodes: int, seed: np.random.SeedSequence) -> list[float]:
+    env = task.make_env(int(seed.generate_state(1)[0]))
+    demo = task.make_demonstrator(env) if policy == "demonstrator" else None
+    env.action_space.seed(int(seed.generate_state(2)[1]))
+    returns = []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=int(seed.generate_state(1)[0]) + ep)
+        if demo is not None:
+            demo.reset()
+        total, done = 0.0, False
+        while not done:
+            a = demo(obs) if demo is not None else env.action_space.sample()
+            obs, r, term, trunc, _ = env.step(a)
+            total += float(r)
+            done = term or trunc
+        returns.append(total)
+    env.close()
+    return returns
+
+
+def collect_history(task: Task, cfg: CollectConfig, index: int = 0) -> dict[str, Any]:
+    """Run one CND history; return its arrays and per-episode returns."""
+    ss = _seed(cfg, task, index)
+    env = task.make_env(int(ss.generate_state(1)[0]))
+    demo = task.make_demonstrator(env)
+    space = env.action_space
+    low, high = np.asarray(space.low, np.float64), np.asarray(space.high, np.float64)
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        raise FlowDPTError(f"task {task.name!r}: CND needs a bounded action box, got low={low}, high={high}")
+    rng = np.random.default_rng(ss.spawn(1)[0])
+    schedule = make_schedule(cfg.schedule, **cfg.schedule_kwargs)
+    obs_l, act_l, rew_l, step_l, demo_l, returns, eps_l = [], [], [], [], [], [], []
+    for n in range(cfg.episodes):
+        eps = schedule(n, cfg.episodes)
+        obs, _ = env.reset(seed=int(ss.generate_state(1)[0]) + n)
+        demo.reset()
+        t, total, done = 0, 0.0, False
+        while not done:
+            d = np.asarray(demo(obs), np.float64).reshape(low.shape)
+            u = rng.uniform(low, high)
+            a = np.clip((1.0 - eps) * d + eps * u, low, high)
+            obs_l.append(np.asarray(obs, np.float32))
+            demo_l.append(d)
+            act_l.append(a)
+            step_l.append(t)
+            obs, r, term, trunc, _ = env.step(a.astype(np.float32))
+            rew_l.append(float(r))
+            total += float(r)
+            t += 1
+            done = term or trunc
+        returns.append(total)
+        eps_l.append(eps)
+    env.close()
+    return {"observations": np.stack(obs_l), "actions": np.stack(act_l), "rewards": np.asarray(rew_l),
+            "step_nums": np.asarray(step_l), "demonstrator_actions": np.stack(demo_l),
+            "episode_returns": returns, "eps": eps_l}
+
+
+def is_complete(tdir: Path) -> bool:
+    """A task directory is complete iff its JSON says so and every file it lists has the listed length."""
+    import json
+    p = metadata_path(tdir)
+    if not p.exists():
+        return False
+    try:
+        meta = json.loads(p.read_text())
+        if not meta.get("complete"):
+            return False
+        import h5py
+        for name, info in meta["files"].items():
+            with h5py.File(tdir / name, "r") as f:
+                if read_layout(f).length != info["transitions"]:
+                    return False
+        return set(meta["files"]) == {f.name for f in history_files(tdir)}
+    except Exception:
+        return False
+
+
+def collect_task(task_name: str, out: str, cfg: CollectConfig, plugins: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Collect one task into ``out`` unless it is complete already. Returns a summary row."""
+    load_plugins(plugins)
+    task = get_task(task_name)
+    tdir = task_dir(out, task)
+    if is_complete(tdir):
+        return {"task": task.name, "skipped": True}
+    tdir.mkdir(parents=True, exist_ok=True)
+    for stale in list(tdir.glob("*.partial")) + history_files(tdir) + [metadata_path(tdir)]:
+        if stale.exists():
+            stale.unlink()  # half-written or uncertified output: redo, never keep
+    t0 = time.perf_counter()
+    files, all_returns, obs_all, act_all, steps = {}, [], [], [], 0
+    for k in range(cfg.histories):
+        h = collect_history(task, cfg, k)
+        name = f"history-{k:03d}.h5"
+        write_history(tdir / name, h["observations"], h["actions"], h["rewards"], h["step_nums"],
+                      h["demonstrator_actions"], attrs={"task_name": task.name})
+        n = len(h["rewards"])
+        files[name] = {"transitions": n, "episodes": len(h["episode_returns"]),
+                       "episode_returns": h["episode_returns"], "eps": h["eps"]}
+        all_returns.append(h["episode_returns"])
+        obs_all.append(h["observations"])
+        act_all.append(h["actions"])
+        steps += n
+    elapsed = time.perf_counter() - t0
+    rand = _rollouts(task, "random", cfg.score_episodes, _seed(cfg, task, 10_001))
+    demo = _rollouts(task, "demonstrator", cfg.score_episodes, _seed(cfg, task, 10_002))
+    obs, act = np.concatenate(obs_all), np.concatenate(act_all)
+    meta = task.metadata()
+    meta.update({
+        "random_score": float(np.mean(rand)), "demonstrator_score": float(np.mean(demo)),
+        "expert_score": float(np.mean(demo)),  # the authors' name for the same anchor
+        "random_score_std": float(np.std(rand)), "demonstrator_score_std": float(np.std(demo)),
+        "reference_random_score": (task.reference or {}).get("random_score"),
+        "reference_expert_score": (task.reference or {}).get("expert_score"),
+        "obs_mean": obs.mean(0).tolist(), "obs_std": obs.std(0, ddof=1).tolist(),
+        "acs_mean": act.mean(0).tolist(), "acs_std": act.std(0, ddof=1).tolist(),
+        "transitions": steps, "files": files,
+        "collection": {**asdict(cfg), "steps_per_second": steps / max(elapsed, 1e-9), "seconds": elapsed,
+                       "flowdpt_version": __version__},
+        "complete": True,
+    })
+    write_json_atomic(metadata_path(tdir), meta)
+    returns = np.concatenate([np.asarray(r) for r in all_returns])
+    tenth = max(1, len(all_returns[0]) // 10)
+    first = float(np.mean([np.mean(r[:tenth]) for r in all_returns]))
+    last = float(np.mean([np.mean(r[-tenth:]) for r in all_returns]))
+    return {"task": task.name, "skipped": False, "transitions": steps, "episodes": len(returns),
+            "first_tenth": first, "last_tenth": last, "random_score": meta["random_score"],
+            "demonstrator_score": meta["demonstrator_score"], "steps_per_second": steps / max(elapsed, 1e-9)}
+
+
+def collect(patterns: str, out: str | Path, cfg: CollectConfig | None = None, *, plugins: tuple[str, ...] = (),
+            progress: bool = True) -> list[dict[str, Any]]:
+    """Collect every task matching ``patterns`` into ``out``, in parallel, skipping complete tasks."""
+    cfg = cfg or CollectConfig()
+    load_plugins(plugins)
+    tasks = select_tasks(patterns)
+    for t in tasks:
+        if not t.runnable:
+            t.make_env()  # raises the clear missing-suite error
+    workers = cfg.workers or min(os.cpu_count() or 1, len(tasks))
+    rows: list[dict[str, Any]] = []
+    bar = tqdm(total=len(tasks), desc="collect", unit="task", disable=not progress)
+    if workers <= 1:
+        for t in tasks:
+            rows.append(collect_task(t.name, str(out), cfg, plugins))
+            bar.update()
+    else:
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            futs = [pool.submit(collect_task, t.name, str(out), cfg, plugins) for t in tasks]
+            for fut in as_completed(futs):
+                rows.append(fut.result())
+                bar.update()
+    bar.close()
+    return sorted(rows, key=lambda r: r["task"])

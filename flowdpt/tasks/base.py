@@ -1,0 +1,101 @@
+"""The task record every stage of the pipeline shares: what a task is, how to build it, who demonstrates it."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import gymnasium as gym
+import numpy as np
+
+from ..errors import FlowDPTError, MissingExtraError
+
+
+class Demonstrator(Protocol):
+    """Maps the current observation to the demonstrator's action.
+
+    A demonstrator is built per environment (``make_demonstrator(task, env)``) so that it may read privileged
+    state from the environment (a hidden goal, the true state): DPT's demonstrator is allowed to see the task.
+    ``reset()`` is called after every ``env.reset``.
+    """
+
+    def __call__(self, observation: np.ndarray) -> np.ndarray: ...
+
+    def reset(self) -> None: ...
+
+
+EnvFactory = Callable[["Task", "int | None"], gym.Env]
+DemonstratorFactory = Callable[["Task", gym.Env], Demonstrator]
+
+
+@dataclass(frozen=True)
+class Task:
+    """One control task. ``name`` is ``<family>/<task>``; ``group`` names the encoders/head it shares."""
+
+    name: str
+    domain: str
+    group: str
+    split: str  # "train" | "test"
+    obs_dim: int | None
+    action_dim: int | None
+    episode_length: int | None
+    reward_scale: float = 1.0
+    episode_sparsity: float = 1.0
+    random_score: float | None = None
+    demonstrator_score: float | None = None
+    params: dict[str, Any] = field(default_factory=dict, compare=False)
+    extra: str | None = None  # pip extra that provides the suite, e.g. "mujoco"
+    aliases: tuple[str, ...] = ()
+    reference: dict[str, Any] | None = field(default=None, compare=False)  # the authors' table row, if any
+    make_env_fn: EnvFactory | None = field(default=None, compare=False, repr=False)
+    make_demonstrator_fn: DemonstratorFactory | None = field(default=None, compare=False, repr=False)
+
+    @property
+    def short_name(self) -> str:
+        return self.name.split("/", 1)[-1]
+
+    def replace(self, **changes: Any) -> "Task":
+        return dataclasses.replace(self, **changes)
+
+    def _need(self, fn: Any, what: str) -> Any:
+        if fn is not None:
+            return fn
+        if self.extra:
+            raise MissingExtraError(
+                f"task {self.name!r} needs the {self.domain} suite, which is not available here: "
+                f"install it with `pip install 'flowdpt[{self.extra}]'`")
+        raise FlowDPTError(f"task {self.name!r} has no {what}: it is catalogued for its metadata only")
+
+    def make_env(self, seed: int | None = None) -> gym.Env:
+        return self._need(self.make_env_fn, "environment")(self, seed)
+
+    def make_demonstrator(self, env: gym.Env) -> Demonstrator:
+        return self._need(self.make_demonstrator_fn, "demonstrator")(self, env)
+
+    @property
+    def runnable(self) -> bool:
+        return self.make_env_fn is not None
+
+    def metadata(self) -> dict[str, Any]:
+        """The task's fields as stored in dataset JSON and checkpoint metadata."""
+        return {
+            "task_name": self.name, "domain": self.domain, "group_name": self.group, "split": self.split,
+            "type": "default" if self.split == "train" else "test",
+            "observation_shape": {"proprio": [self.obs_dim]}, "action_dim": self.action_dim,
+            "action_type": "continuous", "episode_length": self.episode_length,
+            "reward_scale": self.reward_scale, "episode_sparsity": self.episode_sparsity,
+            "random_score": self.random_score, "demonstrator_score": self.demonstrator_score,
+            "params": _jsonable(self.params),
+        }
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x

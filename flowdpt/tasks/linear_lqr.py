@@ -1,0 +1,80 @@
+"""``linear-lqr``: x' = A x + B u with a hidden (A, B) per task and an LQR demonstrator.
+
+A is a random orthogonal matrix scaled to a spectral radius in [0.9, 1); B is a random direction, so the
+sign and axis of the control differ between tasks: no single feedback law is good on all of them, and the
+right gain must be read from the context. Reward is minus the quadratic cost of the next state and action.
+"""
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from ..demonstrators import LQRController
+from .base import Task
+from .registry import _register
+
+STATE_DIM, ACTION_DIM = 3, 1
+EPISODE_LENGTH = 50
+N_TRAIN, N_TEST = 32, 8
+R_COST = 0.1
+STATE_BOUND = 10.0
+
+
+def system(index: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (A, B) of task ``index``, fixed by the index alone."""
+    rng = np.random.default_rng([7331, index])
+    q, r = np.linalg.qr(rng.standard_normal((STATE_DIM, STATE_DIM)))
+    q = q * np.sign(np.diag(r))  # a uniformly random orthogonal matrix
+    A = rng.uniform(0.9, 1.0) * q
+    B = rng.standard_normal((STATE_DIM, ACTION_DIM))
+    B /= np.linalg.norm(B)
+    return A, B
+
+
+class LinearLQREnv(gym.Env):
+    metadata = {"render_modes": []}
+
+    def __init__(self, A, B, *, episode_length: int = EPISODE_LENGTH, r_cost: float = R_COST,
+                 seed: int | None = None):
+        self.A, self.B = np.asarray(A, np.float64), np.asarray(B, np.float64)
+        self.episode_length, self.r_cost = episode_length, r_cost
+        n, m = self.B.shape
+        self.observation_space = gym.spaces.Box(-STATE_BOUND, STATE_BOUND, (n,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (m,), np.float32)
+        self._np_random, _ = gym.utils.seeding.np_random(seed)
+        self.x = np.zeros(n)
+        self.t = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.x = self.np_random.uniform(-1.0, 1.0, self.A.shape[0])
+        self.t = 0
+        return self.x.astype(np.float32), {}
+
+    def step(self, action):
+        u = np.clip(np.asarray(action, np.float64).reshape(self.B.shape[1]), -1.0, 1.0)
+        self.x = np.clip(self.A @ self.x + self.B @ u, -STATE_BOUND, STATE_BOUND)
+        self.t += 1
+        reward = -float(self.x @ self.x + self.r_cost * u @ u)
+        return self.x.astype(np.float32), reward, False, self.t >= self.episode_length, {}
+
+
+def _make_env(task: Task, seed: int | None) -> gym.Env:
+    A, B = system(task.params["index"])
+    return LinearLQREnv(A, B, episode_length=task.episode_length, seed=seed)
+
+
+def _make_demonstrator(task: Task, env: gym.Env) -> LQRController:
+    base = env.unwrapped
+    return LQRController(base.A, base.B, np.eye(STATE_DIM), base.r_cost * np.eye(ACTION_DIM),
+                         state_fn=lambda _obs: base.x)
+
+
+def _tasks() -> list[Task]:
+    return [Task(name=f"linear-lqr/sys-{i:02d}", domain="linear-lqr", group="linear-lqr",
+                 split="train" if i < N_TRAIN else "test", obs_dim=STATE_DIM, action_dim=ACTION_DIM,
+                 episode_length=EPISODE_LENGTH, reward_scale=0.1, episode_sparsity=1.0, params={"index": i})
+            for i in range(N_TRAIN + N_TEST)]
+
+
+_register("linear-lqr", _tasks(), _make_env, _make_demonstrator)

@@ -1,0 +1,90 @@
+"""``point-goal``: a 2-D point mass looking for a hidden goal on a ring.
+
+The agent sees only its position. The reward is minus the distance to the goal, capped at ``reward_radius``:
+away from the goal every step looks the same, so the goal must be searched for, and one short episode can
+cover only part of the ring. Remembering where the reward was, across episodes, is what pays: in-context RL.
+Training goals sit on a regular grid of angles; held-out goals lie half-way between two training goals.
+"""
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+
+from ..demonstrators import GoalSeeker
+from .base import Task
+from .registry import _register
+
+RING_RADIUS = 0.6
+STEP_SIZE = 0.15
+REWARD_RADIUS = 0.2
+EPISODE_LENGTH = 20
+N_TRAIN, N_TEST = 40, 8
+
+
+class PointGoalEnv(gym.Env):
+    """Point mass in [-1, 1]^2; action = displacement / step_size in [-1, 1]^2; goal hidden from the agent."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, goal, *, step_size: float = STEP_SIZE, reward_radius: float = REWARD_RADIUS,
+                 episode_length: int = EPISODE_LENGTH, start_noise: float = 0.05, seed: int | None = None):
+        self.goal = np.asarray(goal, np.float64)
+        self.step_size, self.reward_radius = step_size, reward_radius
+        self.episode_length, self.start_noise = episode_length, start_noise
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self._np_random, _ = gym.utils.seeding.np_random(seed)
+        self.pos = np.zeros(2)
+        self.t = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.pos = self.np_random.uniform(-self.start_noise, self.start_noise, 2)
+        self.t = 0
+        return self.pos.astype(np.float32), {}
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, np.float64).reshape(2), -1.0, 1.0)
+        self.pos = np.clip(self.pos + self.step_size * a, -1.0, 1.0)
+        self.t += 1
+        dist = float(np.linalg.norm(self.pos - self.goal))
+        reward = -min(dist, self.reward_radius)
+        return self.pos.astype(np.float32), reward, False, self.t >= self.episode_length, {"distance": dist}
+
+
+def goal_angles() -> tuple[list[float], list[float]]:
+    """Training angles on a 9-degree grid; held-out angles half-way between two of them."""
+    train = [360.0 * k / N_TRAIN for k in range(N_TRAIN)]
+    test = [360.0 * (k + 0.5) / N_TRAIN for k in range(0, N_TRAIN, N_TRAIN // N_TEST)]
+    return train, test
+
+
+def _make_env(task: Task, seed: int | None) -> gym.Env:
+    p = task.params
+    return PointGoalEnv(p["goal"], step_size=p["step_size"], reward_radius=p["reward_radius"],
+                        episode_length=task.episode_length, seed=seed)
+
+
+def _make_demonstrator(task: Task, env: gym.Env) -> GoalSeeker:
+    base = env.unwrapped
+    return GoalSeeker(lambda: base.goal, base.step_size)
+
+
+def _tasks() -> list[Task]:
+    train, test = goal_angles()
+    out = []
+    for split, angles in (("train", train), ("test", test)):
+        for deg in angles:
+            rad = math.radians(deg)
+            out.append(Task(
+                name=f"point-goal/angle-{deg:05.1f}", domain="point-goal", group="point-goal", split=split,
+                obs_dim=2, action_dim=2, episode_length=EPISODE_LENGTH, reward_scale=1.0 / REWARD_RADIUS,
+                episode_sparsity=1.0,
+                params={"goal": [RING_RADIUS * math.cos(rad), RING_RADIUS * math.sin(rad)], "angle_deg": deg,
+                        "step_size": STEP_SIZE, "reward_radius": REWARD_RADIUS}))
+    return out
+
+
+_register("point-goal", _tasks(), _make_env, _make_demonstrator)

@@ -1,0 +1,160 @@
+"""Task registry: built-in families, the authors' 255-task table, and user plugins, behind one lookup."""
+from __future__ import annotations
+
+import csv
+import difflib
+import fnmatch
+import importlib
+import os
+from importlib import resources
+from importlib.metadata import entry_points
+from typing import Any, Iterable, Mapping
+
+from ..errors import FlowDPTError, UnknownTaskError
+from .base import DemonstratorFactory, EnvFactory, Task
+
+# Modules that register families when imported. They must stay cheap to import: a suite's own package is
+# imported only when one of its environments is made.
+BUILTIN_FAMILY_MODULES = ["flowdpt.tasks.point_goal", "flowdpt.tasks.linear_lqr"]
+# pip extra that brings each of the reference's suites (None: no pip route exists).
+REFERENCE_EXTRAS = {"mujoco": "mujoco", "metaworld": "metaworld", "industrial_benchmark": "ib",
+                    "citylearn": "citylearn", "controlgym": "controlgym", "metadrive": "metadrive",
+                    "sinergym": "sinergym", "humenv": "humenv", "kinetix": "kinetix", "bidexhands": None}
+
+_TASKS: dict[str, Task] = {}
+_ALIASES: dict[str, str] = {}
+_FAMILIES: dict[str, list[str]] = {}
+_loaded = False
+
+
+def register_family(name: str, tasks: Iterable[Task | Mapping[str, Any]], make_env: EnvFactory | None = None,
+                    make_demonstrator: DemonstratorFactory | None = None, *, extra: str | None = None,
+                    replace: bool = False) -> list[Task]:
+    """Register a task family: its tasks, an env factory ``(task, seed) -> gym.Env`` and a demonstrator
+    factory ``(task, env) -> Demonstrator``. Task names get the ``<name>/`` prefix if they lack it.
+
+    ``replace=True`` lets a family take over names that exist already (a domain adapter replacing the
+    metadata-only rows of the authors' table); otherwise a clash is an error, so plugins never shadow
+    each other silently.
+    """
+    _ensure_loaded()
+    return _register(name, tasks, make_env, make_demonstrator, extra=extra, replace=replace)
+
+
+def _register(name, tasks, make_env, make_demonstrator, *, extra=None, replace=False) -> list[Task]:
+    if "/" in name or not name:
+        raise FlowDPTError(f"family name {name!r} must be non-empty and contain no '/'")
+    made = []
+    for t in tasks:
+        if isinstance(t, Mapping):
+            t = dict(t)
+            t.setdefault("domain", name)
+            t = Task(**t)
+        if not t.name.startswith(name + "/"):
+            t = t.replace(name=f"{name}/{t.name}")
+        if t.split not in ("train", "test"):
+            raise FlowDPTError(f"task {t.name!r}: split must be 'train' or 'test', got {t.split!r}")
+        t = t.replace(make_env_fn=make_env or t.make_env_fn,
+                      make_demonstrator_fn=make_demonstrator or t.make_demonstrator_fn,
+                      extra=extra if extra is not None else t.extra)
+        if t.name in _TASKS and not replace:
+            raise FlowDPTError(f"task {t.name!r} is registered already (pass replace=True to override)")
+        old = _TASKS.get(t.name)
+        if old is not None and old.reference and not t.reference:
+            t = t.replace(reference=old.reference)
+        _TASKS[t.name] = t
+        for a in t.aliases + ((old.aliases if old else ())):
+            _ALIASES[a] = t.name
+        made.append(t)
+    _FAMILIES.setdefault(name, [])
+    _FAMILIES[name] = sorted(set(_FAMILIES[name]) | {t.name for t in made})
+    return made
+
+
+def _load_reference_table() -> None:
+    with resources.files("flowdpt.tasks").joinpath("reference_tasks.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    by_domain: dict[str, list[Task]] = {}
+    for r in rows:
+        num = lambda k: float(r[k]) if r[k] not in ("", None) else None  # noqa: E731
+        dim = lambda k: int(r[k]) if r[k] else None  # noqa: E731
+        ref = {"random_score": num("random_score"), "expert_score": num("expert_score"),
+               "reward_scale": num("reward_scale"), "episode_sparsity": num("episode_sparsity"),
+               "group": r["group"], "split": r["split"]}
+        by_domain.setdefault(r["domain"], []).append(Task(
+            name=f"{r['domain']}/{r['task_name']}", domain=r["domain"], group=r["group"], split=r["split"],
+            obs_dim=dim("obs_dim"), action_dim=dim("action_dim"), episode_length=None,
+            reward_scale=ref["reward_scale"], episode_sparsity=ref["episode_sparsity"],
+            random_score=ref["random_score"], demonstrator_score=ref["expert_score"],
+            extra=REFERENCE_EXTRAS.get(r["domain"]), aliases=(r["task_name"],), reference=ref))
+    for domain, tasks in by_domain.items():
+        _register(domain, tasks, None, None, extra=REFERENCE_EXTRAS.get(domain))
+
+
+def load_plugins(modules: Iterable[str] = ()) -> None:
+    """Import plugin modules (``--plugin``, ``$FLOWDPT_PLUGINS``, entry points in group ``flowdpt.tasks``)."""
+    _ensure_loaded()
+    names = [m for m in modules if m]
+    names += [m.strip() for m in os.environ.get("FLOWDPT_PLUGINS", "").split(",") if m.strip()]
+    for name in names:
+        try:
+            importlib.import_module(name)
+        except ImportError as e:
+            raise FlowDPTError(f"could not import plugin module {name!r}: {e}") from e
+    for ep in entry_points(group="flowdpt.tasks"):
+        obj = ep.load()
+        if callable(obj):
+            obj()
+
+
+def _ensure_loaded() -> None:
+    global _loaded
+    if _loaded:
+        return
+    _loaded = True
+    _load_reference_table()
+    for mod in BUILTIN_FAMILY_MODULES:
+        importlib.import_module(mod)
+
+
+def get_task(name: str) -> Task:
+    """Look a task up by full name (``point-goal/angle-009.0``) or by the authors' bare name (``Hopper-v4``)."""
+    _ensure_loaded()
+    if name in _TASKS:
+        return _TASKS[name]
+    if name in _ALIASES:
+        return _TASKS[_ALIASES[name]]
+    close = difflib.get_close_matches(name, list(_TASKS) + list(_ALIASES), n=3, cutoff=0.5)
+    hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else \
+        "; `flowdpt tasks list` shows every task"
+    raise UnknownTaskError(f"unknown task {name!r}{hint}")
+
+
+def all_tasks() -> list[Task]:
+    _ensure_loaded()
+    return [_TASKS[k] for k in sorted(_TASKS)]
+
+
+def families() -> dict[str, list[str]]:
+    _ensure_loaded()
+    return dict(_FAMILIES)
+
+
+def select_tasks(patterns: str | Iterable[str], *, domain: str | None = None, split: str | None = None) -> list[Task]:
+    """Tasks matching any of ``patterns`` (comma-separated shell globs, full or bare names, or the words
+    ``train``/``test``/``all``). A pattern that matches nothing is an error naming it."""
+    _ensure_loaded()
+    if isinstance(patterns, str):
+        patterns = [p.strip() for p in patterns.split(",") if p.strip()]
+    chosen: dict[str, Task] = {}
+    for pat in patterns:
+        if pat in ("all", "train", "test", "*"):
+            hits = [t for t in _TASKS.values() if pat in ("all", "*") or t.split == pat]
+        else:
+            hits = [t for t in _TASKS.values()
+                    if fnmatch.fnmatchcase(t.name, pat) or any(fnmatch.fnmatchcase(a, pat) for a in t.aliases)]
+        if not hits:
+            get_task(pat)  # raises with close-name suggestions
+        chosen.update({t.name: t for t in hits})
+    out = [t for t in chosen.values() if (domain is None or t.domain == domain) and (split is None or t.split == split)]
+    return sorted(out, key=lambda t: t.name)

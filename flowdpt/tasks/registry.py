@@ -5,6 +5,7 @@ import csv
 import difflib
 import fnmatch
 import importlib
+import importlib.util
 import os
 from importlib import resources
 from importlib.metadata import entry_points
@@ -16,6 +17,11 @@ from .base import DemonstratorFactory, EnvFactory, Task
 # Modules that register families when imported. They must stay cheap to import: a suite's own package is
 # imported only when one of its environments is made.
 BUILTIN_FAMILY_MODULES = ["flowdpt.tasks.point_goal", "flowdpt.tasks.linear_lqr"]
+# Suite adapters, imported when present (each registers with replace=True over the authors' metadata rows).
+DOMAIN_MODULES = ["flowdpt.tasks.domains.metaworld", "flowdpt.tasks.domains.controlgym",
+                  "flowdpt.tasks.domains.citylearn", "flowdpt.tasks.domains.industrial_benchmark",
+                  "flowdpt.tasks.domains.mujoco", "flowdpt.tasks.domains.metadrive",
+                  "flowdpt.tasks.domains.sinergym"]
 # pip extra that brings each of the reference's suites (None: no pip route exists).
 REFERENCE_EXTRAS = {"mujoco": "mujoco", "metaworld": "metaworld", "industrial_benchmark": "ib",
                     "citylearn": "citylearn", "controlgym": "controlgym", "metadrive": "metadrive",
@@ -115,6 +121,9 @@ def _ensure_loaded() -> None:
     _load_reference_table()
     for mod in BUILTIN_FAMILY_MODULES:
         importlib.import_module(mod)
+    for mod in DOMAIN_MODULES:
+        if importlib.util.find_spec(mod) is not None:
+            importlib.import_module(mod)
 
 
 def get_task(name: str) -> Task:

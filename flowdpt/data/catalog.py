@@ -1,0 +1,220 @@
+"""What a dataset directory holds: its tasks, their metadata, files, episode index and statistics.
+
+Metadata comes from each task's JSON; fields the authors kept in their task YAMLs instead (group, split,
+reward_scale, episode_sparsity, scores) fall back to flowdpt's task catalog, which ships their table.
+The episode index (where ``step_num == 0``) is built with numpy and cached per file.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from ..errors import DatasetError, UnknownTaskError
+from .format import (ACT_KEY, OBS_KEY, STEP_KEY, episode_starts, find_task_dirs, history_files, read_layout,
+                     read_metadata)
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("FLOWDPT_CACHE", Path.home() / ".cache" / "flowdpt"))
+
+
+@dataclass
+class FileIndex:
+    path: Path
+    length: int
+    ep_starts: np.ndarray  # start of every episode, global step index
+    ep_stops: np.ndarray   # exclusive end of every episode
+
+    @property
+    def episodes(self) -> int:
+        return len(self.ep_starts)
+
+
+@dataclass
+class TaskData:
+    name: str
+    task_dir: Path
+    meta: dict[str, Any]
+    group: str
+    domain: str
+    split: str
+    obs_dim: int
+    action_dim: int
+    reward_scale: float
+    episode_sparsity: float
+    files: list[FileIndex] = field(default_factory=list)
+    obs_mean: np.ndarray | None = None
+    obs_std: np.ndarray | None = None
+
+    @property
+    def transitions(self) -> int:
+        return sum(f.length for f in self.files)
+
+    @property
+    def episodes(self) -> int:
+        return sum(f.episodes for f in self.files)
+
+
+def index_file(path: Path, use_cache: bool = True) -> tuple[FileIndex, int, int]:
+    """Episode index of one history file (cached on path, size and mtime). Returns (index, obs_dim, act_dim)."""
+    st = path.stat()
+    key = hashlib.sha1(f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}|v1".encode()).hexdigest()
+    cfile = cache_dir() / "index" / f"{key}.npz"
+    if use_cache and cfile.exists():
+        try:
+            z = np.load(cfile)
+            return (FileIndex(path, int(z["length"]), z["starts"], z["stops"]), int(z["obs_dim"]),
+                    int(z["act_dim"]))
+        except Exception:
+            pass  # a damaged cache entry is rebuilt below
+    with h5py.File(path, "r") as f:
+        lay = read_layout(f, str(path))
+        steps = np.concatenate([f[g][STEP_KEY][()] for g in lay.groups]).reshape(-1)
+    if steps[0] != 0:
+        raise DatasetError(f"{path}: the history must start at an episode start (step_num[0] == 0), got {steps[0]}")
+    starts = episode_starts(steps)
+    stops = np.append(starts[1:], len(steps))
+    idx = FileIndex(path, len(steps), starts, stops)
+    if use_cache:
+        cfile.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cfile.with_name(cfile.name + f".{os.getpid()}.partial.npz")
+        np.savez(tmp, length=idx.length, starts=starts, stops=stops, obs_dim=lay.obs_dim, act_dim=lay.action_dim)
+        os.replace(tmp, cfile)
+    return idx, lay.obs_dim, lay.action_dim
+
+
+def _catalog_task(name: str):
+    from ..tasks import get_task
+    try:
+        return get_task(name)
+    except UnknownTaskError:
+        return None
+
+
+def load_task_dir(tdir: Path, use_cache: bool = True) -> TaskData:
+    meta = read_metadata(tdir)
+    name = meta["task_name"]
+    cat = _catalog_task(name)
+    files = history_files(tdir)
+    if not files:
+        raise DatasetError(f"{tdir}: task {name!r} has metadata but no .h5 history files")
+    indexed = [index_file(p, use_cache) for p in files]
+    dims = {(o, a) for _, o, a in indexed}
+    if len(dims) > 1:
+        raise DatasetError(f"{tdir}: files disagree on (obs_dim, action_dim): {sorted(dims)}")
+    obs_dim, act_dim = dims.pop()
+    meta_obs = (meta.get("observation_shape") or {}).get("proprio", [None])[0]
+    if meta_obs is not None and meta_obs != obs_dim:
+        raise DatasetError(f"{tdir}: metadata says obs_dim {meta_obs}, files hold {obs_dim}")
+    if meta.get("action_dim") is not None and meta["action_dim"] != act_dim:
+        raise DatasetError(f"{tdir}: metadata says action_dim {meta['action_dim']}, files hold {act_dim}")
+
+    def pick(key, cat_attr, default=None):
+        if meta.get(key) is not None:
+            return meta[key]
+        if cat is not None and getattr(cat, cat_attr) is not None:
+            return getattr(cat, cat_attr)
+        return default
+
+    group = pick("group_name", "group")
+    if group is None:
+        raise DatasetError(f"{tdir}: task {name!r} has no 'group_name' in its metadata and is not in the catalog")
+    split = meta.get("split") or {"default": "train", "test": "test"}.get(meta.get("type")) or \
+        (cat.split if cat else "train")
+    td = TaskData(name=name, task_dir=tdir, meta=meta, group=group,
+                  domain=meta.get("domain") or (cat.domain if cat else tdir.parent.name), split=split,
+                  obs_dim=obs_dim, action_dim=act_dim, reward_scale=float(pick("reward_scale", "reward_scale", 1.0)),
+                  episode_sparsity=float(pick("episode_sparsity", "episode_sparsity", 1.0)),
+                  files=[i for i, _, _ in indexed])
+    if meta.get("obs_mean") is not None and meta.get("obs_std") is not None:
+        td.obs_mean = np.asarray(meta["obs_mean"], np.float64)
+        td.obs_std = np.asarray(meta["obs_std"], np.float64)
+    else:
+        td.obs_mean, td.obs_std = _stats_from_files(td, use_cache)
+    return td
+
+
+def _stats_from_files(td: TaskData, use_cache: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Per-task observation mean/std (ddof=1) over every row, as the authors' compute_stats; cached."""
+    key = hashlib.sha1("|".join(f"{f.path.resolve()}:{f.path.stat().st_mtime_ns}" for f in td.files).encode())
+    cfile = cache_dir() / "stats" / f"{key.hexdigest()}.npz"
+    if use_cache and cfile.exists():
+        z = np.load(cfile)
+        return z["mean"], z["std"]
+    n, s, ss = 0, 0.0, 0.0
+    for fi in td.files:
+        with h5py.File(fi.path, "r") as f:
+            for g in read_layout(f).groups:
+                x = f[g][OBS_KEY][()].astype(np.float64)
+                n, s, ss = n + len(x), s + x.sum(0), ss + (x * x).sum(0)
+    mean = s / n
+    std = np.sqrt(np.maximum(ss - n * mean * mean, 0.0) / max(n - 1, 1))
+    if use_cache:
+        cfile.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cfile.with_name(cfile.name + f".{os.getpid()}.partial.npz")
+        np.savez(tmp, mean=mean, std=std)
+        os.replace(tmp, cfile)
+    return mean, std
+
+
+def scan(root: str | Path, use_cache: bool = True) -> list[TaskData]:
+    """Every task under ``root``; a directory with files but no metadata is an error naming it."""
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(f"{root}: dataset directory does not exist")
+    tasks = [load_task_dir(d, use_cache) for d in find_task_dirs(root)]
+    if not tasks:
+        raise DatasetError(f"{root}: no task directories found (expected <task_dir>/<task_dir>.json and *.h5)")
+    names = [t.name for t in tasks]
+    dup = {n for n in names if names.count(n) > 1}
+    if dup:
+        raise DatasetError(f"{root}: task names appear in more than one directory: {sorted(dup)}")
+    return tasks
+
+
+def group_stats(tasks: list[TaskData]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Observation mean/std pooled over the *training* tasks of each group (exact pooled variance)."""
+    out = {}
+    for g in sorted({t.group for t in tasks}):
+        members = [t for t in tasks if t.group == g and t.split == "train"] or [t for t in tasks if t.group == g]
+        n = np.array([t.transitions for t in members], np.float64)
+        mu = np.stack([t.obs_mean for t in members])
+        sd = np.stack([t.obs_std for t in members])
+        mean = (n[:, None] * mu).sum(0) / n.sum()
+        var = (((n - 1)[:, None] * sd ** 2).sum(0) + (n[:, None] * (mu - mean) ** 2).sum(0)) / max(n.sum() - 1, 1)
+        out[g] = (mean, np.sqrt(var))
+    return out
+
+
+def summary(tasks: list[TaskData]) -> dict[str, Any]:
+    return {"tasks": len(tasks), "groups": len({t.group for t in tasks}),
+            "files": sum(len(t.files) for t in tasks), "episodes": sum(t.episodes for t in tasks),
+            "transitions": sum(t.transitions for t in tasks),
+            "per_task": [{"task": t.name, "group": t.group, "split": t.split, "obs_dim": t.obs_dim,
+                          "action_dim": t.action_dim, "files": len(t.files), "episodes": t.episodes,
+                          "transitions": t.transitions} for t in tasks]}
+
+
+def metadata_for_checkpoint(tasks: list[TaskData], obs_norm: str) -> dict[str, dict[str, Any]]:
+    """Per-task metadata in the authors' checkpoint layout, with the statistics the model was trained with."""
+    gstats = group_stats(tasks) if obs_norm == "group" else {}
+    out = {}
+    for t in tasks:
+        m = {k: v for k, v in t.meta.items() if k not in ("task_name", "files", "collection")}
+        mean, std = gstats.get(t.group, (t.obs_mean, t.obs_std)) if obs_norm == "group" else (t.obs_mean, t.obs_std)
+        if obs_norm == "none":
+            mean, std = np.zeros(t.obs_dim), np.ones(t.obs_dim)
+        m.update({"group_name": t.group, "split": t.split, "domain": t.domain,
+                  "observation_shape": {"proprio": [t.obs_dim]}, "action_dim": t.action_dim,
+                  "action_type": "continuous", "reward_scale": t.reward_scale,
+                  "episode_sparsity": t.episode_sparsity,
+                  "obs_mean": np.asarray(mean).tolist(), "obs_std": np.asarray(std).tolist(), "obs_norm": obs_norm})
+        out[t.name] = json.loads(json.dumps(m))
+    return out

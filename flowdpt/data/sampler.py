@@ -1,0 +1,312 @@
+"""The DPT sampler: (query, context, target) samples from learning histories, batched by task group.
+
+A sample follows the authors' loader: from a random step t0 of one history, take the rest of that episode,
+then later episodes skipped Geometric(1/episode_sparsity) apart, until L+1 transitions are gathered (topping
+up with random unpicked episodes if the file runs out). The last gathered transition is the query: its
+observation is the query and its demonstrator action the target; the other L transitions, jointly
+permuted, are the context. The query's own action and reward never enter the context.
+"""
+from __future__ import annotations
+
+import fnmatch
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Mapping, Sequence
+
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import Dataset, Sampler
+
+from ..errors import DatasetError
+from .catalog import FileIndex, TaskData, group_stats, scan
+from .format import ACT_KEY, OBS_KEY, REW_KEY, read_history, read_layout
+
+PRELOAD_LIMIT_BYTES = 2 << 30  # keep whole datasets in RAM up to this size; read lazily from HDF5 above it
+
+
+def select(tasks: list[TaskData], patterns: str | Sequence[str] | None, split: str | None) -> list[TaskData]:
+    if isinstance(patterns, str):
+        patterns = [p.strip() for p in patterns.split(",") if p.strip()]
+    out = []
+    for t in tasks:
+        if split not in (None, "all") and t.split != split:
+            continue
+        if patterns and not any(fnmatch.fnmatchcase(t.name, p) for p in patterns):
+            continue
+        out.append(t)
+    if patterns:
+        for p in patterns:
+            if not any(fnmatch.fnmatchcase(t.name, p) for t in tasks):
+                raise DatasetError(f"task pattern {p!r} matches no task in the dataset "
+                                   f"(it has {', '.join(t.name for t in tasks[:5])}{', ...' if len(tasks) > 5 else ''})")
+    if not out:
+        raise DatasetError(f"no task left after selecting patterns={patterns} split={split}")
+    return out
+
+
+class _FileReader:
+    """Reads index ranges of one history: from RAM when preloaded, else from HDF5 opened in *this* process
+    (h5py handles must not cross a fork, so each DataLoader worker opens its own)."""
+
+    def __init__(self, fi: FileIndex, preload: bool):
+        self.fi = fi
+        self.arrays: dict[str, np.ndarray] | None = None
+        self._pid, self._file, self._layout = None, None, None
+        if preload:
+            h = read_history(fi.path)
+            self.arrays = {OBS_KEY: h["observation"], ACT_KEY: h["action"], REW_KEY: h["reward"],
+                           "demo": h["demonstrator_action"]}
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["_pid"], d["_file"], d["_layout"] = None, None, None
+        return d
+
+    def _open(self):
+        if self._pid != os.getpid():
+            self._file = h5py.File(self.fi.path, "r")
+            self._layout = read_layout(self._file, str(self.fi.path))
+            self._pid = os.getpid()
+        return self._file, self._layout
+
+    def read(self, key: str, ranges: np.ndarray) -> np.ndarray:
+        """Rows of ``key`` for [start, stop) ranges (sorted, non-overlapping), concatenated."""
+        if self.arrays is not None:
+            idx = np.concatenate([np.arange(a, b) for a, b in ranges])
+            return self.arrays[key][idx]
+        f, lay = self._open()
+        dkey = lay.demo_key if key == "demo" else key
+        parts = []
+        for a, b in ranges:
+            g0 = int(np.searchsorted(lay.stops, a, side="right"))
+            while a < b:
+                g = lay.groups[g0]
+                s, e = int(lay.starts[g0]), int(lay.stops[g0])
+                hi = min(b, e)
+                parts.append(f[g][dkey][a - s:hi - s])
+                a, g0 = hi, g0 + 1
+        return np.concatenate(parts)
+
+
+def gather_window(fi: FileIndex, t0: int, need: int, sparsity: float, rng: np.random.Generator) -> np.ndarray:
+    """[start, stop) ranges, chronological and merged, holding exactly ``need`` transitions from ``fi``."""
+    e0 = int(np.searchsorted(fi.ep_starts, t0, side="right") - 1)
+    pieces = [(t0, int(fi.ep_stops[e0]))]
+    have = pieces[0][1] - pieces[0][0]
+    picked = np.zeros(fi.episodes, bool)
+    picked[e0] = True
+    if have < need and e0 + 1 < fi.episodes:
+        # Geometric gaps (mean = episode_sparsity), drawn in one go: enough for the worst case of 1-step episodes.
+        p = 1.0 / max(sparsity, 1.0)
+        lens = fi.ep_stops - fi.ep_starts
+        k = min(fi.episodes - e0 - 1, need)
+        eps = e0 + np.cumsum(rng.geometric(p, size=k))
+        eps = eps[eps < fi.episodes]
+        cum = np.cumsum(lens[eps])
+        n_take = int(np.searchsorted(cum, need - have, side="left")) + 1
+        eps = eps[:n_take]
+        picked[eps] = True
+        have += int(lens[eps].sum())
+        pieces += [(int(fi.ep_starts[e]), int(fi.ep_stops[e])) for e in eps]
+    if have < need:
+        # The file ran out: top up with random unpicked episodes, later ones first (as the authors do).
+        rest = np.flatnonzero(~picked)
+        later, earlier = rest[rest > e0], rest[rest < e0]
+        for e in np.concatenate([rng.permutation(later), rng.permutation(earlier)]):
+            pieces.append((int(fi.ep_starts[e]), int(fi.ep_stops[e])))
+            have += int(fi.ep_stops[e] - fi.ep_starts[e])
+            if have >= need:
+                break
+    if have < need:
+        raise DatasetError(f"{fi.path}: only {have} transitions, a window needs {need}")
+    r = np.array(sorted(pieces), np.int64)
+    # truncate the chronologically last piece so exactly `need` transitions remain
+    total = np.cumsum(r[:, 1] - r[:, 0])
+    last = int(np.searchsorted(total, need))
+    r = r[:last + 1]
+    r[-1, 1] -= int(total[last] - need)
+    # merge touching ranges
+    keep = np.ones(len(r), bool)
+    for i in range(1, len(r)):
+        if r[i, 0] == r[i - 1, 1]:
+            r[i, 0] = r[i - 1, 0]
+            keep[i - 1] = False
+    return r[keep]
+
+
+class DPTDataset(Dataset):
+    """DPT samples from a dataset directory. Item ``i`` of epoch ``e`` is a fresh random sample that depends
+    only on (seed, e, i), so runs are reproducible with any number of workers or ranks.
+
+    ``weights``: ``"volume"`` (by transitions, the authors' implicit mixing), ``"task"`` (uniform),
+    ``"domain"`` (uniform over domains, then tasks), or a mapping of task-name globs to weights.
+    ``obs_norm``: ``"task"`` z-scores with each task's own statistics (the authors' choice); ``"group"`` with
+    statistics pooled over the group's training tasks, which works for tasks never seen in training and does
+    not leak task identity through the normalisation; ``"none"``.
+    """
+
+    def __init__(self, root: str | Path, context_len: int = 256, tasks: str | Sequence[str] | None = None, *,
+                 split: str | None = "train", weights: str | Mapping[str, float] = "volume",
+                 obs_norm: str = "task", samples_per_epoch: int | None = None, seed: int = 0,
+                 preload: bool | None = None, use_cache: bool = True, permute: bool = True):
+        if context_len < 1:
+            raise ValueError(f"context_len must be >= 1, got {context_len}")
+        if obs_norm not in ("task", "group", "none"):
+            raise ValueError(f"obs_norm must be 'task', 'group' or 'none', got {obs_norm!r}")
+        self.root, self.context_len, self.seed, self.permute = Path(root), int(context_len), int(seed), permute
+        self.obs_norm = obs_norm
+        self.all_tasks = scan(self.root, use_cache)
+        self.tasks = select(self.all_tasks, tasks, split)
+        need = self.context_len + 1
+        for t in self.tasks:
+            t.files = [f for f in t.files if f.length >= need]
+            if not t.files:
+                raise DatasetError(f"task {t.name!r}: no history file has the {need} transitions a window of "
+                                   f"context_len={self.context_len} needs; lower context_len or collect more")
+        self.groups = sorted({t.group for t in self.tasks})
+        gstats = group_stats(self.all_tasks)
+        self.norm = {}
+        for t in self.tasks:
+            mean, std = {"task": (t.obs_mean, t.obs_std), "group": gstats[t.group],
+                         "none": (np.zeros(t.obs_dim), np.ones(t.obs_dim))}[obs_norm]
+            self.norm[t.name] = (np.asarray(mean, np.float32), (np.asarray(std) + 1e-6).astype(np.float32))
+        self.weights = self._weights(weights)
+        total_bytes = sum(f.path.stat().st_size for t in self.tasks for f in t.files)
+        preload = total_bytes <= PRELOAD_LIMIT_BYTES if preload is None else preload
+        self.readers = [[_FileReader(f, preload) for f in t.files] for t in self.tasks]
+        self.file_p = [np.array([f.length for f in t.files], np.float64) / sum(f.length for f in t.files)
+                       for t in self.tasks]
+        vol = sum(t.transitions for t in self.tasks)
+        self.samples_per_epoch = int(samples_per_epoch or max(1, vol // self.context_len))
+        self.epoch = 0
+        self._plan: np.ndarray | None = None
+
+    def _weights(self, weights) -> np.ndarray:
+        if isinstance(weights, Mapping):
+            w = np.array([sum(v for k, v in weights.items() if fnmatch.fnmatchcase(t.name, k)) for t in self.tasks])
+        elif weights == "volume":
+            w = np.array([t.transitions for t in self.tasks], np.float64)
+        elif weights == "task":
+            w = np.ones(len(self.tasks))
+        elif weights == "domain":
+            doms = [t.domain for t in self.tasks]
+            w = np.array([1.0 / doms.count(d) for d in doms])
+        else:
+            raise ValueError(f"weights must be 'volume', 'task', 'domain' or a mapping, got {weights!r}")
+        if w.sum() <= 0:
+            raise ValueError("task weights sum to zero")
+        return w / w.sum()
+
+    # ------------------------------------------------------------------ epoch plan: which task fills each slot
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch, self._plan = int(epoch), None
+
+    @property
+    def plan(self) -> np.ndarray:
+        if self._plan is None:
+            rng = np.random.default_rng([self.seed, self.epoch, 0xD9])
+            self._plan = rng.choice(len(self.tasks), size=self.samples_per_epoch, p=self.weights)
+        return self._plan
+
+    def group_of(self, i: int) -> str:
+        return self.tasks[int(self.plan[i])].group
+
+    def __len__(self) -> int:
+        return self.samples_per_epoch
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        ti = int(self.plan[i])
+        rng = np.random.default_rng([self.seed, self.epoch, int(i), 0x5A])
+        return self.sample(ti, rng)
+
+    def sample(self, ti: int, rng: np.random.Generator) -> dict[str, Any]:
+        """One sample of task index ``ti``."""
+        t = self.tasks[ti]
+        fi_idx = int(rng.choice(len(t.files), p=self.file_p[ti]))
+        fi, reader = t.files[fi_idx], self.readers[ti][fi_idx]
+        need = self.context_len + 1
+        t0_hi = max(1, fi.length - int(np.ceil(need * max(t.episode_sparsity, 1.0))))
+        t0 = int(rng.integers(0, min(t0_hi, fi.length - need + 1)))
+        ranges = gather_window(fi, t0, need, t.episode_sparsity, rng)
+        obs, act = reader.read(OBS_KEY, ranges), reader.read(ACT_KEY, ranges)
+        rew = reader.read(REW_KEY, ranges).reshape(-1)
+        q = int(ranges[-1, 1])  # the query: last gathered transition
+        target = reader.read("demo", np.array([[q - 1, q]]))[0]
+        mean, std = self.norm[t.name]
+        obs = (obs - mean) / std
+        perm = rng.permutation(self.context_len) if self.permute else np.arange(self.context_len)
+        return {"task": t.name, "group": t.group,
+                "query_observation": obs[-1].astype(np.float32), "target_action": target.astype(np.float32),
+                "context_observations": obs[:-1][perm].astype(np.float32),
+                "context_actions": act[:-1][perm].astype(np.float32),
+                "context_rewards": (rew[:-1][perm] * t.reward_scale).astype(np.float32)}
+
+
+# ---------------------------------------------------------------------------------------------- batching
+@dataclass
+class GroupBatch:
+    """All rows of one task group in a batch, stacked so the group's encoders and head run once."""
+
+    group: str
+    tasks: list[str]
+    query_observation: torch.Tensor     # (B, obs_dim)
+    context_observations: torch.Tensor  # (B, L, obs_dim)
+    context_actions: torch.Tensor       # (B, L, act_dim)
+    context_rewards: torch.Tensor       # (B, L)
+    target_action: torch.Tensor         # (B, act_dim)
+
+    def to(self, device, non_blocking: bool = False) -> "GroupBatch":
+        mv = lambda x: x.to(device, non_blocking=non_blocking)  # noqa: E731
+        return GroupBatch(self.group, self.tasks, mv(self.query_observation), mv(self.context_observations),
+                          mv(self.context_actions), mv(self.context_rewards), mv(self.target_action))
+
+    def __len__(self) -> int:
+        return len(self.tasks)
+
+
+def collate_groups(items: list[dict[str, Any]]) -> list[GroupBatch]:
+    """Stack items per group (groups in sorted order, items in arrival order within a group)."""
+    by: dict[str, list[dict[str, Any]]] = {}
+    for it in items:
+        by.setdefault(it["group"], []).append(it)
+    st = lambda rows, k: torch.from_numpy(np.stack([r[k] for r in rows]))  # noqa: E731
+    return [GroupBatch(g, [r["task"] for r in rows], st(rows, "query_observation"), st(rows, "context_observations"),
+                       st(rows, "context_actions"), st(rows, "context_rewards"), st(rows, "target_action"))
+            for g, rows in sorted(by.items())]
+
+
+class DPTBatchSampler(Sampler[list[int]]):
+    """Epoch slots split across ranks (rank r takes every world-th slot), shuffled, cut into batches whose
+    rows are sorted by group. ``set_epoch`` also advances the dataset's plan."""
+
+    def __init__(self, dataset: DPTDataset, batch_size: int, *, rank: int = 0, world_size: int = 1,
+                 drop_last: bool = True):
+        self.ds, self.batch_size, self.rank, self.world = dataset, int(batch_size), int(rank), int(world_size)
+        self.drop_last = drop_last
+
+    def set_epoch(self, epoch: int) -> None:
+        self.ds.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        n = len(range(self.rank, len(self.ds), self.world))
+        return n // self.batch_size if self.drop_last else -(-n // self.batch_size)
+
+    def __iter__(self) -> Iterator[list[int]]:
+        slots = np.arange(self.rank, len(self.ds), self.world)
+        rng = np.random.default_rng([self.ds.seed, self.ds.epoch, self.rank, 0xB5])
+        slots = rng.permutation(slots)
+        plan = self.ds.plan
+        for b in range(len(self)):
+            idx = slots[b * self.batch_size:(b + 1) * self.batch_size]
+            gid = np.array([self.ds.groups.index(self.ds.tasks[int(plan[i])].group) for i in idx])
+            yield [int(i) for i in idx[np.argsort(gid, kind="stable")]]
+
+
+def iterate_batches(dataset: DPTDataset, batch_size: int, epoch: int = 0, **kw) -> Iterable[list[GroupBatch]]:
+    """Single-process convenience: batches of one epoch, without a DataLoader."""
+    bs = DPTBatchSampler(dataset, batch_size, **kw)
+    bs.set_epoch(epoch)
+    for idx in bs:
+        yield collate_groups([dataset[i] for i in idx])

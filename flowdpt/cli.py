@@ -120,14 +120,145 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _add_model_commands(sub) -> None:
     """Model-side commands; their modules (and torch) are imported only when one runs."""
+    m = sub.add_parser("model", help="model tools").add_subparsers(dest="sub", required=True)
+    ms = m.add_parser("summary", help="parameter count of a preset or checkpoint")
+    ms.add_argument("--preset", default="paper")
+    ms.add_argument("--checkpoint")
+    ms.add_argument("--groups", type=int, default=36, help="number of task groups to count (paper: 36)")
+    ms.add_argument("--obs-dim", type=int, default=39)
+    ms.add_argument("--act-dim", type=int, default=4)
+    ms.set_defaults(fn=cmd_model_summary)
+
+    t = sub.add_parser("train", help="train a FlowDPT (torchrun for several processes)")
+    t.add_argument("--config", help="YAML with TrainConfig fields (model/data/optim sections)")
+    t.add_argument("--data", help="dataset directory (data.root)")
+    t.add_argument("--out", help="run directory (out_dir)")
+    t.add_argument("--preset", help="model preset: tiny, small, paper")
+    t.add_argument("--steps", type=int)
+    t.add_argument("--batch-size", type=int)
+    t.add_argument("--lr", type=float)
+    t.add_argument("--context-len", type=int)
+    t.add_argument("--device")
+    t.add_argument("--seed", type=int)
+    t.add_argument("--obs-norm", choices=["task", "group", "none"])
+    t.add_argument("--resume", action="store_true", help="continue from the run directory's latest checkpoint")
+    t.add_argument("--no-progress", action="store_true")
+    t.set_defaults(fn=cmd_train)
+
+    e = sub.add_parser("eval", help="evaluate a checkpoint online or offline on real environments")
+    e.add_argument("checkpoint")
+    e.add_argument("--tasks", default="test", help="globs, or train / test / all")
+    e.add_argument("--mode", choices=["online", "offline"], default="online")
+    e.add_argument("--episodes", type=int, default=10)
+    e.add_argument("--seeds", type=int, default=5)
+    e.add_argument("--prompt-size", type=int, action="append", help="offline prompt size (repeatable)")
+    e.add_argument("--prompt-source", choices=["dataset", "demonstrator"], default="demonstrator")
+    e.add_argument("--data", help="dataset directory for --prompt-source dataset")
+    e.add_argument("--out", default=None, help="output directory (default: <checkpoint>/eval-<mode>)")
+    e.add_argument("--device", default="auto")
+    e.add_argument("--steps", type=int, help="Heun steps (default: the checkpoint's, 32)")
+    e.add_argument("--seed", type=int, default=0)
+    e.set_defaults(fn=cmd_eval)
+
+    d = sub.add_parser("demo", help="the end-to-end demo: collect, train tiny, evaluate held-out tasks")
+    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--quick", action="store_true", help="a 2-minute smoke version (thresholds not enforced)")
+    d.add_argument("--steps", type=int, help="training steps (default: the demo's budget)")
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(fn=cmd_demo)
+
+    bn = sub.add_parser("bench", help="training and inference throughput")
+    bn.add_argument("--quick", action="store_true")
+    bn.add_argument("--device", default="auto")
+    bn.add_argument("--json", help="also write the numbers to this file")
+    bn.set_defaults(fn=cmd_bench)
+
+
+def cmd_model_summary(a) -> int:
+    import torch
+    from .model import FlowDPT, preset
+    if a.checkpoint:
+        from .training import load_checkpoint
+        model = load_checkpoint(a.checkpoint)[0]
+        groups = len(model.cfg.groups)
+    else:
+        groups = {f"group{i}": [a.obs_dim, a.act_dim] for i in range(a.groups)}
+        with torch.device("meta"):
+            model = FlowDPT(preset(a.preset, groups=groups))
+        groups = a.groups
+    total, core = model.num_params(), model.num_params(exclude_groups=True)
+    per_group = (total - core) / max(groups, 1)
+    cfg = model.cfg
+    print(f"layers {cfg.n_layers}  heads {cfg.n_heads}  d_model {cfg.d_model}  d_ff {cfg.d_ff}  "
+          f"context {cfg.context_len}  emb obs/act/rew {cfg.obs_emb}/{cfg.act_emb}/{cfg.rew_emb}")
+    print(f"transformer + BOS: {core:,}")
+    print(f"per group (encoders + {cfg.head} head): {per_group:,.0f} x {groups} groups")
+    print(f"total: {total:,}")
+    if not a.checkpoint and a.preset == "paper":
+        print(f"paper: 928,053,513 -> ratio {total / 928_053_513:.4f}")
+    return 0
+
+
+def cmd_train(a) -> int:
+    from .model import preset
+    from .training import TrainConfig, train
+    cfg = TrainConfig.from_yaml(a.config) if a.config else TrainConfig()
+    if a.preset:
+        groups = cfg.model.groups
+        cfg.model = preset(a.preset, groups=groups)
+    if a.context_len:
+        cfg.model.context_len = a.context_len
+    for k, v in (("root", a.data), ("obs_norm", a.obs_norm)):
+        if v is not None:
+            setattr(cfg.data, k, v)
+    for k, v in (("out_dir", a.out), ("steps", a.steps), ("batch_size", a.batch_size), ("device", a.device),
+                 ("seed", a.seed)):
+        if v is not None:
+            setattr(cfg, k, v)
+    if a.lr is not None:
+        cfg.optim.lr = a.lr
+    path = train(cfg, resume=a.resume, progress=not a.no_progress)
+    if path:
+        print(f"checkpoint: {path}")
+    return 0
+
+
+def cmd_eval(a) -> int:
+    from pathlib import Path
+    from .evaluation.evaluate import evaluate, select_checkpoint_tasks, write_results
+    from .inference import Agent
+    from .training.checkpoint import resolve_checkpoint
+    agent = Agent.load(a.checkpoint, device=a.device, seed=a.seed, steps=a.steps)
+    tasks = select_checkpoint_tasks(agent.metadata, a.tasks)
+    sizes = a.prompt_size or ([agent.context_len] if a.mode == "offline" else [])
+    records = evaluate(agent, tasks, a.mode, a.episodes, a.seeds, sizes, a.prompt_source, a.data, seed0=a.seed)
+    out = Path(a.out) if a.out else resolve_checkpoint(a.checkpoint) / f"eval-{a.mode}"
+    res = write_results(out, records, a.mode, {k: v for k, v in vars(a).items() if k != "fn"})
+    x = "episode" if a.mode == "online" else "prompt_size"
+    rows = [{x: c[x], "iqm": c["iqm"], "ci_low": c["low"], "ci_high": c["high"]}
+            for c in res["summary"]["overall"]["curve"]]
+    print_table(rows, [x, "iqm", "ci_low", "ci_high"])
+    per = [{"task": t, "mean_normalized": s["mean"]} for t, s in res["summary"]["overall"]["per_task"].items()]
+    print_table(per, ["task", "mean_normalized"])
+    print(f"results: {out / 'results.json'}  plot: {out / (a.mode + '.png')}")
+    return 0
+
+
+def cmd_demo(a) -> int:
+    from .demo import run_demo
+    return run_demo(a.out, quick=a.quick, steps=a.steps, seed=a.seed)
+
+
+def cmd_bench(a) -> int:
+    from .bench import run_bench
+    return run_bench(quick=a.quick, device=a.device, json_path=a.json)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        if args.plugin:
-            from .tasks import load_plugins
-            load_plugins(args.plugin)
+        from .tasks import load_plugins
+        load_plugins(args.plugin or ())  # also $FLOWDPT_PLUGINS and entry points, for every command
         return int(args.fn(args) or 0)
     except FlowDPTError as e:
         print(f"flowdpt: error: {e}", file=sys.stderr)

@@ -11,7 +11,7 @@ import os
 import time
 import zlib
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,10 +30,14 @@ class CollectConfig:
     episodes: int = 200            # episodes per history
     histories: int = 1             # history files per task
     schedule: str = "power"        # noise schedule name (see schedules.py)
-    schedule_kwargs: dict[str, float] = field(default_factory=lambda: {"p": 1.0})
+    schedule_kwargs: dict[str, float] | None = None  # None: {"p": 1.0} for power, else the schedule's defaults
     score_episodes: int = 20       # rollouts for random_score and demonstrator_score
     seed: int = 0
     workers: int = 0               # 0: one per CPU core, at most one per task
+
+    def __post_init__(self):
+        if self.schedule_kwargs is None:  # a fixed {"p": 1.0} default broke schedule="linear"/"exponential"
+            self.schedule_kwargs = {"p": 1.0} if self.schedule == "power" else {}
 
 
 def task_dir(out: str | Path, task: Task) -> Path:
@@ -128,6 +132,8 @@ def collect_task(task_name: str, out: str, cfg: CollectConfig, plugins: tuple[st
     task = get_task(task_name)
     tdir = task_dir(out, task)
     if is_complete(tdir):
+        for stale in tdir.glob("*.partial"):
+            stale.unlink()  # never part of a complete task; `data check` would flag it forever otherwise
         return {"task": task.name, "skipped": True}
     tdir.mkdir(parents=True, exist_ok=True)
     for stale in list(tdir.glob("*.partial")) + history_files(tdir) + [metadata_path(tdir)]:

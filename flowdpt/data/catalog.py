@@ -148,14 +148,18 @@ def _stats_from_files(td: TaskData, use_cache: bool) -> tuple[np.ndarray, np.nda
     if use_cache and cfile.exists():
         z = np.load(cfile)
         return z["mean"], z["std"]
-    n, s, ss = 0, 0.0, 0.0
+    n, s, ss, shift = 0, 0.0, 0.0, None
     for fi in td.files:
         with h5py.File(fi.path, "r") as f:
             for g in read_layout(f).groups:
                 x = f[g][OBS_KEY][()].astype(np.float64)
+                if shift is None:  # sums of squares about a shift: no cancellation when |mean| >> std
+                    shift = x.mean(0)
+                x = x - shift
                 n, s, ss = n + len(x), s + x.sum(0), ss + (x * x).sum(0)
     mean = s / n
     std = np.sqrt(np.maximum(ss - n * mean * mean, 0.0) / max(n - 1, 1))
+    mean = mean + shift
     if use_cache:
         cfile.parent.mkdir(parents=True, exist_ok=True)
         tmp = cfile.with_name(cfile.name + f".{os.getpid()}.partial.npz")

@@ -32,7 +32,7 @@ def write_history(path: str | Path, observations: np.ndarray, actions: np.ndarra
     path = Path(path)
     n = len(observations)
     arrays = {OBS_KEY: np.asarray(observations, np.float32), ACT_KEY: np.asarray(actions, np.float32),
-              REW_KEY: np.asarray(rewards, np.float32).reshape(n), STEP_KEY: np.asarray(step_nums, np.int32),
+              REW_KEY: np.asarray(rewards, np.float32).reshape(-1), STEP_KEY: np.asarray(step_nums, np.int32),
               DEMO_KEYS[0]: np.asarray(demonstrator_actions, np.float32)}
     for k, v in arrays.items():
         if len(v) != n:

@@ -159,6 +159,7 @@ class DPTDataset(Dataset):
         self.obs_norm = obs_norm
         self.all_tasks = scan(self.root, use_cache)
         self.tasks = select(self.all_tasks, tasks, split)
+        gstats = group_stats(self.all_tasks)  # before dropping short files: pool over every row, as the stats
         need = self.context_len + 1
         for t in self.tasks:
             t.files = [f for f in t.files if f.length >= need]
@@ -166,7 +167,6 @@ class DPTDataset(Dataset):
                 raise DatasetError(f"task {t.name!r}: no history file has the {need} transitions a window of "
                                    f"context_len={self.context_len} needs; lower context_len or collect more")
         self.groups = sorted({t.group for t in self.tasks})
-        gstats = group_stats(self.all_tasks)
         self.norm = {}
         for t in self.tasks:
             mean, std = {"task": (t.obs_mean, t.obs_std), "group": gstats[t.group],
@@ -285,20 +285,24 @@ class DPTBatchSampler(Sampler[list[int]]):
                  drop_last: bool = True):
         self.ds, self.batch_size, self.rank, self.world = dataset, int(batch_size), int(rank), int(world_size)
         self.drop_last = drop_last
+        self.skip = 0  # batches to skip at the start of the next iteration (exact resume), without loading them
 
     def set_epoch(self, epoch: int) -> None:
         self.ds.set_epoch(epoch)
 
     def __len__(self) -> int:
+        if self.drop_last:  # the same batch count on every rank, or DDP ranks wait on each other forever
+            return (len(self.ds) // self.world) // self.batch_size
         n = len(range(self.rank, len(self.ds), self.world))
-        return n // self.batch_size if self.drop_last else -(-n // self.batch_size)
+        return -(-n // self.batch_size)
 
     def __iter__(self) -> Iterator[list[int]]:
         slots = np.arange(self.rank, len(self.ds), self.world)
         rng = np.random.default_rng([self.ds.seed, self.ds.epoch, self.rank, 0xB5])
         slots = rng.permutation(slots)
         plan = self.ds.plan
-        for b in range(len(self)):
+        skip, self.skip = self.skip, 0
+        for b in range(skip, len(self)):
             idx = slots[b * self.batch_size:(b + 1) * self.batch_size]
             gid = np.array([self.ds.groups.index(self.ds.tasks[int(plan[i])].group) for i in idx])
             yield [int(i) for i in idx[np.argsort(gid, kind="stable")]]

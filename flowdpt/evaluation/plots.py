@@ -21,7 +21,12 @@ __all__ = ["plot_online", "plot_offline"]
 # One curve: x -> IQMResult (or its to_dict() form, e.g. read back from results.json), or a whole Aggregate.
 Curve = Union[Mapping[Any, Union[IQMResult, Mapping[str, Any]]], Aggregate]
 
-_DEFAULT_YLABEL = "Normalized score IQM (95% CI)"
+
+def _default_ylabel(curves: Mapping[str, Curve]) -> str:
+    """Name the CI level when the curves carry it (Aggregate.ci); a bare IQMResult does not, 95 % is the default."""
+    levels = {c.ci for c in curves.values() if isinstance(c, Aggregate)}
+    level = levels.pop() if len(levels) == 1 else 0.95
+    return f"Normalized score IQM ({level * 100:g}% CI)"
 
 
 def _points(label: str, curve: Curve) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -47,7 +52,7 @@ def _points(label: str, curve: Curve) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return a[:, 0], a[:, 1], a[:, 2], a[:, 3]
 
 
-def _draw(curves: Mapping[str, Curve], path: str | Path, *, title: str | None, xlabel: str, ylabel: str,
+def _draw(curves: Mapping[str, Curve], path: str | Path, *, title: str | None, xlabel: str, ylabel: str | None,
           log2_x: bool, dpi: int, figsize: tuple[float, float]) -> Path:
     if not isinstance(curves, Mapping) or not curves:
         raise ScoreError("nothing to plot: curves must be a non-empty mapping label -> {x: IQMResult}")
@@ -83,7 +88,7 @@ def _draw(curves: Mapping[str, Curve], path: str | Path, *, title: str | None, x
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
 
     ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
+    ax.set_ylabel(ylabel if ylabel is not None else _default_ylabel(curves))
     if title:
         ax.set_title(title)
     ax.grid(True, alpha=0.3)
@@ -96,7 +101,7 @@ def _draw(curves: Mapping[str, Curve], path: str | Path, *, title: str | None, x
 
 
 def plot_online(curves: Mapping[str, Curve], path: str | Path, title: str | None = "Online evaluation", *,
-                xlabel: str = "Episode", ylabel: str = _DEFAULT_YLABEL, dpi: int = 120,
+                xlabel: str = "Episode", ylabel: str | None = None, dpi: int = 120,
                 figsize: tuple[float, float] = (6.4, 4.2)) -> Path:
     """Normalised IQM vs episode with its CI band, one line per label; writes a PNG and returns its path.
 
@@ -107,7 +112,7 @@ def plot_online(curves: Mapping[str, Curve], path: str | Path, title: str | None
 
 
 def plot_offline(curves: Mapping[str, Curve], path: str | Path, title: str | None = "Offline (prompted) evaluation",
-                 *, xlabel: str = "Prompt size (transitions)", ylabel: str = _DEFAULT_YLABEL, dpi: int = 120,
+                 *, xlabel: str = "Prompt size (transitions)", ylabel: str | None = None, dpi: int = 120,
                  figsize: tuple[float, float] = (6.4, 4.2)) -> Path:
     """Normalised IQM vs prompt size on a log2 x-axis (prompt sizes are usually powers of two); writes a PNG.
 

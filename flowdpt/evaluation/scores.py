@@ -362,7 +362,7 @@ def aggregate(records: Iterable[Mapping[str, Any]], key: str = "normalized", *, 
         curve[xv] = iqm_ci(m, n_boot=n_boot, ci=ci, seed=seed)
 
     per_task: dict[str, TaskSummary] = {}
-    for j, task in enumerate(table.tasks):
+    for task in table.tasks:
         by_x = {xv: np.array([row[task] for row in table.cells[xv].values() if task in row]) for xv in xs}
         task_curve = {xv: float(np.nanmean(v)) if np.any(~np.isnan(v)) else math.nan
                       for xv, v in by_x.items() if v.size}

@@ -1,0 +1,45 @@
+"""Prompts for offline evaluation: fixed context transitions from a dataset or from demonstrator rollouts."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DatasetError
+from .catalog import scan
+from .format import read_history
+
+
+def prompt_from_dataset(root: str | Path, task: str, count: int, where: str = "end") -> dict[str, np.ndarray]:
+    """``count`` consecutive transitions of ``task``'s first history: its end (the demonstrator-like part of a
+    CND history) by default, or its start (``where="start"``, the noisy part)."""
+    hits = [t for t in scan(root) if t.name == task]
+    if not hits:
+        raise DatasetError(f"{root}: no data for task {task!r} to build a prompt from")
+    h = read_history(hits[0].files[0].path)
+    n = len(h["reward"])
+    if count > n:
+        raise DatasetError(f"{task}: a prompt of {count} transitions asked, the history has {n}")
+    sl = slice(n - count, n) if where == "end" else slice(0, count)
+    return {"observations": h["observation"][sl], "actions": h["action"][sl], "rewards": h["reward"][sl]}
+
+
+def prompt_from_demonstrator(task, count: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """Roll the task's demonstrator for ``count`` transitions (whole episodes, the last one cut)."""
+    env = task.make_env(seed)
+    demo = task.make_demonstrator(env)
+    obs_l, act_l, rew_l, ep = [], [], [], 0
+    while len(rew_l) < count:
+        obs, _ = env.reset(seed=seed + ep)
+        demo.reset()
+        done = False
+        while not done and len(rew_l) < count:
+            a = np.asarray(demo(obs), np.float32)
+            obs_l.append(np.asarray(obs, np.float32))
+            act_l.append(a)
+            obs, r, term, trunc, _ = env.step(a)
+            rew_l.append(float(r))
+            done = term or trunc
+        ep += 1
+    env.close()
+    return {"observations": np.stack(obs_l), "actions": np.stack(act_l), "rewards": np.asarray(rew_l, np.float32)}

@@ -1,0 +1,153 @@
+"""``flowdpt demo``: the whole pipeline on the built-in families, on a CPU, with in-context RL measured.
+
+1. Collect CND histories for every ``point-goal`` and ``linear-lqr`` task (train and held-out).
+2. Train the ``tiny`` FlowDPT on the training tasks only.
+3. Evaluate on the held-out tasks: online from an empty context over 10 episodes, offline with a
+   demonstrator prompt, and offline with a prompt from a *different* task (the model must read its context).
+4. Print the table, write results.json and plots, and exit non-zero if a threshold is missed.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .collection import CollectConfig, collect
+from .evaluation.evaluate import evaluate, summarize
+from .evaluation.scores import aggregate, group_records, iqm_ci, iqm_episode_range
+from .model import preset
+from .tasks import select_tasks
+from .training import DataConfig, OptimConfig, TrainConfig, train
+
+FAMILIES = ("point-goal", "linear-lqr")
+THRESHOLDS = {"online_late": 0.8, "online_gain": 0.2, "offline": 0.7, "wrong_prompt_drop": 0.5}
+
+
+def demo_config(out: Path, quick: bool, steps: int | None, seed: int) -> tuple[CollectConfig, TrainConfig]:
+    collect_cfg = CollectConfig(episodes=60 if quick else 200, seed=seed)
+    n = steps or (150 if quick else 5000)
+    train_cfg = TrainConfig(
+        model=preset("tiny", context_len=128),
+        data=DataConfig(root=str(out / "data"), weights="task", obs_norm="group"),
+        optim=OptimConfig(lr=1e-3, weight_decay=0.01, warmup_ratio=0.05, min_lr_ratio=0.05),
+        batch_size=16, steps=n, seed=seed, out_dir=str(out / "run"), save_every=max(n // 5, 1), log_every=50)
+    return collect_cfg, train_cfg
+
+
+def _wrong_task(name: str, held_out: list[str]) -> str:
+    """The held-out task furthest from ``name`` in its family's list: the opposite goal, another system."""
+    i = held_out.index(name)
+    return held_out[(i + len(held_out) // 2) % len(held_out)]
+
+
+def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | None = None, seed: int = 0) -> int:
+    from .inference import Agent
+    out = Path(out)
+    t_start = time.perf_counter()
+    timings = {}
+    collect_cfg, train_cfg = demo_config(out, quick, steps, seed)
+
+    print(f"[1/3] collecting {', '.join(FAMILIES)} ({collect_cfg.episodes} episodes per history) -> {out / 'data'}")
+    t = time.perf_counter()
+    rows = collect(",".join(f"{f}/*" for f in FAMILIES), out / "data", collect_cfg)
+    timings["collect_s"] = time.perf_counter() - t
+    for fam in FAMILIES:
+        fr = [r for r in rows if r["task"].startswith(fam) and not r["skipped"]]
+        if fr:
+            norm = lambda k: np.mean([(r[k] - r["random_score"]) / (r["demonstrator_score"] - r["random_score"])  # noqa: E731
+                                      for r in fr])
+            print(f"      {fam}: {len(fr)} tasks, normalised return first tenth {norm('first_tenth'):.2f} -> "
+                  f"last tenth {norm('last_tenth'):.2f}")
+
+    print(f"[2/3] training the tiny model for {train_cfg.steps} steps on the training tasks")
+    t = time.perf_counter()
+    ckpt = train(train_cfg, resume=True)
+    timings["train_s"] = time.perf_counter() - t
+
+    print("[3/3] evaluating on held-out tasks")
+    t = time.perf_counter()
+    agent = Agent.load(ckpt, device="cpu", seed=seed)
+    held = {f: [x.name for x in select_tasks(f"{f}/*", split="test")] for f in FAMILIES}
+    seeds, episodes = (2, 4) if quick else (5, 10)
+    L = agent.context_len
+    online = evaluate(agent, held["point-goal"] + held["linear-lqr"], "online", episodes, seeds, progress=False)
+    offline = evaluate(agent, held["point-goal"] + held["linear-lqr"], "offline", 3, seeds, [L],
+                       prompt_source="demonstrator", progress=False)
+    wrong_map = {n: _wrong_task(n, held[f]) for f in FAMILIES for n in held[f]}
+    wrong = evaluate(agent, held["point-goal"] + held["linear-lqr"], "offline", 3, seeds, [L],
+                     prompt_source="demonstrator", prompt_task=wrong_map, progress=False)
+    timings["eval_s"] = time.perf_counter() - t
+    timings["total_s"] = time.perf_counter() - t_start
+
+    # ---------------------------------------------------------------------------------------- report
+    pg_online = [r for r in online if r["family"] == "point-goal"]
+    late = iqm_episode_range(pg_online, max(1, episodes - 2), episodes)
+    first = iqm_episode_range(pg_online, 1, 1)
+    table, checks = [], {}
+    for fam in FAMILIES:
+        on = [r for r in online if r["family"] == fam]
+        curve = aggregate(on).curve
+        off = _per_run(offline, fam)
+        wr = _per_run(wrong, fam)
+        table.append({"family": fam, "tasks": len(held[fam]), "online_ep1": curve[1].iqm,
+                      f"online_ep{episodes - 2}-{episodes}": iqm_episode_range(on, episodes - 2, episodes).iqm,
+                      "offline_prompted": off.iqm, "offline_wrong_prompt": wr.iqm, "drop": off.iqm - wr.iqm})
+        checks[f"{fam}: offline prompted IQM >= {THRESHOLDS['offline']}"] = off.iqm >= THRESHOLDS["offline"]
+        checks[f"{fam}: wrong-task prompt drops the score by >= {THRESHOLDS['wrong_prompt_drop']}"] = \
+            off.iqm - wr.iqm >= THRESHOLDS["wrong_prompt_drop"]
+    checks[f"point-goal online: IQM of episodes {episodes - 2}-{episodes} >= {THRESHOLDS['online_late']}"] = \
+        late.iqm >= THRESHOLDS["online_late"]
+    checks[f"point-goal online: episodes {episodes - 2}-{episodes} >= episode 1 + {THRESHOLDS['online_gain']}"] = \
+        late.iqm >= first.iqm + THRESHOLDS["online_gain"]
+
+    from .cli import print_table
+    print()
+    cols = list(table[0])
+    print_table(table, cols)
+    print("\nnormalised IQM per online episode (held-out tasks, 95% stratified-bootstrap CI):")
+    for fam in FAMILIES:
+        curve = aggregate([r for r in online if r["family"] == fam]).curve
+        print(f"  {fam:10s} " + " ".join(f"{e}:{c.iqm:.2f}" for e, c in curve.items()))
+    print(f"\npoint-goal online: episode 1 IQM {first.iqm:.3f} [{first.low:.3f}, {first.high:.3f}], episodes "
+          f"{episodes - 2}-{episodes} IQM {late.iqm:.3f} [{late.low:.3f}, {late.high:.3f}]")
+    print("timings: " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()))
+    ok = all(checks.values())
+    for k, v in checks.items():
+        print(f"  [{'pass' if v else 'FAIL'}] {k}")
+
+    res = {"thresholds": THRESHOLDS, "checks": checks, "table": table, "timings": timings, "quick": quick,
+           "online": summarize(online, "online"), "offline": summarize(offline, "offline"),
+           "offline_wrong_prompt": summarize(wrong, "offline"),
+           "records": {"online": online, "offline": offline, "offline_wrong_prompt": wrong}}
+    (out / "results.json").write_text(json.dumps(res, indent=1, default=float))
+    _plots(out, online, offline, wrong)
+    print(f"results: {out / 'results.json'}; plots: {out / 'online.png'}, {out / 'offline.png'}")
+    if quick:
+        print("--quick: a smoke run; thresholds are reported, not enforced")
+        return 0
+    return 0 if ok else 1
+
+
+def _per_run(records, fam):
+    """IQM over (task, seed) runs of the offline episodes' mean score for one family."""
+    rs = [r for r in records if r["family"] == fam]
+    tasks, seeds = sorted({r["task"] for r in rs}), sorted({r["seed"] for r in rs})
+    m = np.full((len(seeds), len(tasks)), np.nan)
+    for s_i, s in enumerate(seeds):
+        for t_i, t in enumerate(tasks):
+            v = [r["normalized"] for r in rs if r["task"] == t and r["seed"] == s]
+            m[s_i, t_i] = np.mean(v)
+    return iqm_ci(m)
+
+
+def _plots(out: Path, online, offline, wrong) -> None:
+    from .evaluation.plots import plot_offline, plot_online
+    plot_online({f: aggregate(rs).curve for f, rs in group_records(online, "family").items()},
+                out / "online.png", title="Held-out tasks, online from an empty context")
+    curves = {}
+    for label, recs in (("own prompt", offline), ("other task's prompt", wrong)):
+        for f, rs in group_records(recs, "family").items():
+            curves[f"{f}, {label}"] = {rs[0]["prompt_size"]: _per_run(rs, f)}
+    plot_offline(curves, out / "offline.png", title="Held-out tasks, offline with a demonstrator prompt")

@@ -1,0 +1,4 @@
+"""Inference: the Agent."""
+from .agent import Agent
+
+__all__ = ["Agent"]

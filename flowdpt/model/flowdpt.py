@@ -1,0 +1,326 @@
+"""FlowDPT, top to bottom: per-group encoders -> causal transformer (no positional encoding) -> per-group
+flow-matching head. Module and parameter names follow the authors' checkpoint layout (REFERENCE.md §8).
+
+Sequence for one sample: [BOS, query, context_1 .. context_L], token = cat(obs_emb, act_emb, rew_emb), the
+query token = cat(obs_emb(query), 0). Every position after BOS predicts the query's demonstrator action.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .config import ModelConfig
+from .ode import heun
+
+
+def module_key(group: str) -> str:
+    """ModuleDict keys may not contain '.'; group names may."""
+    return group.replace(".", "_")
+
+
+# --------------------------------------------------------------------------------------------- encoders
+class MLPEncoder(nn.Module):
+    """Linear -> LeakyReLU -> LayerNorm -> Linear -> LeakyReLU -> LayerNorm."""
+
+    def __init__(self, d_in: int, d_out: int):
+        super().__init__()
+        self.layers = nn.Sequential(nn.Linear(d_in, d_out), nn.LeakyReLU(), nn.LayerNorm(d_out),
+                                    nn.Linear(d_out, d_out), nn.LeakyReLU(), nn.LayerNorm(d_out))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.layers(x)
+
+
+class RewardEncoder(nn.Module):
+    def __init__(self, d_out: int):
+        super().__init__()
+        self.layers = nn.Sequential(nn.Linear(1, d_out), nn.LeakyReLU())
+
+    def forward(self, r: torch.Tensor) -> torch.Tensor:
+        return self.layers(r.unsqueeze(-1))
+
+
+class Encoder(nn.Module):
+    """Per-group observation/action/reward encoders and the learned BOS token."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.obs_encoders = nn.ModuleDict()
+        self.acs_encoders = nn.ModuleDict()
+        self.rews_encoders = nn.ModuleDict()
+        self.bos = nn.Parameter(torch.randn(1, cfg.d_model))
+        for g, (obs_dim, act_dim) in cfg.groups.items():
+            self.add_group(g, obs_dim, act_dim)
+
+    def add_group(self, group: str, obs_dim: int, act_dim: int) -> None:
+        k = module_key(group)
+        self.obs_encoders[k] = MLPEncoder(obs_dim, self.cfg.obs_emb)
+        self.acs_encoders[k] = MLPEncoder(act_dim, self.cfg.act_emb)
+        self.rews_encoders[k] = RewardEncoder(self.cfg.rew_emb)
+
+    def forward(self, group: str, query_obs: torch.Tensor, ctx_obs: torch.Tensor, ctx_act: torch.Tensor,
+                ctx_rew: torch.Tensor) -> torch.Tensor:
+        """Tokens (B, 2 + L, d) for one group's rows: one encoder call per modality for all rows."""
+        k = module_key(group)
+        B, L = ctx_obs.shape[:2]
+        q = self.obs_encoders[k](query_obs)
+        q = torch.cat([q, q.new_zeros(B, self.cfg.act_emb + self.cfg.rew_emb)], dim=-1)
+        parts = [self.bos.to(q.dtype).expand(B, 1, -1), q.unsqueeze(1)]
+        if L:
+            ctx = torch.cat([self.obs_encoders[k](ctx_obs), self.acs_encoders[k](ctx_act),
+                             self.rews_encoders[k](ctx_rew)], dim=-1)
+            parts.append(ctx)
+        return torch.cat(parts, dim=1)
+
+
+# ------------------------------------------------------------------------------------------ transformer
+class CausalSelfAttention(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.n_heads, self.head_dim = cfg.n_heads, cfg.d_model // cfg.n_heads
+        self.in_proj = nn.Linear(cfg.d_model, 3 * cfg.d_model, bias=cfg.bias)
+        self.out_proj = nn.Linear(cfg.d_model, cfg.d_model, bias=cfg.bias)
+        self.q_norm = nn.LayerNorm(self.head_dim) if cfg.qk_norm else nn.Identity()
+        self.k_norm = nn.LayerNorm(self.head_dim) if cfg.qk_norm else nn.Identity()
+        self.dropout = cfg.dropout
+
+    def forward(self, x: torch.Tensor, last_idx: torch.Tensor | None = None) -> torch.Tensor:
+        """Causal attention over x (B, T, d). With ``last_idx`` (B,), only the row at last_idx[b] is computed
+        (attending to keys 0..last_idx[b]): what decoding needs from the final block."""
+        B, T, d = x.shape
+        qkv = self.in_proj(x).view(B, T, 3, self.n_heads, self.head_dim)
+        q, k, v = qkv.unbind(2)
+        q, k = self.q_norm(q), self.k_norm(k)
+        q, k, v = (t.transpose(1, 2) for t in (q, k, v))  # (B, H, T, hd)
+        p = self.dropout if self.training else 0.0
+        if last_idx is None:
+            y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=p)
+            return self.out_proj(y.transpose(1, 2).reshape(B, T, d))
+        q = q[torch.arange(B, device=x.device), :, last_idx].unsqueeze(2)  # (B, H, 1, hd)
+        mask = (torch.arange(T, device=x.device)[None, :] <= last_idx[:, None])[:, None, None, :]
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p)
+        return self.out_proj(y.transpose(1, 2).reshape(B, 1, d))
+
+
+class MLP(nn.Module):
+    """GPT-NeoX MLP: Linear -> exact GELU -> Linear."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.fc = nn.Linear(cfg.d_model, cfg.d_ff, bias=cfg.bias)
+        self.proj = nn.Linear(cfg.d_ff, cfg.d_model, bias=cfg.bias)
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.drop(self.proj(F.gelu(self.fc(x))))
+
+
+class Block(nn.Module):
+    """Pre-LN block: x + Attn(LN1(x)), then x + MLP(LN2(x))."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(cfg.d_model)
+        self.attention = CausalSelfAttention(cfg)
+        self.norm2 = nn.LayerNorm(cfg.d_model)
+        self.mlp = MLP(cfg)
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor, last_idx: torch.Tensor | None = None) -> torch.Tensor:
+        a = self.drop(self.attention(self.norm1(x), last_idx))
+        if last_idx is not None:
+            x = x[torch.arange(x.shape[0], device=x.device), last_idx].unsqueeze(1)
+        x = x + a
+        return x + self.mlp(self.norm2(x))
+
+
+class Transformer(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
+        self.ln_f = nn.LayerNorm(cfg.d_model)
+        self._init(cfg)
+
+    def _init(self, cfg: ModelConfig) -> None:
+        # The authors' scheme (transformer only): N(0, sqrt(2/(5d))) for Linear weights, zero biases, and
+        # N(0, 1/sqrt(d)/n_layers) for the projections back into the residual stream.
+        std = math.sqrt(2.0 / (5 * cfg.d_model))
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.normal_(m.weight, 0.0, std)
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+        for b in self.blocks:
+            nn.init.normal_(b.attention.out_proj.weight, 0.0, 1.0 / math.sqrt(cfg.d_model) / cfg.n_layers)
+            nn.init.normal_(b.mlp.proj.weight, 0.0, 1.0 / math.sqrt(cfg.d_model) / cfg.n_layers)
+
+    def forward(self, x: torch.Tensor, last_idx: torch.Tensor | None = None) -> torch.Tensor:
+        """Hidden states (B, T, d); with ``last_idx`` only the rows at last_idx (B, 1, d), computed in the
+        final block alone (every earlier block must still run in full)."""
+        n = len(self.blocks)
+        for i, b in enumerate(self.blocks):
+            x = b(x, last_idx if i == n - 1 else None)
+        return self.ln_f(x)
+
+
+# ------------------------------------------------------------------------------------------------ heads
+class TimeFourier(nn.Module):
+    """[sin(t f), cos(t f)] with learnable f, initialised log-spaced on [f_min, f_max]."""
+
+    def __init__(self, dim: int, f_min: float, f_max: float):
+        super().__init__()
+        self.freqs = nn.Parameter(f_min * (f_max / f_min) ** torch.linspace(0, 1, dim // 2))
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        tf = t * self.freqs.to(t.dtype)
+        return torch.cat([torch.sin(tf), torch.cos(tf)], dim=-1)
+
+
+class FlowHead(nn.Module):
+    """Velocity field v(h, x_t, t) = MLP(LeakyReLU(cat(Linear(h), Linear(x_t), Fourier(t))))."""
+
+    def __init__(self, cfg: ModelConfig, act_dim: int):
+        super().__init__()
+        d = cfg.d_model
+        self.act_dim = act_dim
+        self.trans_emb = nn.Linear(d, d)
+        self.noise_emb = nn.Linear(act_dim, d)
+        self.time_emb = TimeFourier(d, cfg.fourier_min, cfg.fourier_max)
+        self.layers = nn.Sequential(nn.LeakyReLU(), nn.Linear(3 * d, d), nn.LeakyReLU(), nn.Linear(d, d),
+                                    nn.LeakyReLU(), nn.Linear(d, act_dim))
+
+    def velocity(self, hc: torch.Tensor, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """``hc`` is trans_emb(h), computed once per action rather than at every solver evaluation."""
+        return self.layers(torch.cat([hc, self.noise_emb(x), self.time_emb(t)], dim=-1))
+
+    def loss(self, h: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Rectified-flow loss per row of h (..., d) against target (..., a): ||v - (a* - x0)||^2 averaged
+        over action dims, for x_t = (1 - t) x0 + t a*, x0 ~ N(0, I), t ~ U[0, 1)."""
+        x0 = torch.randn_like(target)
+        t = torch.rand(*target.shape[:-1], 1, device=target.device, dtype=target.dtype)
+        xt = (1 - t) * x0 + t * target
+        v = self.velocity(self.trans_emb(h), xt, t)
+        return (v.float() - (target - x0).float()).pow(2).mean(-1)
+
+    def sample(self, h: torch.Tensor, steps: int, noise: torch.Tensor | None = None,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        """Actions for h (N, d): Heun from x0 ~ N(0, I) (or the given ``noise``) over ``steps`` steps."""
+        hc = self.trans_emb(h)
+        x0 = noise if noise is not None else torch.randn(h.shape[0], self.act_dim, device=h.device,
+                                                           dtype=h.dtype, generator=generator)
+        return heun(lambda x, t: self.velocity(hc, x, t), x0.to(h.dtype), steps)
+
+
+class GaussianHead(nn.Module):
+    """The ablation's head: a diagonal Gaussian (mean, log-std) trained by negative log-likelihood."""
+
+    def __init__(self, cfg: ModelConfig, act_dim: int):
+        super().__init__()
+        d = cfg.d_model
+        self.act_dim = act_dim
+        self.layers = nn.Sequential(nn.Linear(d, d), nn.LeakyReLU(), nn.Linear(d, d), nn.LeakyReLU(),
+                                    nn.Linear(d, 2 * act_dim))
+
+    def dist(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.layers(h).float().chunk(2, dim=-1)
+        return mean, log_std.clamp(-7.0, 3.0)
+
+    def loss(self, h: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        mean, log_std = self.dist(h)
+        z = (target.float() - mean) / log_std.exp()
+        return (0.5 * z.pow(2) + log_std + 0.5 * math.log(2 * math.pi)).mean(-1)
+
+    def sample(self, h: torch.Tensor, steps: int = 0, noise: torch.Tensor | None = None,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        mean, log_std = self.dist(h)
+        eps = noise if noise is not None else torch.randn(mean.shape, device=h.device, generator=generator)
+        return mean + log_std.exp() * eps.float()
+
+
+class Head(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.acs_decoders = nn.ModuleDict()
+        for g, (_, act_dim) in cfg.groups.items():
+            self.add_group(g, act_dim)
+
+    def add_group(self, group: str, act_dim: int) -> None:
+        cls = FlowHead if self.cfg.head == "flow" else GaussianHead
+        self.acs_decoders[module_key(group)] = cls(self.cfg, act_dim)
+
+    def __getitem__(self, group: str) -> nn.Module:
+        return self.acs_decoders[module_key(group)]
+
+
+# ------------------------------------------------------------------------------------------------ model
+class FlowDPT(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = Encoder(cfg)
+        self.transformer = Transformer(cfg)
+        self.head = Head(cfg)
+
+    def add_group(self, group: str, obs_dim: int, act_dim: int) -> None:
+        self.cfg.groups[group] = [obs_dim, act_dim]
+        self.encoder.add_group(group, obs_dim, act_dim)
+        self.head.add_group(group, act_dim)
+
+    def num_params(self, exclude_groups: bool = False) -> int:
+        if exclude_groups:
+            return sum(p.numel() for p in self.transformer.parameters()) + self.encoder.bos.numel()
+        return sum(p.numel() for p in self.parameters())
+
+    def hidden(self, batch: Sequence, last_idx: torch.Tensor | None = None) -> torch.Tensor:
+        """Encode each group's rows with its own encoders, run the transformer once over the whole batch.
+        ``batch`` is a list of GroupBatch-like objects; rows keep the batch's group order."""
+        tokens = torch.cat([self.encoder(g.group, g.query_observation, g.context_observations,
+                                         g.context_actions, g.context_rewards) for g in batch], dim=0)
+        return self.transformer(tokens, last_idx)
+
+    def forward(self, batch: Sequence) -> dict[str, torch.Tensor]:
+        """Training loss: the head's loss at every position after BOS (query and each context prefix),
+        averaged over positions, then over samples (a mean, not the authors' sum, so the learning rate does
+        not scale with the batch size). Also the loss at the query-only position and the last position."""
+        h = self.hidden(batch)[:, 1:]  # drop BOS: (B, L + 1, d)
+        losses, start = [], 0
+        for g in batch:
+            n = len(g.tasks) if hasattr(g, "tasks") else g.query_observation.shape[0]
+            hg = h[start:start + n]
+            target = g.target_action.to(hg.dtype).unsqueeze(1).expand(-1, hg.shape[1], -1)
+            losses.append(self.head[g.group].loss(hg, target))  # (n, L + 1)
+            start += n
+        per_pos = torch.cat(losses, dim=0)
+        return {"loss": per_pos.mean(), "loss_query_only": per_pos[:, 0].mean().detach(),
+                "loss_last": per_pos[:, -1].mean().detach(), "per_sample": per_pos.mean(1).detach()}
+
+    @torch.no_grad()
+    def act(self, group: str, query_obs: torch.Tensor, ctx_obs: torch.Tensor, ctx_act: torch.Tensor,
+            ctx_rew: torch.Tensor, ctx_len: torch.Tensor | None = None, noise: torch.Tensor | None = None,
+            generator: torch.Generator | None = None, steps: int | None = None) -> torch.Tensor:
+        """Actions (B, a) for one group's rows. Contexts are right-padded to a common length; ``ctx_len`` (B,)
+        gives each row's true length. Only the last real position of each row is decoded."""
+        B, L = ctx_obs.shape[:2]
+        if ctx_len is None:
+            ctx_len = torch.full((B,), L, dtype=torch.long, device=query_obs.device)
+        tokens = self.encoder(group, query_obs, ctx_obs, ctx_act, ctx_rew)
+        # Right padding is safe under the causal mask: real tokens never attend to the pads after them.
+        h = self.transformer(tokens, last_idx=ctx_len + 1)[:, 0]
+        return self.head[group].sample(h, steps or self.cfg.flow_steps, noise=noise, generator=generator)
+
+    @torch.no_grad()
+    def act_all_positions(self, group: str, query_obs, ctx_obs, ctx_act, ctx_rew, steps: int | None = None,
+                          generator: torch.Generator | None = None) -> torch.Tensor:
+        """The authors' decode: the ODE at every position, then keep the last. Kept for benchmarks and to
+        check that decoding only the last position gives the same action."""
+        tokens = self.encoder(group, query_obs, ctx_obs, ctx_act, ctx_rew)
+        h = self.transformer(tokens)[:, 1:]
+        B, T, d = h.shape
+        out = self.head[group].sample(h.reshape(B * T, d), steps or self.cfg.flow_steps, generator=generator)
+        return out.view(B, T, -1)

@@ -1,0 +1,78 @@
+"""Training configuration: typed dataclasses, loadable from YAML, every field with a working default."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from ..model.config import ModelConfig
+
+
+@dataclass
+class DataConfig:
+    root: str = "data"
+    tasks: str | None = None          # comma-separated globs; None: every training task in root
+    weights: str = "volume"           # volume | task | domain
+    obs_norm: str = "task"            # task (the authors') | group | none
+    num_workers: int = 0
+    samples_per_epoch: int | None = None
+    preload: bool | None = None       # None: in RAM when the dataset is under 2 GB
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 5e-5
+    betas: tuple[float, float] = (0.9, 0.99)
+    weight_decay: float = 1e-4
+    clip_grad: float = 2.5
+    warmup_ratio: float = 0.006
+    min_lr_ratio: float = 0.0
+
+
+@dataclass
+class TrainConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    batch_size: int = 8               # per process
+    steps: int = 1000                 # optimizer updates in total
+    seed: int = 5
+    out_dir: str = "runs/flowdpt"
+    save_every: int = 500
+    keep_checkpoints: int = 2
+    log_every: int = 10
+    device: str = "auto"              # auto | cpu | cuda | cuda:N
+    precision: str = "auto"           # auto (bf16 autocast on CUDA, fp32 on CPU) | fp32 | bf16
+    threads: int = 0                  # CPU threads for torch (0: leave torch's default)
+    tensorboard: bool = False
+    compile: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        return _build(cls, d)
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> "TrainConfig":
+        return cls.from_dict(yaml.safe_load(Path(path).read_text()) or {})
+
+
+def _build(cls, d: dict[str, Any]):
+    """Dataclass from a nested dict; unknown keys are an error naming the key and the section."""
+    known = {f.name: f for f in fields(cls)}
+    bad = set(d) - set(known)
+    if bad:
+        raise ValueError(f"unknown {cls.__name__} field(s): {sorted(bad)}; expected some of {sorted(known)}")
+    kw = {}
+    for k, v in d.items():
+        default = known[k].default_factory() if callable(known[k].default_factory) else None
+        if is_dataclass(default) and isinstance(v, dict):
+            v = ModelConfig.from_dict(v) if isinstance(default, ModelConfig) else _build(type(default), v)
+        elif isinstance(v, list) and k == "betas":
+            v = tuple(v)
+        kw[k] = v
+    return cls(**kw)

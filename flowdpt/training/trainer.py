@@ -1,0 +1,262 @@
+"""The training loop: AdamW + warmup/cosine, grad clipping, bf16 autocast on CUDA, exact resume, DDP.
+
+Launch on one process with ``flowdpt train`` or on many with ``torchrun --nproc-per-node N -m flowdpt.cli
+train ...``: each rank gets its own seed (so flow noise differs across ranks) and its own shard of every
+epoch's samples. Samples depend only on (seed, epoch, index), and the optimizer, scheduler, step and RNG
+states are checkpointed, so a resumed run continues exactly where it stopped.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import time
+from contextlib import nullcontext
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel as DDP
+from torch.utils.data import DataLoader
+from tqdm.auto import tqdm
+
+from ..data.catalog import metadata_for_checkpoint
+from ..data.sampler import DPTBatchSampler, DPTDataset, collate_groups
+from ..model import FlowDPT
+from .checkpoint import STATE_FILE, prune_checkpoints, resolve_checkpoint, save_checkpoint
+from .config import TrainConfig
+
+
+def configure_optimizer(model: torch.nn.Module, lr: float, betas, weight_decay: float) -> torch.optim.AdamW:
+    """Weight decay on Linear weights only; biases, norms, BOS and Fourier frequencies are not decayed."""
+    decay, no_decay = [], []
+    for mod in model.modules():
+        for name, p in mod.named_parameters(recurse=False):
+            (decay if isinstance(mod, torch.nn.Linear) and name == "weight" else no_decay).append(p)
+    n_all = sum(1 for _ in model.parameters())
+    assert len(decay) + len(no_decay) == n_all, "every parameter must land in exactly one group"
+    return torch.optim.AdamW([{"params": decay, "weight_decay": weight_decay},
+                              {"params": no_decay, "weight_decay": 0.0}], lr=lr, betas=tuple(betas))
+
+
+def warmup_cosine(total: int, warmup_ratio: float, min_ratio: float = 0.0):
+    """LR multiplier: linear warmup over warmup_ratio * total steps, then cosine down to min_ratio."""
+    warm = max(1, int(total * warmup_ratio))
+
+    def f(step: int) -> float:
+        if step < warm:
+            return (step + 1) / warm
+        p = min(1.0, (step - warm) / max(1, total - warm))
+        return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * p))
+    return f
+
+
+def _device(spec: str, local_rank: int) -> torch.device:
+    if spec == "auto":
+        return torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
+    if spec == "cuda" and torch.cuda.is_available():
+        return torch.device(f"cuda:{local_rank}")
+    return torch.device(spec)
+
+
+def _seed_all(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _rng_state(device: torch.device) -> dict[str, Any]:
+    st = {"torch": torch.get_rng_state(), "python": random.getstate(), "numpy": np.random.get_state()}
+    if device.type == "cuda":
+        st["cuda"] = torch.cuda.get_rng_state(device)
+    return st
+
+
+def _set_rng_state(st: dict[str, Any], device: torch.device) -> None:
+    torch.set_rng_state(st["torch"])
+    random.setstate(st["python"])
+    np.random.set_state(st["numpy"])
+    if "cuda" in st and device.type == "cuda":
+        torch.cuda.set_rng_state(st["cuda"], device)
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, resume: bool = False, progress: bool = True):
+        self.cfg = cfg
+        self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        if self.distributed and not dist.is_initialized():
+            backend = "nccl" if torch.cuda.is_available() and cfg.device != "cpu" else "gloo"
+            dist.init_process_group(backend)
+        self.rank = dist.get_rank() if self.distributed else 0
+        self.world = dist.get_world_size() if self.distributed else 1
+        self.device = _device(cfg.device, self.local_rank)
+        if self.device.type == "cuda":
+            torch.cuda.set_device(self.device)
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        self.progress = progress and self.rank == 0
+        self.out = Path(cfg.out_dir)
+        self.ckdir = self.out / "checkpoints"
+        _seed_all(cfg.seed * 1000 + self.rank)
+
+        d = cfg.data
+        self.dataset = DPTDataset(d.root, cfg.model.context_len, d.tasks, split="train", weights=d.weights,
+                                  obs_norm=d.obs_norm, samples_per_epoch=d.samples_per_epoch, seed=cfg.seed,
+                                  preload=d.preload)
+        self.metadata = metadata_for_checkpoint(self.dataset.all_tasks, d.obs_norm)
+        groups = {t.group: [t.obs_dim, t.action_dim] for t in self.dataset.all_tasks}
+        if cfg.model.groups and cfg.model.groups != groups:
+            cfg.model.groups.update(groups)
+        else:
+            cfg.model.groups = groups
+        self.model = FlowDPT(cfg.model).to(self.device)
+        self.optimizer = configure_optimizer(self.model, cfg.optim.lr, cfg.optim.betas, cfg.optim.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, warmup_cosine(cfg.steps, cfg.optim.warmup_ratio, cfg.optim.min_lr_ratio))
+        self.step = 0
+        if resume:
+            self._resume()
+        net = self.model
+        if self.distributed:
+            net = DDP(net, device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                      find_unused_parameters=len(groups) > 1)
+        self.net = torch.compile(net) if cfg.compile else net
+        if cfg.precision == "bf16" or (cfg.precision == "auto" and self.device.type == "cuda"):
+            self.autocast = lambda: torch.autocast(self.device.type, dtype=torch.bfloat16)
+        else:
+            self.autocast = nullcontext
+        self.batch_sampler = DPTBatchSampler(self.dataset, cfg.batch_size, rank=self.rank, world_size=self.world)
+        if len(self.batch_sampler) == 0:
+            raise ValueError(f"an epoch of {len(self.dataset)} samples gives no batch of {cfg.batch_size} "
+                             f"per process; lower batch_size or raise data.samples_per_epoch")
+
+    # ------------------------------------------------------------------------------------ checkpoints
+    def _resume(self) -> None:
+        try:
+            ck = resolve_checkpoint(self.out)
+        except Exception:
+            if self.rank == 0:
+                print(f"no checkpoint in {self.out}; starting from scratch")
+            return
+        from safetensors.torch import load_file
+        self.model.load_state_dict(load_file(ck / "model.safetensors", device=str(self.device)))
+        st = torch.load(ck / STATE_FILE, map_location=self.device, weights_only=False)
+        self.optimizer.load_state_dict(st["optimizer"])
+        self.scheduler.load_state_dict(st["scheduler"])
+        self.step = int(st["step"])
+        rng = st["rng"][self.rank] if self.rank < len(st["rng"]) else st["rng"][0]
+        _set_rng_state(rng, self.device)
+        if self.rank == 0:
+            print(f"resumed from {ck} at step {self.step}")
+
+    def save(self) -> Path | None:
+        rng = _rng_state(self.device)
+        if self.distributed:
+            states = [None] * self.world
+            dist.all_gather_object(states, rng)
+        else:
+            states = [rng]
+        path = None
+        if self.rank == 0:
+            state = {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                     "step": self.step, "rng": states}
+            path = save_checkpoint(self.ckdir / f"step-{self.step:07d}", self.model, self.cfg.to_dict(),
+                                   self.metadata, state)
+            prune_checkpoints(self.ckdir, self.cfg.keep_checkpoints)
+        if self.distributed:
+            dist.barrier()
+        return path
+
+    # ------------------------------------------------------------------------------------------- loop
+    def _batches(self):
+        spe = len(self.batch_sampler)
+        epoch, skip = divmod(self.step, spe)
+        while True:
+            self.batch_sampler.set_epoch(epoch)
+            self.batch_sampler.skip = skip
+            nw = self.cfg.data.num_workers
+            loader = DataLoader(self.dataset, batch_sampler=self.batch_sampler, collate_fn=collate_groups,
+                                num_workers=nw, pin_memory=self.device.type == "cuda",
+                                prefetch_factor=4 if nw else None)
+            yield from loader
+            epoch, skip = epoch + 1, 0
+
+    def train(self) -> Path | None:
+        cfg = self.cfg
+        if self.rank == 0:
+            self.out.mkdir(parents=True, exist_ok=True)
+            (self.out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+        metrics = open(self.out / "metrics.jsonl", "a") if self.rank == 0 else None
+        tb = None
+        if cfg.tensorboard and self.rank == 0:
+            from torch.utils.tensorboard import SummaryWriter
+            tb = SummaryWriter(str(self.out / "tb"))
+        tokens_per_step = cfg.batch_size * (cfg.model.context_len + 2) * self.world
+        bar = tqdm(total=cfg.steps, initial=self.step, desc="train", unit="step", disable=not self.progress)
+        self.model.train()
+        t_last, n_last, last_path = time.perf_counter(), self.step, None
+        acc = {"loss": 0.0, "loss_query_only": 0.0, "loss_last": 0.0, "n": 0}
+        try:
+            for batch in self._batches():
+                if self.step >= cfg.steps:
+                    break
+                batch = [g.to(self.device, non_blocking=True) for g in batch]
+                with self.autocast():
+                    out = self.net(batch)
+                self.optimizer.zero_grad(set_to_none=True)
+                out["loss"].backward()
+                gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.optim.clip_grad)
+                self.optimizer.step()
+                self.scheduler.step()
+                self.step += 1
+                for k in ("loss", "loss_query_only", "loss_last"):
+                    acc[k] += float(out[k].detach())
+                acc["n"] += 1
+                bar.update()
+                if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+                    dt = time.perf_counter() - t_last
+                    row = {k: acc[k] / acc["n"] for k in ("loss", "loss_query_only", "loss_last")}
+                    if self.distributed:
+                        v = torch.tensor([row["loss"], row["loss_query_only"], row["loss_last"]], device=self.device)
+                        dist.all_reduce(v)
+                        row = dict(zip(row, (v / self.world).tolist()))
+                    row.update(step=self.step, lr=self.scheduler.get_last_lr()[0], grad_norm=float(gnorm),
+                               tokens_per_s=tokens_per_step * (self.step - n_last) / max(dt, 1e-9),
+                               time=time.time())
+                    if self.rank == 0:
+                        metrics.write(json.dumps(row) + "\n")
+                        metrics.flush()
+                        if tb:
+                            for k in ("loss", "loss_query_only", "loss_last", "lr", "tokens_per_s"):
+                                tb.add_scalar(k, row[k], self.step)
+                    bar.set_postfix(loss=f"{row['loss']:.4f}", tok_s=f"{row['tokens_per_s']:.0f}")
+                    t_last, n_last = time.perf_counter(), self.step
+                    acc = {"loss": 0.0, "loss_query_only": 0.0, "loss_last": 0.0, "n": 0}
+                if cfg.save_every and self.step % cfg.save_every == 0 and self.step < cfg.steps:
+                    last_path = self.save()
+        except KeyboardInterrupt:
+            if self.rank == 0:
+                print(f"\ninterrupted at step {self.step}; saving a checkpoint to resume from")
+            last_path = self.save()
+            raise
+        finally:
+            bar.close()
+            if metrics:
+                metrics.close()
+            if tb:
+                tb.close()
+        last_path = self.save()
+        return last_path
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Path | None:
+    """Train and return the final checkpoint directory (on rank 0; None elsewhere)."""
+    trainer = Trainer(cfg, resume=resume, progress=progress)
+    path = trainer.train()
+    if trainer.distributed:
+        dist.destroy_process_group()
+    return path

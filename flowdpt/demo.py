@@ -17,9 +17,8 @@ import numpy as np
 from .collection import CollectConfig, collect
 from .evaluation.evaluate import evaluate, summarize
 from .evaluation.scores import aggregate, group_records, iqm_ci, iqm_episode_range
-from .model import preset
 from .tasks import select_tasks
-from .training import DataConfig, OptimConfig, TrainConfig, train
+from .training import TrainConfig, train
 
 FAMILIES = ("point-goal", "linear-lqr")
 THRESHOLDS = {"online_late": 0.8, "online_gain": 0.2, "offline": 0.7, "wrong_prompt_drop": 0.5}
@@ -27,12 +26,10 @@ THRESHOLDS = {"online_late": 0.8, "online_gain": 0.2, "offline": 0.7, "wrong_pro
 
 def demo_config(out: Path, quick: bool, steps: int | None, seed: int) -> tuple[CollectConfig, TrainConfig]:
     collect_cfg = CollectConfig(episodes=60 if quick else 200, seed=seed)
-    n = steps or (150 if quick else 5000)
-    train_cfg = TrainConfig(
-        model=preset("tiny", context_len=128),
-        data=DataConfig(root=str(out / "data"), weights="task", obs_norm="group"),
-        optim=OptimConfig(lr=1e-3, weight_decay=0.01, warmup_ratio=0.05, min_lr_ratio=0.05),
-        batch_size=16, steps=n, seed=seed, out_dir=str(out / "run"), save_every=max(n // 5, 1), log_every=50)
+    train_cfg = TrainConfig.from_yaml("tiny")
+    train_cfg.steps = steps or (150 if quick else train_cfg.steps)
+    train_cfg.data.root, train_cfg.out_dir, train_cfg.seed = str(out / "data"), str(out / "run"), seed
+    train_cfg.save_every, train_cfg.log_every = max(train_cfg.steps // 5, 1), 50
     return collect_cfg, train_cfg
 
 

@@ -68,12 +68,12 @@ class Encoder(nn.Module):
         """Tokens (B, 2 + L, d) for one group's rows: one encoder call per modality for all rows."""
         k = module_key(group)
         B, L = ctx_obs.shape[:2]
-        q = self.obs_encoders[k](query_obs)
-        q = torch.cat([q, q.new_zeros(B, self.cfg.act_emb + self.cfg.rew_emb)], dim=-1)
-        parts = [self.bos.to(q.dtype).expand(B, 1, -1), q.unsqueeze(1)]
+        # the query and the context observations go through the observation encoder in one call
+        obs = self.obs_encoders[k](torch.cat([query_obs.unsqueeze(1), ctx_obs], dim=1))
+        q = torch.cat([obs[:, :1], obs.new_zeros(B, 1, self.cfg.act_emb + self.cfg.rew_emb)], dim=-1)
+        parts = [self.bos.to(q.dtype).expand(B, 1, -1), q]
         if L:
-            ctx = torch.cat([self.obs_encoders[k](ctx_obs), self.acs_encoders[k](ctx_act),
-                             self.rews_encoders[k](ctx_rew)], dim=-1)
+            ctx = torch.cat([obs[:, 1:], self.acs_encoders[k](ctx_act), self.rews_encoders[k](ctx_rew)], dim=-1)
             parts.append(ctx)
         return torch.cat(parts, dim=1)
 

@@ -1,8 +1,10 @@
 """``linear-lqr``: x' = A x + B u with a hidden (A, B) per task and an LQR demonstrator.
 
-A is a random orthogonal matrix scaled to a spectral radius in [0.9, 1); B is a random direction, so the
-sign and axis of the control differ between tasks: no single feedback law is good on all of them, and the
-right gain must be read from the context. Reward is minus the quadratic cost of the next state and action.
+A is a rotation by a random angle in [-0.5, 0.5] rad scaled to a spectral radius in [1.02, 1.1]: every system
+is open-loop unstable, so doing nothing scores no better than random actions. B is a random direction in the
+plane, so the sign and axis of the control differ between tasks: no single feedback law is good on all of
+them, and the right gain must be read from the context. Reward is minus the quadratic cost of the next state
+and action; the state is clipped to [-5, 5].
 """
 from __future__ import annotations
 
@@ -13,21 +15,19 @@ from ..demonstrators import LQRController
 from .base import Task
 from .registry import _register
 
-STATE_DIM, ACTION_DIM = 3, 1
+STATE_DIM, ACTION_DIM = 2, 1
 EPISODE_LENGTH = 50
 N_TRAIN, N_TEST = 32, 8
 R_COST = 0.1
-STATE_BOUND = 10.0
+STATE_BOUND = 5.0
 
 
 def system(index: int) -> tuple[np.ndarray, np.ndarray]:
     """The (A, B) of task ``index``, fixed by the index alone."""
     rng = np.random.default_rng([7331, index])
-    q, r = np.linalg.qr(rng.standard_normal((STATE_DIM, STATE_DIM)))
-    q = q * np.sign(np.diag(r))  # a uniformly random orthogonal matrix
-    A = rng.uniform(0.9, 1.0) * q
-    B = rng.standard_normal((STATE_DIM, ACTION_DIM))
-    B /= np.linalg.norm(B)
+    theta, rho, phi = rng.uniform(-0.5, 0.5), rng.uniform(1.02, 1.1), rng.uniform(0.0, 2 * np.pi)
+    A = rho * np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    B = np.array([[np.cos(phi)], [np.sin(phi)]])
     return A, B
 
 
@@ -73,7 +73,7 @@ def _make_demonstrator(task: Task, env: gym.Env) -> LQRController:
 def _tasks() -> list[Task]:
     return [Task(name=f"linear-lqr/sys-{i:02d}", domain="linear-lqr", group="linear-lqr",
                  split="train" if i < N_TRAIN else "test", obs_dim=STATE_DIM, action_dim=ACTION_DIM,
-                 episode_length=EPISODE_LENGTH, reward_scale=0.1, episode_sparsity=1.0, params={"index": i})
+                 episode_length=EPISODE_LENGTH, reward_scale=0.05, episode_sparsity=1.0, params={"index": i})
             for i in range(N_TRAIN + N_TEST)]
 
 

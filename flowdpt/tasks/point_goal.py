@@ -1,8 +1,10 @@
 """``point-goal``: a 2-D point mass looking for a hidden goal on a ring.
 
-The agent sees only its position. The reward is minus the distance to the goal, capped at ``reward_radius``:
-away from the goal every step looks the same, so the goal must be searched for, and one short episode can
-cover only part of the ring. Remembering where the reward was, across episodes, is what pays: in-context RL.
+The agent sees only its position, and every episode starts at a random place in the arena, so the goal is at
+a different distance and direction each time. The reward is minus the distance to the goal, capped at
+``reward_radius``: away from the goal every step looks the same, so the goal must be searched for, and one
+short episode covers only part of the ring. Remembering where the reward was, across episodes, is what
+pays: in-context RL.
 Training goals sit on a regular grid of angles; held-out goals lie half-way between two training goals.
 """
 from __future__ import annotations
@@ -20,6 +22,7 @@ RING_RADIUS = 0.6
 STEP_SIZE = 0.15
 REWARD_RADIUS = 0.2
 EPISODE_LENGTH = 20
+START_BOX = 0.9  # episodes start uniformly in [-START_BOX, START_BOX]^2
 N_TRAIN, N_TEST = 40, 8
 
 
@@ -29,10 +32,10 @@ class PointGoalEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, goal, *, step_size: float = STEP_SIZE, reward_radius: float = REWARD_RADIUS,
-                 episode_length: int = EPISODE_LENGTH, start_noise: float = 0.05, seed: int | None = None):
+                 episode_length: int = EPISODE_LENGTH, start_box: float = START_BOX, seed: int | None = None):
         self.goal = np.asarray(goal, np.float64)
         self.step_size, self.reward_radius = step_size, reward_radius
-        self.episode_length, self.start_noise = episode_length, start_noise
+        self.episode_length, self.start_box = episode_length, start_box
         self.observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self._np_random, _ = gym.utils.seeding.np_random(seed)
@@ -41,7 +44,7 @@ class PointGoalEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self.pos = self.np_random.uniform(-self.start_noise, self.start_noise, 2)
+        self.pos = self.np_random.uniform(-self.start_box, self.start_box, 2)
         self.t = 0
         return self.pos.astype(np.float32), {}
 

@@ -133,7 +133,10 @@ def get_task(name: str) -> Task:
         return _TASKS[name]
     if name in _ALIASES:
         return _TASKS[_ALIASES[name]]
-    close = difflib.get_close_matches(name, list(_TASKS) + list(_ALIASES), n=3, cutoff=0.5)
+    known = list(_TASKS) + list(_ALIASES)
+    # completions of a cut-off name first: difflib alone ties 'angle-00' with 'angle-306.0' and drops 'angle-000.0'
+    close = sorted(k for k in known if k.startswith(name))[:3]
+    close += [c for c in difflib.get_close_matches(name, known, n=3, cutoff=0.5) if c not in close][:3 - len(close)]
     hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else \
         "; `flowdpt tasks list` shows every task"
     raise UnknownTaskError(f"unknown task {name!r}{hint}")

@@ -54,6 +54,12 @@ def resolve_checkpoint(path: str | Path) -> Path:
             ck = cand / (cand / "latest").read_text().strip()
             if (ck / MODEL_FILE).exists():
                 return ck
+        # no (valid) ``latest``, e.g. a crash between replacing a checkpoint and updating it: the newest
+        # complete step-* directory (``.tmp`` ones are unfinished writes, never picked)
+        done = sorted(p for p in cand.glob("step-*") if p.is_dir() and not p.name.endswith(".tmp")
+                      and all((p / f).exists() for f in (MODEL_FILE, CONFIG_FILE, META_FILE)))
+        if done:
+            return done[-1]
     raise FlowDPTError(f"{path}: no checkpoint found (expected {MODEL_FILE} there, or a run directory with "
                        f"checkpoints/latest)")
 

@@ -58,7 +58,21 @@ class TrainConfig:
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "TrainConfig":
-        return cls.from_dict(yaml.safe_load(Path(path).read_text()) or {})
+        """A YAML file, or the name of a shipped config (``tiny``, ``paper``)."""
+        p = Path(path)
+        if not p.exists() and p.suffix == "" and p.name in shipped_configs():
+            from importlib import resources
+            text = resources.files("flowdpt.configs").joinpath(f"{p.name}.yaml").read_text()
+        elif not p.exists():
+            raise FileNotFoundError(f"config {str(path)!r} not found (shipped configs: {', '.join(shipped_configs())})")
+        else:
+            text = p.read_text()
+        return cls.from_dict(yaml.safe_load(text) or {})
+
+
+def shipped_configs() -> list[str]:
+    from importlib import resources
+    return sorted(f.name[:-5] for f in resources.files("flowdpt.configs").iterdir() if f.name.endswith(".yaml"))
 
 
 def _build(cls, d: dict[str, Any]):

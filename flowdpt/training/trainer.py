@@ -179,9 +179,12 @@ class Trainer:
             self.batch_sampler.set_epoch(epoch)
             self.batch_sampler.skip = skip
             nw = self.cfg.data.num_workers
+            # The loader's own generator: creating an iterator draws a base seed from it, which would otherwise
+            # come from the global RNG and shift the flow noise of a run resumed mid-epoch by one draw.
+            gen = torch.Generator().manual_seed(self.cfg.seed * 1000 + self.rank + 7919 * epoch)
             loader = DataLoader(self.dataset, batch_sampler=self.batch_sampler, collate_fn=collate_groups,
                                 num_workers=nw, pin_memory=self.device.type == "cuda",
-                                prefetch_factor=4 if nw else None)
+                                prefetch_factor=4 if nw else None, generator=gen)
             yield from loader
             epoch, skip = epoch + 1, 0
 

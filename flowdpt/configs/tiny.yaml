@@ -1,0 +1,21 @@
+# The demo's settings: the tiny model on a 2-core CPU.
+model:
+  n_layers: 4
+  n_heads: 4
+  d_model: 128
+  d_ff: 512
+  obs_emb: 63
+  act_emb: 63
+  rew_emb: 2
+  context_len: 128
+data:
+  weights: task
+  obs_norm: group
+optim:
+  lr: 1.5e-3
+  weight_decay: 0.01
+  warmup_ratio: 0.05
+  min_lr_ratio: 0.05
+batch_size: 12
+steps: 7000
+save_every: 1000

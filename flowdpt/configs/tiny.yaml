@@ -16,6 +16,6 @@ optim:
   weight_decay: 0.01
   warmup_ratio: 0.05
   min_lr_ratio: 0.05
-batch_size: 12
-steps: 7000
+batch_size: 16
+steps: 5500
 save_every: 1000

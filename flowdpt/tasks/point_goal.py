@@ -20,7 +20,7 @@ from .registry import _register
 
 RING_RADIUS = 0.6
 STEP_SIZE = 0.15
-REWARD_RADIUS = 0.2
+REWARD_RADIUS = 0.25
 EPISODE_LENGTH = 20
 START_BOX = 0.9  # episodes start uniformly in [-START_BOX, START_BOX]^2
 N_TRAIN, N_TEST = 40, 8

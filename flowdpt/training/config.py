@@ -14,7 +14,7 @@ from ..model.config import ModelConfig
 class DataConfig:
     root: str = "data"
     tasks: str | None = None          # comma-separated globs; None: every training task in root
-    weights: str = "volume"           # volume | task | domain
+    weights: Any = "volume"           # volume | task | domain | {task glob: weight}
     obs_norm: str = "task"            # task (the authors') | group | none
     num_workers: int = 0
     samples_per_epoch: int | None = None

@@ -36,6 +36,9 @@ class CollectConfig:
     workers: int = 0               # 0: one per CPU core, at most one per task
 
     def __post_init__(self):
+        if self.episodes < 1 or self.histories < 1:
+            raise FlowDPTError(f"need at least one episode and one history per task, got episodes={self.episodes}, "
+                               f"histories={self.histories}")
         if self.schedule_kwargs is None:  # a fixed {"p": 1.0} default broke schedule="linear"/"exponential"
             self.schedule_kwargs = {"p": 1.0} if self.schedule == "power" else {}
 

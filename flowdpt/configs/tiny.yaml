@@ -9,9 +9,7 @@ model:
   rew_emb: 2
   context_len: 128
 data:
-  weights:            # per-task weights by glob: the two families get equal shares (40 training tasks each)
-    point-goal/*: 1.0
-    linear-lqr/*: 1.25
+  weights: task
   obs_norm: group
 optim:
   lr: 1.5e-3

@@ -88,7 +88,10 @@ def read_layout(f: h5py.File, name: str = "") -> HistoryLayout:
         key = next((k for k in DEMO_KEYS if k in grp), None)
         if key is None:
             raise DatasetError(f"{name}: group {g!r} has no demonstrator action (looked for {', '.join(DEMO_KEYS)})")
-        demo_key = demo_key or key
+        if demo_key is not None and key != demo_key:  # readers use one key per file
+            raise DatasetError(f"{name}: group {g!r} stores the demonstrator action as {key!r}, "
+                               f"earlier groups as {demo_key!r}")
+        demo_key = key
         n = end - start + 1  # `end` is inclusive
         for k in (OBS_KEY, ACT_KEY, REW_KEY, STEP_KEY, key):
             if grp[k].shape[0] != n:

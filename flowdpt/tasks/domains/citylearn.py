@@ -20,6 +20,7 @@ import contextlib
 import io
 import json
 import sys
+import time
 from importlib import resources
 from typing import Any
 
@@ -40,8 +41,8 @@ N_WINDOWS = 12
 TEST_WINDOWS = (10, 11)
 OBS_DIM, ACTION_DIM = 60, 5
 EPISODE_LENGTH = WINDOW - 1  # CityLearn runs end - start steps in a [start, end] window
-LP_HORIZON = 48
-LP_ETA = 0.9 ** 0.5
+LP_HORIZON = 24
+LP_ETA = 0.83 ** 0.5  # one-way; CityLearn's efficiency curve runs 0.83-0.9 round trip
 
 
 def _citylearn_env_class():
@@ -136,6 +137,7 @@ class LPDemonstrator:
         self.capacity = np.array([s.capacity for s in specs])
         self.low, self.high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
         self.solves = 0
+        self.cpu_seconds = 0.0  # process CPU time spent in LP solves (robust to a loaded machine)
 
     def reset(self) -> None:
         pass
@@ -147,7 +149,9 @@ class LPDemonstrator:
         e_now = np.array([float(bt.soc[t]) * bt.capacity for bt in bats])
         cap = np.array([float(bt.degraded_capacity) for bt in bats])
         sl = slice(t + 1, t + 1 + self.H)
+        c0 = time.process_time()
         energy = self.lp.solve(e_now, self.base[:, sl], self.weight[:, sl], cap)
+        self.cpu_seconds += time.process_time() - c0
         self.solves += 1
         return np.clip(energy / self.capacity, self.low, self.high).astype(np.float32)
 

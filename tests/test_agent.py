@@ -1,0 +1,217 @@
+"""``flowdpt.Agent`` on the tiny trained checkpoint: batched == unbatched with contexts of different lengths,
+the terminal reward reaches the context, FIFO, offline prompts, and the error messages."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flowdpt import Agent
+from flowdpt.errors import FlowDPTError, UnknownTaskError
+from flowdpt.evaluation.rollout import run_episodes
+from flowdpt.tasks import get_task
+
+TASK = "point-goal/angle-004.5"   # held out: the agent must run on tasks it never trained on
+LQR = "linear-lqr/sys-02"
+LQR_OBS = get_task(LQR).obs_dim
+
+
+@pytest.fixture(scope="module")
+def ckpt(tiny_run):
+    return tiny_run.ckpt
+
+
+def test_load_and_basic_shapes(ckpt):
+    agent = Agent.load(ckpt, device="cpu")
+    assert agent.context_len == 32 and TASK in agent.tasks and LQR in agent.tasks
+    agent.reset(TASK)
+    a = agent.act(np.zeros(2, np.float32))
+    assert a.shape == (2,) and np.all(np.isfinite(a))
+    agent.observe([0.0])
+    agent.reset(LQR, num_envs=4)
+    a = agent.act(np.zeros((4, LQR_OBS), np.float32))
+    assert a.shape == (4, 1)
+
+
+# -------------------------------------------------------------------------------------- batched == alone
+def test_batched_equals_unbatched_with_different_context_lengths(ckpt):
+    """3 envs in one Agent with per-env seeds == 3 Agents with the matching single seeds, while ``active``
+    masks make the envs step different numbers of times (contexts of different lengths, some full)."""
+    E, T = 3, 45
+    seeds = [11, 22, 33]
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(T, E, LQR_OBS)).astype(np.float32)
+    rew = rng.normal(size=(T, E)).astype(np.float32)
+    # env 0 steps every time (its context fills and goes FIFO), env 1 every other step, env 2 rarely
+    active = np.stack([np.ones(T, bool), np.arange(T) % 2 == 0, np.arange(T) % 5 == 1], axis=1)
+    batched = Agent.load(ckpt, device="cpu")
+    batched.reset(LQR, num_envs=E, seeds=seeds)
+    alone = [Agent.load(ckpt, device="cpu") for _ in range(E)]
+    for i, a in enumerate(alone):
+        a.reset(LQR, num_envs=1, seeds=[seeds[i]])
+    lens_seen = set()
+    for t in range(T):
+        acts = batched.act(obs[t], active=active[t])
+        batched.observe(rew[t])
+        lens_seen.add(tuple(batched.ctx_len))
+        for i in range(E):
+            if active[t, i]:
+                ai = alone[i].act(obs[t, i:i + 1])
+                alone[i].observe(rew[t, i:i + 1])
+                np.testing.assert_allclose(acts[i], ai[0], atol=1e-5, rtol=0, err_msg=f"step {t} env {i}")
+            else:
+                assert np.all(np.isnan(acts[i]))
+    assert tuple(batched.ctx_len) == (32, 23, 9)
+    assert any(len(set(x)) == 3 for x in lens_seen)  # three different lengths in one batch at some step
+    for i in range(E):
+        b, a = batched.context(i), alone[i].context(0)
+        np.testing.assert_array_equal(b["observations"], a["observations"])
+        np.testing.assert_array_equal(b["rewards"], a["rewards"])
+        np.testing.assert_allclose(b["actions"], a["actions"], atol=1e-5, rtol=0)  # the actions just compared
+
+
+def test_seeds_matter_and_default_seeds_are_distinct(ckpt):
+    agent = Agent.load(ckpt, device="cpu")
+    agent.reset(TASK, num_envs=2)
+    a = agent.act(np.zeros((2, 2), np.float32))
+    assert np.abs(a[0] - a[1]).max() > 1e-4  # same observation, different per-env noise
+    with pytest.raises(ValueError, match="seeds"):
+        agent.reset(TASK, num_envs=2, seeds=[1])
+
+
+# ----------------------------------------------------------------------------------- terminal reward, FIFO
+def test_terminal_reward_reaches_the_context_and_context_grows_across_episodes(ckpt):
+    task = get_task(TASK)
+    agent = Agent.load(ckpt, device="cpu", seed=1)
+    scale = agent.metadata[TASK]["reward_scale"]
+    assert scale == task.reward_scale == 1.0 / task.params["reward_radius"]
+    agent.reset(TASK)
+    env = task.make_env(0)
+    obs, _ = env.reset(seed=0)
+    rewards, steps, episodes_done = [], 0, 0
+    while episodes_done < 1 or steps < task.episode_length + 5:
+        a = agent.act(obs)
+        obs, r, term, trunc, _ = env.step(a)
+        agent.observe([r], [term or trunc])
+        rewards.append(r)
+        steps += 1
+        ctx = agent.context(0)
+        assert len(ctx["rewards"]) == min(steps, agent.context_len)  # one more per step, across the boundary
+        assert ctx["rewards"][-1] == pytest.approx(r * scale, rel=1e-6)  # including an episode's last step
+        if term or trunc:
+            episodes_done += 1
+            assert steps == task.episode_length
+            assert ctx["rewards"][-1] == pytest.approx(rewards[-1] * scale, rel=1e-6)
+            obs, _ = env.reset()
+    env.close()
+    np.testing.assert_allclose(agent.context(0)["rewards"], np.float32(rewards) * np.float32(scale), rtol=1e-6)
+
+
+def test_rollout_records_every_reward_of_every_episode(ckpt):
+    """Through the evaluation loop: the context rewards (unscaled) sum to each episode's return."""
+    task = get_task(TASK)
+    agent = Agent.load(ckpt, device="cpu")
+    returns = run_episodes(agent, task, episodes=1, seeds=2)
+    for i in range(2):
+        ctx = agent.context(i)
+        assert len(ctx["rewards"]) == task.episode_length
+        assert ctx["rewards"].sum() / task.reward_scale == pytest.approx(returns[i, 0], rel=1e-5, abs=1e-5)
+
+
+def test_fifo_keeps_the_last_context_len_transitions(ckpt):
+    agent = Agent.load(ckpt, device="cpu")
+    L = agent.context_len
+    agent.reset(LQR)
+    m = agent.metadata[LQR]
+    mean, std = np.float32(m["obs_mean"]), np.float32(m["obs_std"]) + np.float32(1e-6)
+    rng = np.random.default_rng(3)
+    hist_o, hist_a, hist_r = [], [], []
+    for t in range(L + 13):
+        o = rng.normal(size=LQR_OBS).astype(np.float32)
+        a = agent.act(o)
+        r = float(t)  # rewards tell the order
+        agent.observe([r])
+        hist_o.append((o - mean) / std)
+        hist_a.append(a)
+        hist_r.append(r * agent.reward_scale)
+    ctx = agent.context(0)
+    assert len(ctx["rewards"]) == L
+    np.testing.assert_allclose(ctx["rewards"], np.float32(hist_r[-L:]), rtol=1e-6)
+    np.testing.assert_allclose(ctx["observations"], np.stack(hist_o[-L:]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(ctx["actions"], np.stack(hist_a[-L:]))
+
+
+# ------------------------------------------------------------------------------------------------ offline
+def test_offline_prompt_never_changes_the_context(ckpt):
+    agent = Agent.load(ckpt, device="cpu")
+    rng = np.random.default_rng(4)
+    n = 10
+    prompt = {"observations": rng.normal(size=(n, 2)), "actions": rng.uniform(-1, 1, (n, 2)),
+              "rewards": rng.normal(size=n)}
+    agent.reset(TASK, prompt=prompt, num_envs=2)
+    before = [agent.context(i) for i in range(2)]
+    m = agent.metadata[TASK]
+    want_obs = (np.float32(prompt["observations"]) - np.float32(m["obs_mean"])) / (np.float32(m["obs_std"]) + 1e-6)
+    np.testing.assert_allclose(before[0]["observations"], want_obs, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(before[1]["rewards"], np.float32(prompt["rewards"]) * agent.reward_scale, rtol=1e-6)
+    for _ in range(6):
+        agent.act(rng.normal(size=(2, 2)).astype(np.float32))
+        agent.observe([1.0, 2.0], [False, True])
+    for i in range(2):
+        for k, v in agent.context(i).items():
+            np.testing.assert_array_equal(v, before[i][k])
+    # a prompt longer than the context keeps its last context_len transitions
+    big = {k: np.concatenate([v] * 5) for k, v in prompt.items()}
+    agent.reset(TASK, prompt=big)
+    np.testing.assert_allclose(agent.context(0)["rewards"], np.float32(big["rewards"][-32:]) * agent.reward_scale, rtol=1e-6)
+
+
+def test_offline_prompt_from_dataset(ckpt, collected):
+    from flowdpt.data.format import read_history
+    from flowdpt.data.catalog import scan
+    agent = Agent.load(ckpt, device="cpu")
+    agent.reset(TASK, prompt=(collected.root, 8))
+    ctx = agent.context(0)
+    td = [t for t in scan(collected.root) if t.name == TASK][0]
+    h = read_history(td.files[0].path)
+    assert len(ctx["rewards"]) == 8
+    np.testing.assert_allclose(ctx["rewards"], h["reward"][-8:] * agent.reward_scale, rtol=1e-6)
+    np.testing.assert_allclose(ctx["actions"], h["action"][-8:], rtol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------------- errors
+def test_error_messages(ckpt):
+    agent = Agent.load(ckpt, device="cpu")
+    with pytest.raises(FlowDPTError, match="before agent.act"):
+        agent.act(np.zeros(2))
+    with pytest.raises(UnknownTaskError) as e:
+        agent.reset("point-goal/angle-004.6")
+    msg = str(e.value)
+    assert "'point-goal/angle-004.6'" in msg and "not in this checkpoint" in msg and "point-goal/angle-004.5" in msg
+    with pytest.raises(UnknownTaskError, match="it knows 5 tasks"):
+        agent.reset("zzzz")
+    agent.reset(TASK, num_envs=2)
+    with pytest.raises(FlowDPTError, match="must follow agent.act"):
+        agent.observe([0.0, 0.0])
+    with pytest.raises(ValueError, match=r"expects observations of shape \(2, 2\).*got \(2, 3\)"):
+        agent.act(np.zeros((2, 3)))
+    with pytest.raises(ValueError, match=r"expects observations of shape \(2, 2\).*got \(2,\)"):
+        agent.act(np.zeros(2))
+    bad = np.zeros((2, 2))
+    bad[1, 0] = np.nan
+    with pytest.raises(ValueError, match=r"env\(s\) \[1\].*NaN or inf"):
+        agent.act(bad)
+    bad[1, 0], bad[0, 1] = 0.0, np.inf
+    with pytest.raises(ValueError, match=r"env\(s\) \[0\]"):
+        agent.act(bad)
+    agent.act(np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="expected 2 rewards"):
+        agent.observe([0.0])
+    agent.reset(TASK)
+    with pytest.raises(ValueError, match=r"\(1, 2\) or \(2,\)"):
+        agent.act(np.zeros(5))
+    with pytest.raises(ValueError, match="prompt.*expected observations"):
+        agent.reset(TASK, prompt={"observations": np.zeros((4, 3)), "actions": np.zeros((4, 2)),
+                                  "rewards": np.zeros(4)})
+    with pytest.raises(ValueError, match="prompt.*NaN"):
+        agent.reset(TASK, prompt={"observations": np.zeros((4, 2)), "actions": np.full((4, 2), np.nan),
+                                  "rewards": np.zeros(4)})

@@ -1,0 +1,309 @@
+"""The DPT sampler on data written by hand, where every row says which (task, file, step) it is.
+
+Observations of the hand-written dataset encode (task id, file id, step) (see conftest.encode), actions and
+rewards encode the step too, so each sampled row can be traced back to the stored transition it came from.
+"""
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from flowdpt.data import DPTBatchSampler, DPTDataset, collate_groups, iterate_batches
+from flowdpt.data.catalog import index_file
+from flowdpt.data.format import read_history
+from flowdpt.errors import DatasetError
+
+from conftest import HAND_CONTEXT_LEN, decode
+
+L = HAND_CONTEXT_LEN
+
+
+def task_stats(ht):
+    x = ht.all_obs()
+    return x.mean(0), x.std(0, ddof=1)
+
+
+def pooled_stats(hts):
+    x = np.concatenate([h.all_obs() for h in hts])
+    return x.mean(0), x.std(0, ddof=1)
+
+
+def unnorm(x, mean, std):
+    return np.asarray(x, np.float64) * (std + 1e-6) + mean
+
+
+@pytest.fixture(scope="module")
+def ds_all(handmade):
+    return DPTDataset(handmade.root, context_len=L, split=None, samples_per_epoch=600, seed=7, preload=True)
+
+
+def trace(handmade, item, mean, std):
+    """Check one item against the stored data; return (file id, query step, sorted window steps)."""
+    ht = handmade.tasks[item["task"]]
+    scale = {"Hopper-v4": 0.1, "handmade/task-c": 2.5}.get(item["task"], 1.0)
+    assert item["context_observations"].shape == (L, ht.obs_dim)
+    assert item["context_actions"].shape == (L, ht.act_dim)
+    assert item["context_rewards"].shape == (L,)
+    assert item["query_observation"].shape == (ht.obs_dim,) and item["target_action"].shape == (ht.act_dim,)
+    # the query: the unique stored row whose observation equals the un-normalised query observation
+    raw_q = unnorm(item["query_observation"], mean, std)
+    dists = []
+    for fid, f in enumerate(ht.files):
+        d = np.abs(f["observation"].astype(np.float64) - raw_q).max(1)
+        dists += [(float(v), fid, int(j)) for j, v in enumerate(d)]
+    dists.sort()
+    assert dists[0][0] < 0.05 and dists[1][0] > 0.5, f"query matches no unique stored row: {dists[:2]}"
+    _, fid, qg = dists[0]
+    f = ht.files[fid]
+    np.testing.assert_array_equal(item["target_action"], f["demonstrator_action"][qg])
+    # every context row: same task, same file, distinct transitions, never the query
+    raw_c = unnorm(item["context_observations"], mean, std)
+    tids, fids, gs = decode(raw_c)
+    assert set(tids.tolist()) == {ht.tid}, f"context rows from other tasks: {set(tids.tolist())}"
+    assert set(fids.tolist()) == {fid}, f"context crosses files: {set(fids.tolist())} vs query file {fid}"
+    assert len(set(gs.tolist())) == L, "context rows repeat a transition"
+    assert qg not in set(gs.tolist()), "the query transition is in its own context"
+    np.testing.assert_allclose(raw_c, f["observation"][gs], atol=0.02)
+    # (obs, action, reward) permuted jointly: each row's action and reward belong to that row's transition
+    np.testing.assert_array_equal(item["context_actions"], f["action"][gs])
+    np.testing.assert_allclose(item["context_rewards"], f["reward"][gs] * scale, rtol=1e-6)
+    return fid, qg, np.sort(np.append(gs, qg))
+
+
+def check_window(steps, ep_starts, ep_stops):
+    """The window (sorted steps, query last) is: the rest of a start episode, then whole later episodes, then a
+    prefix of the query's episode; earlier episodes only as a top-up once every later episode is used.
+    Returns the gaps (in episodes) between consecutive episodes of the window."""
+    ep = np.searchsorted(ep_starts, steps, side="right") - 1
+    touched = np.unique(ep)
+    q_ep = ep[-1]
+    assert q_ep == touched.max(), "the query is not the chronologically last transition of its window"
+    mid = []
+    for e in touched:
+        s = steps[ep == e]
+        assert np.array_equal(s, np.arange(s[0], s[-1] + 1)), f"episode {e} is not taken as one contiguous run"
+        starts_at_0, ends_at_end = s[0] == ep_starts[e], s[-1] == ep_stops[e] - 1
+        if not starts_at_0:
+            mid.append(e)
+            assert ends_at_end or e == q_ep, "the start episode is not taken to its end"
+        elif e != q_ep:
+            assert ends_at_end, f"episode {e} inside the window is not whole"
+    assert len(mid) <= 1, f"more than one episode entered mid-way: {mid}"
+    if mid:
+        earlier = touched[touched < mid[0]]
+        if len(earlier):
+            assert set(range(mid[0] + 1, len(ep_starts))) <= set(touched.tolist()), \
+                "an earlier episode was used while later ones were left"
+            return np.array([], int)
+    return np.diff(touched)
+
+
+def test_items_trace_back_to_stored_transitions(handmade, ds_all):
+    stats = {n: task_stats(h) for n, h in handmade.tasks.items()}
+    idx = {n: [index_file(f["path"], use_cache=False)[0] for f in h.files] for n, h in handmade.tasks.items()}
+    seen, files_seen, gaps = {}, {}, []
+    for i in range(len(ds_all)):
+        it = ds_all[i]
+        name = it["task"]
+        fid, qg, steps = trace(handmade, it, *stats[name])
+        seen[name] = seen.get(name, 0) + 1
+        files_seen.setdefault(name, set()).add(fid)
+        fi = idx[name][fid]
+        if name == "Hopper-v4":  # episode_sparsity 5 (from the authors' table): geometric skipping
+            gaps.append(check_window(steps, fi.ep_starts, fi.ep_stops))
+        else:  # episode_sparsity 1: the window is contiguous, the query its last step
+            np.testing.assert_array_equal(steps, np.arange(qg - L, qg + 1))
+            check_window(steps, fi.ep_starts, fi.ep_stops)
+    assert set(seen) == set(handmade.tasks), seen
+    assert files_seen["Hopper-v4"] == {0, 1}  # both the demonstrator_actions and the expert_action file
+    assert files_seen["handmade/task-c"] == {0}, "the 20-step file cannot hold a window and must not be used"
+    g = np.concatenate(gaps)
+    assert len(g) > 50 and 4.0 < g.mean() < 6.0, f"mean episode skip {g.mean():.2f}, expected ~5"
+
+
+def test_obs_norm_task_and_group(handmade):
+    hm = handmade.tasks
+    for mode in ("task", "group"):
+        ds = DPTDataset(handmade.root, context_len=L, split=None, obs_norm=mode, samples_per_epoch=80, seed=3)
+        for name, ht in hm.items():
+            if mode == "task" or name == "Hopper-v4":
+                mean, std = task_stats(ht)
+            else:  # pooled over the group's *train* tasks (b and c), every row of every file, ddof=1
+                mean, std = pooled_stats([hm["handmade/task-b"], hm["handmade/task-c"]])
+            np.testing.assert_allclose(ds.norm[name][0], mean, rtol=1e-6, err_msg=f"{mode} {name}")
+            np.testing.assert_allclose(ds.norm[name][1], std + 1e-6, rtol=1e-5, err_msg=f"{mode} {name}")
+        for i in range(len(ds)):
+            it = ds[i]
+            name = it["task"]
+            if mode == "task" or name == "Hopper-v4":
+                mean, std = task_stats(hm[name])
+            else:
+                mean, std = pooled_stats([hm["handmade/task-b"], hm["handmade/task-c"]])
+            trace(handmade, it, mean, std)
+    # the two modes differ where a group has several tasks
+    a = DPTDataset(handmade.root, context_len=L, split=None, obs_norm="task").norm["handmade/task-d"][0]
+    b = DPTDataset(handmade.root, context_len=L, split=None, obs_norm="group").norm["handmade/task-d"][0]
+    assert np.abs(a - b).max() > 100
+
+
+def test_permute_flag(handmade):
+    stats = {n: task_stats(h) for n, h in handmade.tasks.items()}
+    for permute in (False, True):
+        ds = DPTDataset(handmade.root, context_len=L, split=None, permute=permute, samples_per_epoch=60, seed=5)
+        ordered = []
+        for i in range(len(ds)):
+            it = ds[i]
+            gs = decode(unnorm(it["context_observations"], *stats[it["task"]]))[2]
+            ordered.append(bool(np.all(np.diff(gs) > 0)))
+        if permute:
+            assert sum(ordered) <= 2, "permute=True should shuffle the context"
+        else:
+            assert all(ordered), "permute=False should keep the context chronological"
+
+
+def _same(a, b):
+    return a["task"] == b["task"] and all(np.array_equal(a[k], b[k]) for k in a if k not in ("task", "group"))
+
+
+def test_reproducible_by_seed_epoch_index(handmade, ds_all):
+    again = DPTDataset(handmade.root, context_len=L, split=None, samples_per_epoch=600, seed=7, preload=False)
+    order = [17, 3, 599, 3, 250]
+    for i in order:  # any access order, any instance, lazy or preloaded: the same item
+        assert _same(ds_all[i], again[i])
+        assert _same(ds_all[i], ds_all[i])
+    again.set_epoch(1)
+    assert sum(not _same(ds_all[i], again[i]) for i in range(40)) >= 38, "a new epoch should give new items"
+    again.set_epoch(0)
+    assert all(_same(ds_all[i], again[i]) for i in range(10))
+    other = DPTDataset(handmade.root, context_len=L, split=None, samples_per_epoch=600, seed=8)
+    assert sum(not _same(ds_all[i], other[i]) for i in range(40)) >= 38
+
+
+def test_batch_sampler_ranks_are_disjoint_and_cover(handmade):
+    ds = DPTDataset(handmade.root, context_len=L, split="train", samples_per_epoch=101, seed=2)
+    for drop_last in (False, True):
+        per_rank = []
+        for rank in (0, 1):
+            bs = DPTBatchSampler(ds, 4, rank=rank, world_size=2, drop_last=drop_last)
+            bs.set_epoch(3)
+            batches = list(bs)
+            assert len(batches) == len(bs)
+            if drop_last:
+                assert all(len(b) == 4 for b in batches)
+            per_rank.append([i for b in batches for i in b])
+            for b in batches:  # rows sorted by group
+                gid = [ds.groups.index(ds.group_of(i)) for i in b]
+                assert gid == sorted(gid)
+        a, b = set(per_rank[0]), set(per_rank[1])
+        assert not a & b, "ranks share slots"
+        assert len(a) == len(per_rank[0]) and len(b) == len(per_rank[1]), "a slot repeats within a rank"
+        if drop_last:
+            assert len(per_rank[0]) == len(per_rank[1]), "ranks must run the same number of batches (DDP)"
+        else:
+            assert a | b == set(range(len(ds))), "the ranks together do not cover the epoch"
+    # the order changes with the epoch
+    bs = DPTBatchSampler(ds, 4, rank=0, world_size=2)
+    bs.set_epoch(0)
+    e0 = list(bs)
+    bs.set_epoch(1)
+    assert list(bs) != e0
+
+
+def test_collate_groups_shapes(handmade):
+    ds = DPTDataset(handmade.root, context_len=L, split="train", samples_per_epoch=64, seed=11)
+    dims = {"hopper_v4": (11, 3), "hand": (4, 2)}
+    n_batches = 0
+    for groups in iterate_batches(ds, 16, epoch=0):
+        n_batches += 1
+        assert [g.group for g in groups] == sorted(g.group for g in groups)
+        assert sum(len(g) for g in groups) == 16
+        for g in groups:
+            od, ad = dims[g.group]
+            B = len(g)
+            assert g.query_observation.shape == (B, od) and g.target_action.shape == (B, ad)
+            assert g.context_observations.shape == (B, L, od)
+            assert g.context_actions.shape == (B, L, ad)
+            assert g.context_rewards.shape == (B, L)
+            assert all(t.startswith("handmade/") if g.group == "hand" else t == "Hopper-v4" for t in g.tasks)
+            assert g.context_observations.dtype == torch.float32
+    assert n_batches == 4
+    # values: the stacked rows are the items, in arrival order within a group
+    items = [ds[i] for i in range(10)]
+    out = {g.group: g for g in collate_groups(items)}
+    for grp, g in out.items():
+        rows = [it for it in items if it["group"] == grp]
+        np.testing.assert_array_equal(g.context_actions.numpy(), np.stack([r["context_actions"] for r in rows]))
+        assert g.tasks == [r["task"] for r in rows]
+
+
+@pytest.mark.parametrize("weights,expected", [
+    ("volume", {"Hopper-v4": 2000, "handmade/task-b": 900, "handmade/task-c": 600}),  # usable transitions
+    ("task", {"Hopper-v4": 1, "handmade/task-b": 1, "handmade/task-c": 1}),
+    ("domain", {"Hopper-v4": 2, "handmade/task-b": 1, "handmade/task-c": 1}),  # mujoco vs handmade
+    ({"handmade/task-b": 3, "*": 1}, {"Hopper-v4": 1, "handmade/task-b": 4, "handmade/task-c": 1}),
+])
+def test_task_weights(handmade, weights, expected):
+    n = 20_000
+    ds = DPTDataset(handmade.root, context_len=L, split="train", weights=weights, samples_per_epoch=n, seed=0)
+    names = [t.name for t in ds.tasks]
+    freq = np.bincount(ds.plan, minlength=len(names)) / n
+    tot = sum(expected.values())
+    for k, name in enumerate(names):
+        assert freq[k] == pytest.approx(expected[name] / tot, abs=0.015), (weights, name, freq)
+    for i in range(0, 200, 20):  # items follow the plan
+        assert ds[i]["task"] == names[ds.plan[i]]
+
+
+def test_bad_selection_and_weights(handmade):
+    with pytest.raises(DatasetError, match="nope/\\*"):
+        DPTDataset(handmade.root, context_len=L, tasks="nope/*")
+    with pytest.raises(DatasetError, match=r"task-c.*context_len=700"):
+        DPTDataset(handmade.root, context_len=700, tasks="handmade/task-c")
+    with pytest.raises(ValueError, match="weights"):
+        DPTDataset(handmade.root, context_len=L, weights="bogus")
+    test_only = DPTDataset(handmade.root, context_len=L, split="test")
+    assert [t.name for t in test_only.tasks] == ["handmade/task-d"]
+
+
+def test_dataloader_workers_lazy_equals_preload(handmade):
+    kw = dict(context_len=L, split=None, samples_per_epoch=48, seed=21)
+    lazy = DPTDataset(handmade.root, preload=False, **kw)
+    pre = DPTDataset(handmade.root, preload=True, **kw)
+    assert all(r.arrays is None for rs in lazy.readers for r in rs), "preload=False should read from HDF5"
+    assert all(r.arrays is not None for rs in pre.readers for r in rs)
+    lazy[0]  # opens HDF5 handles in this process before the fork: workers must open their own
+    bs_lazy, bs_pre = DPTBatchSampler(lazy, 8, drop_last=False), DPTBatchSampler(pre, 8, drop_last=False)
+    bs_lazy.set_epoch(1)
+    bs_pre.set_epoch(1)
+    loader = DataLoader(lazy, batch_sampler=bs_lazy, collate_fn=collate_groups, num_workers=2)
+    got = list(loader)
+    want = [collate_groups([pre[i] for i in idx]) for idx in bs_pre]
+    assert len(got) == len(want) == 6
+    for gb, wb in zip(got, want):
+        assert [g.group for g in gb] == [g.group for g in wb]
+        for g, w in zip(gb, wb):
+            assert g.tasks == w.tasks
+            for k in ("query_observation", "context_observations", "context_actions", "context_rewards",
+                      "target_action"):
+                assert torch.equal(getattr(g, k), getattr(w, k)), k
+
+
+def test_collected_items_match_stored_rows(collected):
+    """On the CLI-collected dataset (two groups): targets are stored demonstrator actions of the query's
+    observation, and every context row is a stored transition of the item's own task."""
+    ds = DPTDataset(collected.root, context_len=64, split=None, samples_per_epoch=40, seed=1)
+    assert set(ds.groups) == {"point-goal", "linear-lqr"}
+    hist = {t.name: read_history(t.files[0].path) for t in ds.tasks}
+    for i in range(len(ds)):
+        it = ds[i]
+        h = hist[it["task"]]
+        mean, std = ds.norm[it["task"]]
+        scale = next(t.reward_scale for t in ds.tasks if t.name == it["task"])
+        q = it["query_observation"] * std + mean
+        rows = np.flatnonzero(np.abs(h["observation"] - q).max(1) < 1e-5)
+        assert len(rows) >= 1
+        assert any(np.allclose(it["target_action"], h["demonstrator_action"][r], atol=1e-6) for r in rows)
+        for o, a, r in zip(it["context_observations"] * std + mean, it["context_actions"], it["context_rewards"]):
+            j = np.flatnonzero(np.all(h["action"] == a, axis=1) & (np.abs(h["observation"] - o).max(1) < 1e-5))
+            assert len(j) >= 1, "a context (obs, action) pair is not a stored transition of this task"
+            assert np.any(np.abs(h["reward"][j] * scale - r) <= 1e-6 * max(1.0, abs(float(r))))

@@ -142,6 +142,7 @@ class Agent:
         for i in np.flatnonzero(mask):
             n = int(self.ctx_len[i])
             if n == L:  # FIFO: drop the oldest transition
+                self.ctx_obs[i, :-1] = self.ctx_obs[i, 1:]
                 self.ctx_act[i, :-1] = self.ctx_act[i, 1:]
                 self.ctx_rew[i, :-1] = self.ctx_rew[i, 1:]
                 n -= 1

@@ -16,7 +16,8 @@ PIP="${PIP:-python -m pip}"
 python -c "import torch" 2>/dev/null || $PIP install "torch==2.13.0"
 # 2. flowdpt itself and Meta-World (pins mujoco==3.3.0; `packaging` is an undeclared import of gymnasium's
 #    mujoco renderer that metaworld needs).
-$PIP install ${FLOWDPT_SPEC:-"-e $ROOT"} "metaworld==3.1.1" "packaging"
+if [ -n "${FLOWDPT_SPEC:-}" ]; then FLOWDPT=("$FLOWDPT_SPEC"); else FLOWDPT=(-e "$ROOT"); fi
+$PIP install "${FLOWDPT[@]}" "metaworld==3.1.1" "packaging"
 # 3. ControlGym without its gymnasium==0.29.1 / numpy<2 pins.
 $PIP install --no-deps "controlgym==1.0.0"
 # 4. check that all three import together (controlgym's warning filters are undone by flowdpt's adapter).

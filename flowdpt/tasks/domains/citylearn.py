@@ -18,16 +18,15 @@ from __future__ import annotations
 
 import contextlib
 import io
-import json
 import sys
 import time
-from importlib import resources
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 from ...errors import FlowDPTError, MissingExtraError
+from . import package_json
 from ..base import Task
 from ..registry import register_family
 
@@ -162,11 +161,7 @@ def _window(idx: int) -> tuple[int, int]:
 
 
 def _scores() -> dict[str, Any]:
-    try:
-        with resources.files("flowdpt.tasks.domains").joinpath("data/citylearn/scores.json").open() as f:
-            return json.load(f)
-    except (FileNotFoundError, OSError, ValueError):
-        return {}
+    return package_json("data/citylearn/scores.json")
 
 
 def _tasks() -> list[Task]:

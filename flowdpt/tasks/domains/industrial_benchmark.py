@@ -14,14 +14,13 @@ factories.
 """
 from __future__ import annotations
 
-import json
-from importlib import resources
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 from ...errors import FlowDPTError
+from . import package_json
 from ..base import Task
 from ..registry import register_family
 
@@ -33,11 +32,7 @@ GROUP = "industrial_benchmark_overall"
 
 
 def _scores() -> dict[str, Any]:
-    try:
-        with resources.files("flowdpt.tasks.domains").joinpath("data/ib/scores.json").open() as f:
-            return json.load(f)
-    except (FileNotFoundError, OSError, ValueError):
-        return {}
+    return package_json("data/ib/scores.json")
 
 
 def _tasks() -> list[Task]:

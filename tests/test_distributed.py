@@ -12,12 +12,12 @@ import pytest
 
 from conftest import REPO, TINY_MODEL
 
-STEPS, LOG_EVERY = 60, 10
+STEPS, LOG_EVERY = 80, 10
 
 
 def _yaml(path, out, root):
     model = "\n".join(f"  {k}: {v}" for k, v in {**TINY_MODEL, "context_len": 16}.items())
-    path.write_text(f"steps: {STEPS}\nbatch_size: 8\nseed: 3\nlog_every: {LOG_EVERY}\nsave_every: 30\n"
+    path.write_text(f"steps: {STEPS}\nbatch_size: 8\nseed: 3\nlog_every: {LOG_EVERY}\nsave_every: 40\n"
                     f"device: cpu\nout_dir: {out}\nmodel:\n{model}\noptim:\n  lr: 0.003\n  warmup_ratio: 0.1\n"
                     f"data:\n  root: {root}\n")
 

@@ -24,15 +24,14 @@ error process-wide (``controllers/h2hinf.py``); :func:`import_controlgym` undoes
 """
 from __future__ import annotations
 
-import json
 import warnings
-from importlib import resources
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 from ...errors import FlowDPTError, MissingExtraError
+from . import package_json
 from ..base import Task
 from .. import registry
 
@@ -321,10 +320,7 @@ def _make_demonstrator(task: Task, env: gym.Env) -> LQRDemonstrator:
 
 
 def measured_scores() -> dict[str, dict[str, Any]]:
-    try:
-        return json.loads(resources.files("flowdpt.tasks.domains").joinpath(SCORES_FILE).read_text())["tasks"]
-    except (FileNotFoundError, OSError, KeyError, ValueError):
-        return {}
+    return package_json(SCORES_FILE).get("tasks", {})
 
 
 def group_of(obs_dim: int, action_dim: int) -> str:

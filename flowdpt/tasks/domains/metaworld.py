@@ -38,6 +38,7 @@ import gymnasium as gym
 import numpy as np
 
 from ...errors import FlowDPTError, MissingExtraError
+from . import package_json
 from ..base import Task
 from .. import registry
 
@@ -257,10 +258,7 @@ def _make_demonstrator(task: Task, env: gym.Env) -> MetaWorldExpert:
 
 def measured_scores() -> dict[str, dict[str, Any]]:
     """Scores measured by ``scripts/domains1/score_tables.py --write`` (package data), keyed by task name."""
-    try:
-        return json.loads(resources.files("flowdpt.tasks.domains").joinpath(SCORES_FILE).read_text())["tasks"]
-    except (FileNotFoundError, OSError, KeyError, ValueError):
-        return {}
+    return package_json(SCORES_FILE).get("tasks", {})
 
 
 def _tasks() -> tuple[list[Task], list[Task]]:

@@ -69,7 +69,7 @@ def run_cli():
 
 
 # ------------------------------------------------------------------------------- collected by the CLI
-COLLECT_PATTERN = "point-goal/angle-00*,linear-lqr/sys-0[02]"
+COLLECT_PATTERN = "point-goal/angle-00*,linear-lqr/sys-00[02]"
 COLLECT_EPISODES = 50
 
 

@@ -11,7 +11,7 @@ from flowdpt.evaluation.rollout import run_episodes
 from flowdpt.tasks import get_task
 
 TASK = "point-goal/angle-004.5"   # held out: the agent must run on tasks it never trained on
-LQR = "linear-lqr/sys-02"
+LQR = "linear-lqr/sys-002"
 LQR_OBS = get_task(LQR).obs_dim
 
 

@@ -107,7 +107,7 @@ def test_returns_rise_from_random_to_demonstrator(collected):
 
 def test_scores_are_measured_by_rollouts(collected):
     """random_score / demonstrator_score in the metadata agree with our own rollouts of the two policies."""
-    for name in ("point-goal/angle-000.0", "linear-lqr/sys-00"):
+    for name in ("point-goal/angle-000.0", "linear-lqr/sys-000"):
         t = get_task(name)
         meta = json.loads(metadata_path(task_dir(collected.root, t)).read_text())
         env = t.make_env(123)

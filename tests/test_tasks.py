@@ -43,7 +43,7 @@ def test_get_task_full_and_bare_name():
     assert bare_sys is get_task("controlgym/aircraft_1")
     pg = get_task("point-goal/angle-009.0")
     assert (pg.domain, pg.group, pg.obs_dim, pg.action_dim, pg.episode_length) == ("point-goal", "point-goal", 2, 2, point_goal.EPISODE_LENGTH)
-    lq = get_task("linear-lqr/sys-00")
+    lq = get_task("linear-lqr/sys-000")
     assert (lq.obs_dim, lq.action_dim) == (linear_lqr.STATE_DIM, linear_lqr.ACTION_DIM)
     assert (lq.obs_dim, lq.action_dim) != (pg.obs_dim, pg.action_dim) and lq.group != pg.group  # two groups
 
@@ -222,7 +222,7 @@ def test_point_goal_needs_context():
 
 
 def test_linear_lqr_needs_context():
-    a, b = get_task("linear-lqr/sys-00"), get_task("linear-lqr/sys-02")
+    a, b = get_task("linear-lqr/sys-000"), get_task("linear-lqr/sys-002")
     env_b = b.make_env(0)
     own = _rollout(env_b, b.make_demonstrator(env_b))
     A, B = linear_lqr.system(a.params["index"])
@@ -254,3 +254,16 @@ def test_point_goal_held_out_goals_lie_between_training_goals():
         np.testing.assert_allclose(t.params["goal"], [0.6 * np.cos(rad), 0.6 * np.sin(rad)], atol=1e-12)
     lqr = select_tasks("linear-lqr/*")
     assert sum(t.split == "train" for t in lqr) == linear_lqr.N_TRAIN and sum(t.split == "test" for t in lqr) == linear_lqr.N_TEST
+
+
+def test_install_paths_agree():
+    """README, CI and the error hints name one install path, with the same no-deps pins."""
+    from pathlib import Path
+
+    from flowdpt.tasks.domains import INSTALL_ALL
+    root = Path(__file__).resolve().parents[1]
+    ci = [ln for ln in (root / ".ci/run").read_text().splitlines() if "pytest" in ln]
+    assert len(ci) == 1 and ci[0] in (root / "README.md").read_text(), "README's test command differs from .ci/run"
+    pins = [ln.strip() for ln in (root / "requirements/no-deps.txt").read_text().splitlines()
+            if ln.strip() and not ln.startswith("#")]
+    assert pins and sorted(pins) == sorted(INSTALL_ALL.split("--no-deps ")[1].split()), "no-deps pins disagree"

@@ -167,7 +167,7 @@ def test_trained_checkpoint_metadata_and_config(tiny_run, collected):
     cfg = json.loads((ck / CONFIG_FILE).read_text())
     assert cfg["model_type"] == "FMDPT" and cfg["steps"] == 30
     from flowdpt.tasks import get_task
-    lqr = get_task("linear-lqr/sys-00")
+    lqr = get_task("linear-lqr/sys-000")
     assert cfg["model"]["groups"] == {"linear-lqr": [lqr.obs_dim, lqr.action_dim], "point-goal": [2, 2]}
     meta = json.loads((ck / META_FILE).read_text())
     assert set(meta) == set(collected.tasks)  # train and held-out tasks: evaluation needs them all

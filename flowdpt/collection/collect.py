@@ -51,24 +51,33 @@ def _seed(cfg: CollectConfig, task: Task, *extra: int) -> np.random.SeedSequence
     return np.random.SeedSequence([cfg.seed, zlib.crc32(task.name.encode()), *extra])
 
 
-def _rollouts(task: Task, policy: str, episodes: int, seed: np.random.SeedSequence) -> list[float]:
+def _episode_success(info: dict) -> float | None:
+    """The episode's success flag where the suite reports one (Meta-World: solved at any step), else None."""
+    s = info.get("success")
+    return None if s is None else float(s)
+
+
+def _rollouts(task: Task, policy: str, episodes: int,
+              seed: np.random.SeedSequence) -> tuple[list[float], list[float | None]]:
+    """Returns and success flags of ``episodes`` random or demonstrator episodes."""
     env = task.make_env(int(seed.generate_state(1)[0]))
     demo = task.make_demonstrator(env) if policy == "demonstrator" else None
     env.action_space.seed(int(seed.generate_state(2)[1]))
-    returns = []
+    returns, successes = [], []
     for ep in range(episodes):
         obs, _ = env.reset(seed=int(seed.generate_state(1)[0]) + ep)
         if demo is not None:
             demo.reset()
-        total, done = 0.0, False
+        total, done, info = 0.0, False, {}
         while not done:
             a = demo(obs) if demo is not None else env.action_space.sample()
-            obs, r, term, trunc, _ = env.step(a)
+            obs, r, term, trunc, info = env.step(a)
             total += float(r)
             done = term or trunc
         returns.append(total)
+        successes.append(_episode_success(info))
     env.close()
-    return returns
+    return returns, successes
 
 
 def collect_history(task: Task, cfg: CollectConfig, index: int = 0) -> dict[str, Any]:
@@ -82,12 +91,12 @@ def collect_history(task: Task, cfg: CollectConfig, index: int = 0) -> dict[str,
         raise FlowDPTError(f"task {task.name!r}: CND needs a bounded action box, got low={low}, high={high}")
     rng = np.random.default_rng(ss.spawn(1)[0])
     schedule = make_schedule(cfg.schedule, **cfg.schedule_kwargs)
-    obs_l, act_l, rew_l, step_l, demo_l, returns, eps_l = [], [], [], [], [], [], []
+    obs_l, act_l, rew_l, step_l, demo_l, returns, eps_l, success_l = [], [], [], [], [], [], [], []
     for n in range(cfg.episodes):
         eps = schedule(n, cfg.episodes)
         obs, _ = env.reset(seed=int(ss.generate_state(1)[0]) + n)
         demo.reset()
-        t, total, done = 0, 0.0, False
+        t, total, done, info = 0, 0.0, False, {}
         while not done:
             d = np.asarray(demo(obs), np.float64).reshape(low.shape)
             u = rng.uniform(low, high)
@@ -96,17 +105,18 @@ def collect_history(task: Task, cfg: CollectConfig, index: int = 0) -> dict[str,
             demo_l.append(d)
             act_l.append(a)
             step_l.append(t)
-            obs, r, term, trunc, _ = env.step(a.astype(np.float32))
+            obs, r, term, trunc, info = env.step(a.astype(np.float32))
             rew_l.append(float(r))
             total += float(r)
             t += 1
             done = term or trunc
         returns.append(total)
+        success_l.append(_episode_success(info))
         eps_l.append(eps)
     env.close()
     return {"observations": np.stack(obs_l), "actions": np.stack(act_l), "rewards": np.asarray(rew_l),
             "step_nums": np.asarray(step_l), "demonstrator_actions": np.stack(demo_l),
-            "episode_returns": returns, "eps": eps_l}
+            "episode_returns": returns, "episode_success": success_l, "eps": eps_l}
 
 
 def is_complete(tdir: Path) -> bool:
@@ -152,13 +162,15 @@ def collect_task(task_name: str, out: str, cfg: CollectConfig, plugins: tuple[st
         n = len(h["rewards"])
         files[name] = {"transitions": n, "episodes": len(h["episode_returns"]),
                        "episode_returns": h["episode_returns"], "eps": h["eps"]}
+        if any(x is not None for x in h["episode_success"]):  # next to the returns, where the suite has it
+            files[name]["episode_success"] = h["episode_success"]
         all_returns.append(h["episode_returns"])
         obs_all.append(h["observations"])
         act_all.append(h["actions"])
         steps += n
     elapsed = time.perf_counter() - t0
-    rand = _rollouts(task, "random", cfg.score_episodes, _seed(cfg, task, 10_001))
-    demo = _rollouts(task, "demonstrator", cfg.score_episodes, _seed(cfg, task, 10_002))
+    rand, rand_success = _rollouts(task, "random", cfg.score_episodes, _seed(cfg, task, 10_001))
+    demo, demo_success = _rollouts(task, "demonstrator", cfg.score_episodes, _seed(cfg, task, 10_002))
     obs, act = np.concatenate(obs_all), np.concatenate(act_all)
     meta = task.metadata()
     meta.update({
@@ -167,6 +179,8 @@ def collect_task(task_name: str, out: str, cfg: CollectConfig, plugins: tuple[st
         "random_score_std": float(np.std(rand)), "demonstrator_score_std": float(np.std(demo)),
         "reference_random_score": (task.reference or {}).get("random_score"),
         "reference_expert_score": (task.reference or {}).get("expert_score"),
+        **{f"{who}_success": float(np.mean(s)) for who, s in (("random", rand_success), ("demonstrator", demo_success))
+           if s and all(x is not None for x in s)},
         "obs_mean": obs.mean(0).tolist(), "obs_std": obs.std(0, ddof=1).tolist(),
         "acs_mean": act.mean(0).tolist(), "acs_std": act.std(0, ddof=1).tolist(),
         "transitions": steps, "files": files,

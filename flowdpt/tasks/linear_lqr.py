@@ -17,7 +17,11 @@ from .registry import _register
 
 STATE_DIM, ACTION_DIM = 2, 1
 EPISODE_LENGTH = 50
-N_TRAIN, N_TEST = 32, 8
+N_TRAIN, N_TEST = 160, 8
+# Held-out systems are indices 32-39 (the first release's, kept so results stay comparable); every other index
+# below N_TRAIN + N_TEST trains. 160 training systems, not 32: with few systems the model memorises their gains
+# instead of learning to read the gain from its context (in-context regression needs task diversity).
+TEST_INDICES = range(32, 32 + N_TEST)
 R_COST = 0.1
 STATE_BOUND = 5.0
 
@@ -71,8 +75,8 @@ def _make_demonstrator(task: Task, env: gym.Env) -> LQRController:
 
 
 def _tasks() -> list[Task]:
-    return [Task(name=f"linear-lqr/sys-{i:02d}", domain="linear-lqr", group="linear-lqr",
-                 split="train" if i < N_TRAIN else "test", obs_dim=STATE_DIM, action_dim=ACTION_DIM,
+    return [Task(name=f"linear-lqr/sys-{i:03d}", domain="linear-lqr", group="linear-lqr",
+                 split="test" if i in TEST_INDICES else "train", obs_dim=STATE_DIM, action_dim=ACTION_DIM,
                  episode_length=EPISODE_LENGTH, reward_scale=0.05, episode_sparsity=1.0, params={"index": i})
             for i in range(N_TRAIN + N_TEST)]
 

@@ -112,6 +112,22 @@ def write_scores(path: Path, rows: list[dict], demo_std_key: str | None) -> None
     print(f"wrote {path}")
 
 
+def fill_random(path: Path, pattern: str, episodes: int, seed: int) -> None:
+    """Measure the random score of every task in ``path`` (matching ``pattern``) that has none yet, in place."""
+    scores = json.loads(path.read_text())
+    for task in select_tasks(pattern):
+        row = scores.get(task.short_name)
+        if row is None or row.get("random_score") is not None:
+            continue
+        env = task.make_env(seed)
+        t0 = time.perf_counter()
+        rand = [rollout(env, random_policy(env, seed + k), seed + k)[0] for k in range(episodes)]
+        row.update(random_score=float(np.mean(rand)), random_score_std=float(np.std(rand)), random_episodes=episodes)
+        path.write_text(json.dumps(scores, indent=1) + "\n")  # after every task: nothing lost on a crash
+        print(f"  {task.short_name}: random {row['random_score']:.1f} (ref {row['reference_random_score']:.1f}), "
+              f"demo {row['demonstrator_score']:.1f}, {time.perf_counter() - t0:.0f} s", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--domain", choices=["citylearn", "ib", "all"], default="all")
@@ -121,6 +137,8 @@ def main() -> None:
     ap.add_argument("--write-scores", action="store_true")
     ap.add_argument("--json", type=Path, default=None, help="also dump the rows here (CityLearn: after each task)")
     ap.add_argument("--tasks", default="citylearn/*", help="CityLearn task pattern (default: all 24)")
+    ap.add_argument("--fill-random", action="store_true",
+                    help="CityLearn: only measure the missing random scores in the shipped scores.json")
     args = ap.parse_args()
     try:
         import torch
@@ -129,6 +147,9 @@ def main() -> None:
         pass
     get_task("citylearn/2022_phase_1_task_00")  # load the registry
     dump = {}
+    if args.fill_random:
+        fill_random(DATA / "citylearn" / "scores.json", args.tasks, max(args.random_episodes, 1), args.seed)
+        return
     if args.domain in ("citylearn", "all"):
         t0 = time.perf_counter()
         rows, summ = citylearn_table(args.random_episodes, args.seed, args.tasks,

@@ -117,9 +117,39 @@ def test_demonstrator_sees_the_goal_and_succeeds(mw):
     assert max(s[4]["step_success"] for s in steps) == 1.0
 
 
+@pytest.mark.parametrize("name", ["pick-out-of-hole-v3", "handle-pull-v3"])
+def test_fast_demonstrators_solve_within_the_episode(mw, name):
+    """Our scripted policies replace the shipped ones that are too slow for 100 steps (these two: 0 % and 10 %
+    with the shipped policy); they solve goals 0 and 1 well inside the episode, and the rest keep the shipped."""
+    from flowdpt.tasks.domains._metaworld_policies import POLICIES
+    assert name in POLICIES and "reach-v3" not in POLICIES
+    task = get_task(f"metaworld/{name}")
+    for k in (0, 1):
+        env = task.replace(params={**task.params, "goal_index": k}).make_env(k)
+        demo = task.make_demonstrator(env)
+        assert demo.source == "flowdpt"
+        _, steps = _rollout(env, demo)
+        assert len(steps) == 100 and steps[-1][4]["success"] == 1.0
+        first = next(t for t, s in enumerate(steps) if s[4]["step_success"])
+        assert first < 85, (name, k, first)
+        env.close()
+    assert get_task("metaworld/reach-v3").make_demonstrator(get_task("metaworld/reach-v3").make_env(0)).source \
+        == "metaworld"
+
+
 def test_short_collection(mw, tmp_path):
     from flowdpt.collection.collect import CollectConfig, collect
     rows = collect("metaworld/reach-v3", tmp_path, CollectConfig(episodes=4, score_episodes=2, workers=1),
                    progress=False)
     assert len(rows) == 1 and rows[0]["transitions"] == 400
     assert rows[0]["demonstrator_score"] > rows[0]["random_score"]
+    # success is recorded per episode next to the return, and for the score rollouts
+    import json
+
+    from flowdpt.collection.collect import task_dir
+    from flowdpt.data.format import metadata_path
+    meta = json.loads(metadata_path(task_dir(tmp_path, get_task("metaworld/reach-v3"))).read_text())
+    (info,) = meta["files"].values()
+    assert len(info["episode_success"]) == len(info["episode_returns"]) == 4
+    assert set(info["episode_success"]) <= {0.0, 1.0} and info["episode_success"][-1] == 1.0  # eps = 0: the expert
+    assert meta["demonstrator_success"] == 1.0 and 0.0 <= meta["random_success"] <= 1.0

@@ -23,9 +23,9 @@ import gymnasium as gym
 import numpy as np
 
 from ...errors import MissingExtraError
+from . import INSTALL_ALL
 
-INSTALL_HINT = ("pip install 'flowdpt[ib]'  (or: pip install industrial-benchmark-python scipy; "
-                "see docs/domains/industrial_benchmark.md)")
+INSTALL_HINT = f"pip install 'flowdpt[ib]' (Industrial Benchmark alone), or `{INSTALL_ALL}` (every suite)"
 EPISODE_LENGTH = 250
 REWARD_DIVISOR = 100.0
 OBS_HIGH = np.array([100, 100, 100, 100, 1000, 1000], np.float32)

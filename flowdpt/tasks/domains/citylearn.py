@@ -26,13 +26,12 @@ import gymnasium as gym
 import numpy as np
 
 from ...errors import FlowDPTError, MissingExtraError
-from . import package_json
+from . import INSTALL_ALL, package_json
 from ..base import Task
 from ..registry import register_family
 
 EXTRA = "citylearn"
-INSTALL_HINT = ("pip install torch==2.13.0 && pip install --no-deps citylearn==2.1.2 && "
-                "pip install -r requirements/domains2-citylearn.txt  (see docs/domains/citylearn.md)")
+INSTALL_HINT = f"`{INSTALL_ALL}` (CityLearn alone: pip install 'flowdpt[citylearn]' && pip install --no-deps citylearn==2.1.2)"
 DATASETS = {"2022_phase_1": "citylearn_challenge_2022_phase_1",
             "2022_phase_2": "citylearn_challenge_2022_phase_2"}
 WINDOW = 730

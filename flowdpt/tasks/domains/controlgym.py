@@ -31,7 +31,7 @@ import gymnasium as gym
 import numpy as np
 
 from ...errors import FlowDPTError, MissingExtraError
-from . import package_json
+from . import INSTALL_ALL, package_json
 from ..base import Task
 from .. import registry
 
@@ -39,8 +39,7 @@ DOMAIN = "controlgym"
 PERTURBED_DOMAIN = "controlgym-perturbed"
 EXTRA = "controlgym"
 SUITE_VERSION = "1.0.0"
-INSTALL_HINT = ("`bash scripts/domains1/install.sh` (ControlGym pins gymnasium==0.29.1, which clashes with "
-                "Meta-World; the script installs it with --no-deps), or `pip install controlgym==1.0.0` alone")
+INSTALL_HINT = f"`{INSTALL_ALL}` (ControlGym alone: `pip install --no-deps controlgym==1.0.0` into a gymnasium 1.x env)"
 ACTION_LIMIT = 10.0
 OBSERVATION_LIMIT = 1000.0
 PDE_KWARGS = {"n_observation": 10, "n_action": 8}

@@ -10,8 +10,9 @@ Protocol (see docs/domains/metaworld.md):
 * The goal is **hidden**: the last 3 observation entries are zero (ML1/ML45 partial observability).
 * ``info["success"]`` is *sticky*: 1.0 once the task has been solved at any step of the episode, so the last
   step's info holds the episode's success. ``info["step_success"]`` is Meta-World's own per-step flag.
-* The demonstrator is Meta-World's scripted policy for the class, fed the agent's observation with the true
-  goal written into its last 3 entries (privileged information, as DPT allows).
+* The demonstrator is a scripted policy for the class, fed the agent's observation with the true goal written
+  into its last 3 entries (privileged information, as DPT allows): Meta-World's shipped one, or for the classes
+  where that one is too slow for 100 steps, a faster one of ours (``_metaworld_policies.py``).
 
 Splits: ``metaworld/<class>-v3`` are the ML45 tasks (45 train classes, 5 test classes) with goals from
 ``ML45(seed=0)``; ``metaworld-ml1/<class>-v3`` (split ``test``) are the 45 train classes with the held-out goals
@@ -38,7 +39,7 @@ import gymnasium as gym
 import numpy as np
 
 from ...errors import FlowDPTError, MissingExtraError
-from . import package_json
+from . import INSTALL_ALL, package_json
 from ..base import Task
 from .. import registry
 
@@ -46,8 +47,7 @@ DOMAIN = "metaworld"
 ML1_DOMAIN = "metaworld-ml1"
 EXTRA = "metaworld"
 SUITE_VERSION = "3.1.1"
-INSTALL_HINT = ("pip install 'flowdpt[metaworld]' (Meta-World alone), or `bash scripts/domains1/install.sh` "
-                "(Meta-World and ControlGym together)")
+INSTALL_HINT = f"pip install 'flowdpt[metaworld]' (Meta-World alone), or `{INSTALL_ALL}` (every suite)"
 EPISODE_LENGTH = 100
 OBS_DIM, ACTION_DIM = 39, 4
 N_GOALS = 50
@@ -217,13 +217,23 @@ class MetaWorldTaskEnv(gym.Env):
 
 
 class MetaWorldExpert:
-    """Meta-World's scripted policy for the class, shown the true goal in place of the hidden one."""
+    """The class's scripted demonstrator, shown the true goal in place of the hidden one.
+
+    For the classes in ``_metaworld_policies.POLICIES`` (whose shipped policies are too slow for 100 steps) it
+    is our faster state-feedback policy; otherwise Meta-World's shipped scripted policy. ``source`` says which.
+    """
 
     def __init__(self, env: MetaWorldTaskEnv):
         import_metaworld()
         from metaworld.policies import ENV_POLICY_MAP
+        from ._metaworld_policies import POLICIES
         self.env = env
-        self.policy = ENV_POLICY_MAP[env.env_name]()
+        if env.env_name in POLICIES:
+            self.source = "flowdpt"
+            self._act = POLICIES[env.env_name]()
+        else:
+            self.source = "metaworld"
+            self._act = ENV_POLICY_MAP[env.env_name]().get_action
 
     def reset(self) -> None:
         pass
@@ -231,9 +241,9 @@ class MetaWorldExpert:
     def __call__(self, observation: np.ndarray) -> np.ndarray:
         full = np.asarray(observation, np.float64).copy()
         full[-3:] = self.env.goal
-        with warnings.catch_warnings():  # the policies warn "Constant(s) may be too high" on most steps
+        with warnings.catch_warnings():  # the shipped policies warn "Constant(s) may be too high" on most steps
             warnings.simplefilter("ignore")
-            a = self.policy.get_action(full)
+            a = self._act(full)
         return np.clip(np.asarray(a, np.float64), -1.0, 1.0).astype(np.float32)
 
 

@@ -73,8 +73,8 @@ def _draw(curves: Mapping[str, Curve], path: str | Path, *, title: str | None, x
     # Reference levels of the normalisation: 1 = demonstrator, 0 = random policy.
     for level, name, shade in ((1.0, "demonstrator", "0.25"), (0.0, "random", "0.55")):
         ax.axhline(level, linestyle="--", linewidth=1.0, color=shade, zorder=0)
-        ax.text(0.01, level, f" {name}", transform=ax.get_yaxis_transform(), color=shade,
-                fontsize=8, va="bottom", ha="left")
+        ax.text(0.99, level, f"{name} ", transform=ax.get_yaxis_transform(), color=shade,
+                fontsize=8, va="bottom", ha="right")  # right end: the legend goes top-left or bottom
 
     all_x = np.unique(np.concatenate([xs for xs, *_ in data.values()]))
     if log2_x:

@@ -48,6 +48,19 @@ def _xy(a: Vec, b: Vec) -> float:
     return float(np.linalg.norm(a[:2] - b[:2]))
 
 
+def _grasp_from_above(hand: Vec, aim: Vec, tol: float, clear: float, slope: float = 1.0) -> np.ndarray:
+    """Descend onto ``aim`` while closing in on it in XY, fingers open; close them once they surround it.
+
+    Above the target the hand stays ``clear + slope * xy-distance`` higher than ``aim`` (never higher than it
+    already is), so it comes down diagonally instead of first aligning and then descending.
+    """
+    d = _xy(hand, aim)
+    if d < tol and hand[2] < aim[2] + tol:                                   # fingers around it: close
+        return _act(hand, aim, CLOSE)
+    z = aim[2] if d < tol else max(aim[2], min(hand[2], aim[2] + clear + slope * d))
+    return _act(hand, np.array([*aim[:2], z]), CLOSE if d < tol and hand[2] < aim[2] + 2 * tol else OPEN)
+
+
 class ScriptedPolicy:
     """A stateless observation -> action map; ``reset`` is a no-op kept for the demonstrator interface."""
 
@@ -218,15 +231,11 @@ class Basketball(ScriptedPolicy):
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         hand, grip, ball, goal = _lead(obs), obs[3], obs[4:7], obs[36:39]
         aim = ball + np.array([0.0, 0.0, self.dz])
-        d = _xy(hand, aim)
         if grip < self.closed and _xy(obs[0:3], ball) < 0.03 and obs[2] - ball[2] < 0.05:   # holding
             above = ball[2] > self.rim
             want = np.array([goal[0], goal[1] - (0.0 if above else self.back), 0.32])
             return _act(hand, want + (hand - ball), CLOSE)
-        if d < 0.02 and hand[2] < aim[2] + 0.02:                            # fingers around the ball
-            return _act(hand, aim, CLOSE)
-        z = aim[2] if d < 0.02 else max(aim[2], min(hand[2], aim[2] + 0.05 + d))
-        return _act(hand, np.array([*aim[:2], z]), CLOSE if d < 0.02 and hand[2] < aim[2] + 0.04 else OPEN)
+        return _grasp_from_above(hand, aim, tol=0.02, clear=0.05)
 
 
 class Disassemble(ScriptedPolicy):
@@ -243,15 +252,11 @@ class Disassemble(ScriptedPolicy):
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         hand, grip, wrench, goal = _lead(obs), obs[3], obs[4:7], obs[36:39]
         aim = np.array([wrench[0] + self.dx, wrench[1], max(self.z, wrench[2] + 0.03)])
-        d = _xy(hand, aim)
         if grip < self.closed and _xy(obs[0:3], aim) < 0.03 and obs[2] - wrench[2] < 0.075:  # holding: lift
             a = _act(hand, np.array([*hand[:2], goal[2] + 0.15]), CLOSE)
             a[2] = min(a[2], self.lift)
             return a
-        if d < 0.015 and hand[2] < aim[2] + 0.015:                           # fingers around the handle
-            return _act(hand, aim, CLOSE)
-        z = aim[2] if d < 0.015 else max(aim[2], min(hand[2], aim[2] + 0.02 + 0.8 * d))
-        return _act(hand, np.array([*aim[:2], z]), CLOSE if d < 0.015 and hand[2] < aim[2] + 0.03 else OPEN)
+        return _grasp_from_above(hand, aim, tol=0.015, clear=0.02, slope=0.8)
 
 
 class BoxClose(ScriptedPolicy):
@@ -268,17 +273,13 @@ class BoxClose(ScriptedPolicy):
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         hand, grip, lid, goal = _lead(obs), obs[3], obs[4:7], obs[36:39]
         aim = lid + np.array([0.0, 0.0, self.dz])
-        d = _xy(hand, aim)
         if grip < self.closed and _xy(obs[0:3], lid) < 0.03 and obs[2] - lid[2] < self.dz + 0.02:  # holding
             if lid[2] < 0.045:                                                # lift it clear first
                 return _act(hand, np.array([*aim[:2], aim[2] + 0.1]), CLOSE)
             want = goal + [0.0, 0.0, self.carry if _xy(lid, goal) > 0.04 else -0.05]
             return _act(hand, want + (hand - lid), CLOSE)
-        if d < 0.015 and hand[2] < aim[2] + 0.015:                            # fingers around the handle
-            return _act(hand, aim, CLOSE)
         # approach with the fingertips clear of the handle (the lid may still be settling), then drop
-        z = aim[2] if d < 0.015 else max(aim[2], min(hand[2], aim[2] + self.clear + d))
-        return _act(hand, np.array([*aim[:2], z]), CLOSE if d < 0.015 and hand[2] < aim[2] + 0.03 else OPEN)
+        return _grasp_from_above(hand, aim, tol=0.015, clear=self.clear)
 
 
 POLICIES: dict[str, Callable[[], ScriptedPolicy]] = {

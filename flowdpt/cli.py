@@ -167,11 +167,31 @@ def _add_model_commands(sub) -> None:
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(fn=cmd_demo)
 
+    dm = sub.add_parser("demonstrators", help="trained demonstrators").add_subparsers(dest="sub", required=True)
+    dt = dm.add_parser("train", help="train a demonstrator with Stable-Baselines3 and export its actor")
+    dt.add_argument("--env", required=True, help="a Gymnasium id with a recipe, e.g. Hopper-v4")
+    dt.add_argument("--steps", type=int, help="environment steps (default: the env's recipe)")
+    dt.add_argument("--algo", choices=["sac", "td3", "ppo"], help="default: the env's recipe")
+    dt.add_argument("--seed", type=int, default=0)
+    dt.add_argument("--out", help="default: runs/demonstrators/<env>")
+    dt.add_argument("--eval-every", type=int, default=10_000)
+    dt.add_argument("--eval-episodes", type=int, default=5)
+    dt.add_argument("--resume", action="store_true", help="continue from <out>/sb3_model.zip")
+    dt.set_defaults(fn=cmd_demonstrators_train)
+
     bn = sub.add_parser("bench", help="training and inference throughput")
     bn.add_argument("--quick", action="store_true")
     bn.add_argument("--device", default="auto")
     bn.add_argument("--json", help="also write the numbers to this file")
     bn.set_defaults(fn=cmd_bench)
+
+
+def cmd_demonstrators_train(a) -> int:
+    from .demonstrators.train import train_demonstrator
+    path = train_demonstrator(a.env, a.out or f"runs/demonstrators/{a.env}", steps=a.steps, seed=a.seed,
+                              algo=a.algo, eval_every=a.eval_every, eval_episodes=a.eval_episodes, resume=a.resume)
+    print(f"best actor: {path} (log: {path.parent / 'train_log.json'})")
+    return 0
 
 
 def cmd_model_summary(a) -> int:

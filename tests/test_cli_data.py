@@ -48,10 +48,11 @@ def test_unknown_task_suggests_and_exits_2(run_cli, tmp_path):
     assert "Traceback" not in p.stderr and not (tmp_path / "x").exists()
 
 
-def test_bad_inputs_in_process(tmp_path, capsys):
+def test_bad_inputs_in_process(tmp_path, capsys, monkeypatch):
     rc = cli.main(["collect", "--tasks", "Walker2d-v3", "--out", str(tmp_path / "x")])
     err = capsys.readouterr().err
     assert rc == 2 and "unknown task 'Walker2d-v3'" in err and "'Walker2d-v4'" in err
+    monkeypatch.setitem(sys.modules, "mujoco", None)  # the suite is missing, installed or not
     rc = cli.main(["collect", "--tasks", "Hopper-v4", "--out", str(tmp_path / "x")])
     err = capsys.readouterr().err
     assert rc == 2 and "flowdpt[mujoco]" in err and "Hopper-v4" in err

@@ -57,7 +57,7 @@ def _episode_success(info: dict) -> float | None:
     return None if s is None else float(s)
 
 
-def _rollouts(task: Task, policy: str, episodes: int,
+def score_rollouts(task: Task, policy: str, episodes: int,
               seed: np.random.SeedSequence) -> tuple[list[float], list[float | None]]:
     """Returns and success flags of ``episodes`` random or demonstrator episodes."""
     env = task.make_env(int(seed.generate_state(1)[0]))
@@ -169,8 +169,8 @@ def collect_task(task_name: str, out: str, cfg: CollectConfig, plugins: tuple[st
         act_all.append(h["actions"])
         steps += n
     elapsed = time.perf_counter() - t0
-    rand, rand_success = _rollouts(task, "random", cfg.score_episodes, _seed(cfg, task, 10_001))
-    demo, demo_success = _rollouts(task, "demonstrator", cfg.score_episodes, _seed(cfg, task, 10_002))
+    rand, rand_success = score_rollouts(task, "random", cfg.score_episodes, _seed(cfg, task, 10_001))
+    demo, demo_success = score_rollouts(task, "demonstrator", cfg.score_episodes, _seed(cfg, task, 10_002))
     obs, act = np.concatenate(obs_all), np.concatenate(act_all)
     meta = task.metadata()
     meta.update({

@@ -7,7 +7,7 @@ operational-cost buffer), which a DPT demonstrator may do. Retrain the shipped w
 
     OMP_NUM_THREADS=1 nice -n 19 python scripts/domains2/train_ib.py --steps 1000000 --seed 0
 
-Needs: industrial-benchmark-python, scipy, stable-baselines3 (``pip install 'flowdpt[ib,ib-train]'``).
+Needs: industrial-benchmark-python, scipy, stable-baselines3 (``pip install 'flowdpt[ib,train]'``).
 """
 from __future__ import annotations
 

@@ -1,0 +1,159 @@
+"""Train a demonstrator with Stable-Baselines3 and export its actor (``flowdpt demonstrators train``).
+
+The paper trains its MuJoCo demonstrators with RL; so do we. Every ``eval_every`` steps the current actor is
+exported to numpy (``NumpyActor``), scored on ``eval_episodes`` fresh episodes, and written atomically as
+``<out>/<env_id>.npz`` when it beats the best so far, with ``train_log.json`` beside it: a crash keeps the best
+actor and the log. The SB3 model is saved as ``sb3_model.zip`` at each evaluation (``--resume`` continues from
+it; SAC's replay buffer is not saved, so a resumed run refills it). Needs ``pip install 'flowdpt[train]'``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import FlowDPTError, MissingExtraError
+from .actor import NumpyActor
+
+
+@dataclass
+class Recipe:
+    """Algorithm, step budget and SB3 keyword arguments for one environment."""
+    algo: str = "sac"
+    steps: int = 1_000_000
+    kwargs: dict[str, Any] = field(default_factory=dict)
+
+
+# Budgets are what the 2-core CPU machine can afford where that is enough (measured: docs/domains/mujoco.md);
+# the rest keep the paper-scale 1M steps for a GPU or a longer run. gamma 0.9999 for Swimmer: its reward is
+# a slow forward drift that a 0.99 horizon cannot see.
+RECIPES: dict[str, Recipe] = {
+    "InvertedPendulum": Recipe("sac", 30_000, {"learning_starts": 1_000}),
+    "InvertedDoublePendulum": Recipe("sac", 100_000, {"learning_starts": 1_000}),
+    "Reacher": Recipe("sac", 60_000, {"learning_starts": 1_000}),
+    "Swimmer": Recipe("ppo", 300_000, {"gamma": 0.9999}),
+    "Hopper": Recipe("sac", 300_000, {"learning_starts": 10_000}),
+    "HalfCheetah": Recipe("sac", 200_000, {"learning_starts": 10_000}),
+    "Walker2d": Recipe("sac", 1_000_000, {"learning_starts": 10_000}),
+    "Ant": Recipe("sac", 1_000_000, {"learning_starts": 10_000}),
+    "Humanoid": Recipe("sac", 1_000_000, {"learning_starts": 10_000}),
+    "HumanoidStandup": Recipe("sac", 1_000_000, {"learning_starts": 10_000}),
+    "Pusher": Recipe("sac", 300_000, {"learning_starts": 10_000}),
+}
+
+
+def recipe_for(env_id: str) -> Recipe:
+    base = env_id.split("-v")[0]
+    if base not in RECIPES:
+        raise FlowDPTError(f"no training recipe for {env_id!r}; known: {', '.join(sorted(RECIPES))}")
+    return RECIPES[base]
+
+
+def export_actor(model, action_space) -> dict[str, np.ndarray]:
+    """The deterministic actor of an SB3 SAC or PPO model as NumpyActor arrays."""
+    pol = model.policy
+    if hasattr(pol, "actor") and hasattr(pol.actor, "mu"):          # SAC / TD3-style squashed actor
+        linears = [m for m in pol.actor.latent_pi if hasattr(m, "weight")] + [pol.actor.mu]
+        activation, squash = "relu", "tanh"
+    elif hasattr(pol, "action_net"):                                 # PPO / A2C Gaussian actor
+        linears = [m for m in pol.mlp_extractor.policy_net if hasattr(m, "weight")] + [pol.action_net]
+        activation, squash = "tanh", "clip"
+    else:
+        raise FlowDPTError(f"cannot export the actor of {type(pol).__name__}")
+    arrays = {"n_layers": np.array(len(linears)), "activation": np.array(activation), "squash": np.array(squash),
+              "action_low": np.asarray(action_space.low, np.float32),
+              "action_high": np.asarray(action_space.high, np.float32)}
+    for i, m in enumerate(linears):
+        arrays[f"w{i}"] = m.weight.detach().cpu().numpy().astype(np.float32)
+        arrays[f"b{i}"] = m.bias.detach().cpu().numpy().astype(np.float32)
+    return arrays
+
+
+def evaluate_actor(actor, env, episodes: int, seed: int) -> list[float]:
+    returns = []
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed + k)
+        total, done = 0.0, False
+        while not done:
+            obs, r, term, trunc, _ = env.step(actor(obs))
+            total += float(r)
+            done = term or trunc
+        returns.append(total)
+    return returns
+
+
+def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def train_demonstrator(env_id: str, out: str | Path, *, steps: int | None = None, seed: int = 0,
+                       algo: str | None = None, eval_every: int = 10_000, eval_episodes: int = 5,
+                       resume: bool = False, progress: bool = True) -> Path:
+    """Train ``env_id`` (a Gymnasium id, e.g. ``Hopper-v4``) and return the path of the best exported actor."""
+    try:
+        import gymnasium as gym
+        import stable_baselines3 as sb3
+        from stable_baselines3.common.callbacks import BaseCallback
+    except ImportError as e:
+        raise MissingExtraError(f"training a demonstrator needs Stable-Baselines3 and the suite ({e}); "
+                                f"pip install 'flowdpt[train,mujoco]'") from e
+    recipe = recipe_for(env_id)
+    algo = (algo or recipe.algo).lower()
+    if algo not in ("sac", "td3", "ppo"):
+        raise FlowDPTError(f"algo must be sac, td3 or ppo, got {algo!r}")
+    steps = int(steps or recipe.steps)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    best_path, log_path, zip_path = out / f"{env_id}.npz", out / "train_log.json", out / "sb3_model.zip"
+    env, eval_env = gym.make(env_id), gym.make(env_id)
+    cls = {"sac": sb3.SAC, "td3": sb3.TD3, "ppo": sb3.PPO}[algo]
+    kwargs = dict(recipe.kwargs) if algo == recipe.algo else {}
+    if resume and zip_path.exists():
+        model = cls.load(zip_path, env=env, device="cpu")
+        log = json.loads(log_path.read_text()) if log_path.exists() else {"evals": []}
+    else:
+        model = cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kwargs)
+        log = {"env_id": env_id, "algo": algo, "seed": seed, "budget_steps": steps, "kwargs": kwargs,
+               "recipe": asdict(recipe), "evals": []}
+    best = max((e["mean_return"] for e in log["evals"]), default=-np.inf)
+    t0 = time.perf_counter()
+
+    class _Eval(BaseCallback):
+        def _on_step(self) -> bool:
+            nonlocal best
+            if self.num_timesteps % eval_every and self.num_timesteps != steps:
+                return True
+            arrays = export_actor(self.model, env.action_space)
+            rets = evaluate_actor(NumpyActor(arrays), eval_env, eval_episodes, seed=10_000)
+            mean = float(np.mean(rets))
+            log["evals"].append({"steps": int(self.num_timesteps), "mean_return": mean, "std": float(np.std(rets)),
+                                 "minutes": (time.perf_counter() - t0) / 60})
+            if mean > best:
+                best = mean
+                arrays.update(env_id=np.array(env_id), algo=np.array(algo), seed=np.array(seed),
+                              trained_steps=np.array(self.num_timesteps), eval_return=np.array(mean))
+                _save_npz_atomic(best_path, arrays)
+                log["best"] = {"steps": int(self.num_timesteps), "mean_return": mean}
+            self.model.save(zip_path)
+            tmp = log_path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(log, indent=1))
+            os.replace(tmp, log_path)
+            if progress:
+                print(f"{env_id} {self.num_timesteps:>8d} steps: return {mean:.1f} (best {best:.1f}), "
+                      f"{(time.perf_counter() - t0) / 60:.1f} min", flush=True)
+            return True
+
+    remaining = steps - int(model.num_timesteps)
+    if remaining > 0:
+        model.learn(total_timesteps=remaining, callback=_Eval(), reset_num_timesteps=False,
+                    progress_bar=False)
+    if not best_path.exists():
+        raise FlowDPTError(f"{env_id}: no evaluation ran (steps {steps} < eval_every {eval_every}?)")
+    return best_path

@@ -1,0 +1,169 @@
+"""MuJoCo adapter: catalogue everywhere; environments, physics variants, shipped demonstrators and a short
+collection where gymnasium[mujoco] is installed; the actor export where Stable-Baselines3 is too. No training."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from flowdpt.demonstrators.actor import NumpyActor
+from flowdpt.errors import FlowDPTError
+from flowdpt.tasks import get_task, select_tasks
+from flowdpt.tasks.domains import mujoco as mjd
+
+
+# ------------------------------------------------------------------------------------------ without the suite
+def test_catalogue_versions_variants_and_reference():
+    tasks = select_tasks("mujoco/*")
+    base4 = [t for t in tasks if t.short_name.endswith("-v4")]
+    base5 = [t for t in tasks if t.short_name.endswith("-v5")]
+    variants = [t for t in tasks if t.split == "test"]
+    n_variants = 4 * 11 - sum(len(v) for v in mjd.NO_OP_VARIANTS.values())
+    assert len(base4) == len(base5) == 11 and len(variants) == n_variants and len(tasks) == 22 + n_variants
+    for t in base4:  # the default version keeps the authors' name, group, dims and reference scores
+        assert t.reference is not None and t.group == t.reference["group"] and t.split == "train"
+        assert get_task(t.short_name).name == t.name
+    assert get_task("Hopper-v4").reference["expert_score"] == 3246
+    for t in variants:  # held out, in the base task's group
+        base = get_task(t.params["env_id"])
+        assert t.group == base.group and t.params["physics"] and t.obs_dim == base.obs_dim
+    assert get_task("mujoco/Reacher-v5").obs_dim == 10 and get_task("mujoco/Reacher-v4").obs_dim == 11
+
+
+def test_pusher_v4_says_to_use_v5():
+    with pytest.raises(FlowDPTError, match="Pusher-v5"):
+        get_task("mujoco/Pusher-v4").make_env(0)
+
+
+# --------------------------------------------------------------------------------------------- with the suite
+@pytest.fixture(scope="module")
+def mj():
+    pytest.importorskip("mujoco")
+    pytest.importorskip("gymnasium.envs.mujoco")
+
+
+def test_every_task_builds_with_the_catalogued_shapes(mj):
+    for t in select_tasks("mujoco/*"):
+        if t.params["env_id"] in mjd.NOT_RUNNABLE:
+            continue
+        env = t.make_env(0)
+        obs, _ = env.reset(seed=0)
+        assert obs.shape == (t.obs_dim,) and env.action_space.shape == (t.action_dim,), t.name
+        assert env.spec.max_episode_steps == t.episode_length, t.name
+        env.close()
+
+
+def _rollout(task_name: str, steps: int = 200) -> tuple[float, np.ndarray]:
+    """Return and observations of one fixed action sequence (resetting where an episode ends)."""
+    env = get_task(task_name).make_env(0)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(env.action_space.low, env.action_space.high, (steps, env.action_space.shape[0]))
+    obs, _ = env.reset(seed=0)
+    total, seen = 0.0, [obs]
+    for a in actions:
+        obs, r, term, trunc, _ = env.step(a)
+        total += r
+        seen.append(obs)
+        if term or trunc:
+            obs, _ = env.reset(seed=0)
+    return total, np.stack(seen)
+
+
+@pytest.mark.parametrize("env", ["HalfCheetah-v4", "Hopper-v4"])
+def test_variants_change_the_returns_and_persist(mj, env):
+    base, _ = _rollout(f"mujoco/{env}")
+    assert _rollout(f"mujoco/{env}")[0] == base  # deterministic given the seed
+    for v in mjd.VARIANTS:
+        assert abs(_rollout(f"mujoco/{env}-{v}")[0] - base) > 1e-3, f"{env}-{v}: same return as the base"
+    e = get_task(f"mujoco/{env}-gravity-1.1x").make_env(0)
+    for _ in range(2):
+        e.reset()
+        assert e.unwrapped.model.opt.gravity[2] == pytest.approx(-9.81 * 1.1)  # survives reset
+    e = get_task(f"mujoco/{env}-viscosity-0.05").make_env(0)
+    e.reset()
+    assert e.unwrapped.model.opt.viscosity == pytest.approx(0.05)
+
+
+def test_every_variant_changes_the_trajectory(mj):
+    bases = {}
+    for t in select_tasks("mujoco/*", split="test"):
+        env_id = t.params["env_id"]
+        if env_id not in bases:
+            bases[env_id] = _rollout(f"mujoco/{env_id}", 100)[1]
+        obs = _rollout(t.name, 100)[1]
+        assert obs.shape == bases[env_id].shape and not np.allclose(obs, bases[env_id], atol=1e-9), t.name
+
+
+def _shipped() -> list[str]:
+    return sorted(e for e in mjd.ENVS for v in ("4",) if mjd.actor_resource(f"{e}-v{v}").is_file())
+
+
+def test_shipped_demonstrators_beat_random(mj):
+    shipped = _shipped()
+    if not shipped:
+        pytest.skip("no MuJoCo demonstrator shipped yet")
+    for env in shipped:
+        task = get_task(f"mujoco/{env}-v4")
+        e = task.make_env(0)
+        demo = task.make_demonstrator(e)
+        assert isinstance(demo, NumpyActor) and demo.info["env_id"] == f"{env}-v4"
+        obs, _ = e.reset(seed=1)
+        total, rand, done, n = 0.0, 0.0, False, 0
+        while not done and n < 300:  # a short prefix keeps the test cheap
+            obs, r, term, trunc, _ = e.step(demo(obs))
+            total, done, n = total + r, term or trunc, n + 1
+        e.reset(seed=1)
+        for _ in range(n):
+            _, r, term, trunc, _ = e.step(e.action_space.sample())
+            rand += r
+            if term or trunc:
+                break
+        assert total > rand, f"{env}: demonstrator {total:.1f} <= random {rand:.1f} over {n} steps"
+
+
+def test_missing_demonstrator_says_how_to_train(mj):
+    missing = [e for e in mjd.ENVS if e not in _shipped() and e != "Pusher"]
+    if not missing:
+        pytest.skip("every demonstrator is shipped")
+    task = get_task(f"mujoco/{missing[0]}-v4")
+    with pytest.raises(FlowDPTError, match="flowdpt demonstrators train --env"):
+        task.make_demonstrator(task.make_env(0))
+
+
+def test_short_collection(mj, tmp_path):
+    shipped = [e for e in _shipped() if mjd.ENVS[e][3] <= 1000]
+    if "Reacher" not in shipped:
+        pytest.skip("the Reacher demonstrator is not shipped")
+    from flowdpt.collection import CollectConfig, collect
+    from flowdpt.data.check import check_dataset
+    rows = collect("mujoco/Reacher-v4", tmp_path, CollectConfig(episodes=6, score_episodes=2, workers=1),
+                   progress=False)
+    assert rows[0]["transitions"] == 300 and rows[0]["last_tenth"] > rows[0]["first_tenth"]
+    assert check_dataset(tmp_path)["ok"]
+
+
+# -------------------------------------------------------------------------------- actor export (needs SB3)
+@pytest.mark.parametrize("algo", ["sac", "ppo"])
+def test_exported_actor_matches_sb3(mj, algo):
+    sb3 = pytest.importorskip("stable_baselines3")
+    import gymnasium as gym
+
+    from flowdpt.demonstrators.train import export_actor
+    env = gym.make("Hopper-v4")
+    model = {"sac": sb3.SAC, "ppo": sb3.PPO}[algo]("MlpPolicy", env, seed=0, device="cpu")  # untrained: no learning
+    actor = NumpyActor(export_actor(model, env.action_space))
+    obs = np.stack([env.reset(seed=s)[0] for s in range(8)]) * np.linspace(0.5, 3.0, 8)[:, None]
+    want, _ = model.predict(obs, deterministic=True)
+    got = np.stack([actor(o) for o in obs])
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    with pytest.raises(FlowDPTError, match="size 11"):
+        actor(np.zeros(5))
+
+
+def test_scores_file_matches_catalog():
+    scores = mjd.measured_scores()
+    for name, s in scores.items():
+        t = get_task(name)
+        assert t.random_score == s["random_score"] and t.demonstrator_score == s.get("demonstrator_score")
+    json.dumps(scores)  # plain JSON

@@ -9,7 +9,7 @@ import pytest
 from flowdpt import cli
 from flowdpt.demonstrators import LQRController
 from flowdpt.errors import FlowDPTError, MissingExtraError, UnknownTaskError
-from flowdpt.tasks import all_tasks, families, get_task, register_family, select_tasks
+from flowdpt.tasks import all_tasks, families, get_task, register_family, run_episodes, select_tasks
 from flowdpt.tasks import linear_lqr, point_goal
 
 
@@ -185,15 +185,7 @@ def test_plugin_family_collects_through_the_cli(plugin_module, run_cli, tmp_path
 
 # ------------------------------------------------------------------------------ the built-in families
 def _rollout(env, policy, episodes=10, seed=0):
-    rets = []
-    for ep in range(episodes):
-        obs, _ = env.reset(seed=seed + ep)
-        total, done = 0.0, False
-        while not done:
-            obs, r, term, trunc, _ = env.step(policy(obs))
-            total, done = total + r, term or trunc
-        rets.append(total)
-    return float(np.mean(rets))
+    return float(np.mean([r for r, _ in run_episodes(env, policy, episodes, seed)]))
 
 
 def _random_score(task, episodes=10):

@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 from .. import __version__
 from ..data.format import history_files, metadata_path, read_layout, write_history, write_json_atomic
 from ..errors import FlowDPTError
-from ..tasks import Task, get_task, load_plugins, select_tasks
+from ..tasks import Task, get_task, load_plugins, run_episodes, select_tasks
 from .schedules import make_schedule
 
 
@@ -58,24 +58,14 @@ def _episode_success(info: dict) -> float | None:
 
 
 def score_rollouts(task: Task, policy: str, episodes: int,
-              seed: np.random.SeedSequence) -> tuple[list[float], list[float | None]]:
+                   seed: np.random.SeedSequence) -> tuple[list[float], list[float | None]]:
     """Returns and success flags of ``episodes`` random or demonstrator episodes."""
     env = task.make_env(int(seed.generate_state(1)[0]))
     demo = task.make_demonstrator(env) if policy == "demonstrator" else None
     env.action_space.seed(int(seed.generate_state(2)[1]))
-    returns, successes = [], []
-    for ep in range(episodes):
-        obs, _ = env.reset(seed=int(seed.generate_state(1)[0]) + ep)
-        if demo is not None:
-            demo.reset()
-        total, done, info = 0.0, False, {}
-        while not done:
-            a = demo(obs) if demo is not None else env.action_space.sample()
-            obs, r, term, trunc, info = env.step(a)
-            total += float(r)
-            done = term or trunc
-        returns.append(total)
-        successes.append(_episode_success(info))
+    act = demo if demo is not None else (lambda _obs: env.action_space.sample())
+    runs = run_episodes(env, act, episodes, int(seed.generate_state(1)[0]))
+    returns, successes = [r for r, _ in runs], [_episode_success(info) for _, info in runs]
     env.close()
     return returns, successes
 

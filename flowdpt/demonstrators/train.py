@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import FlowDPTError, MissingExtraError
+from ..tasks.base import run_episodes
 from .actor import NumpyActor
 
 
@@ -74,19 +75,6 @@ def export_actor(model, action_space) -> dict[str, np.ndarray]:
     return arrays
 
 
-def evaluate_actor(actor, env, episodes: int, seed: int) -> list[float]:
-    returns = []
-    for k in range(episodes):
-        obs, _ = env.reset(seed=seed + k)
-        total, done = 0.0, False
-        while not done:
-            obs, r, term, trunc, _ = env.step(actor(obs))
-            total += float(r)
-            done = term or trunc
-        returns.append(total)
-    return returns
-
-
 def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
     tmp = path.with_suffix(".tmp.npz")
     np.savez(tmp, **arrays)
@@ -131,7 +119,7 @@ def train_demonstrator(env_id: str, out: str | Path, *, steps: int | None = None
             if self.num_timesteps % eval_every and self.num_timesteps != steps:
                 return True
             arrays = export_actor(self.model, env.action_space)
-            rets = evaluate_actor(NumpyActor(arrays), eval_env, eval_episodes, seed=10_000)
+            rets = [r for r, _ in run_episodes(eval_env, NumpyActor(arrays), eval_episodes, seed=10_000)]
             mean = float(np.mean(rets))
             log["evals"].append({"steps": int(self.num_timesteps), "mean_return": mean, "std": float(np.std(rets)),
                                  "minutes": (time.perf_counter() - t0) / 60})

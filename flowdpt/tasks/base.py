@@ -89,6 +89,26 @@ class Task:
         }
 
 
+def run_episodes(env: gym.Env, policy: Callable[[np.ndarray], Any], episodes: int,
+                 seed: int) -> list[tuple[float, dict]]:
+    """(return, last step's info) of ``episodes`` episodes of ``policy``, reset with seeds seed, seed+1, ...
+
+    ``policy.reset()`` is called before each episode where it exists (scripted demonstrators keep phase state).
+    """
+    out = []
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed + k)
+        if hasattr(policy, "reset"):
+            policy.reset()
+        total, done, info = 0.0, False, {}
+        while not done:
+            obs, r, term, trunc, info = env.step(policy(obs))
+            total += float(r)
+            done = term or trunc
+        out.append((total, info))
+    return out
+
+
 def _jsonable(x: Any) -> Any:
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}

@@ -36,11 +36,11 @@ def main() -> None:
     args = ap.parse_args()
     scores = json.loads(OUT.read_text()) if OUT.exists() else {}
     rows = []
-    print(f"{'task':38s} {'split':5s} {'random':>10s} {'demo':>10s} {'ref_rnd':>9s} {'ref_exp':>9s} {'norm':>6s}  status")
+    print(f"{'task':42s} {'split':5s} {'random':>10s} {'demo':>10s} {'ref_rnd':>9s} {'ref_exp':>9s} {'norm':>6s}  status")
     for task in select_tasks(args.tasks):
         env_id = task.params["env_id"]
         if env_id in mjd.NOT_RUNNABLE:
-            print(f"{task.short_name:38s} {task.split:5s} {'':>10s} {'':>10s}  not runnable: {mjd.NOT_RUNNABLE[env_id]}")
+            print(f"{task.short_name:42s} {task.split:5s} {'':>10s} {'':>10s}  not runnable: {mjd.NOT_RUNNABLE[env_id]}")
             continue
         ss = np.random.SeedSequence([args.seed, 1])
         t0 = time.perf_counter()
@@ -64,7 +64,7 @@ def main() -> None:
                        normalized_vs_reference=None if norm is None else float(norm))
         rows.append(row)
         fmt = lambda v, f: format(v, f) if v is not None else "-"  # noqa: E731
-        print(f"{task.short_name:38s} {task.split:5s} {np.mean(rand):10.1f} {fmt(row.get('demonstrator_score'), '10.1f'):>10s} "
+        print(f"{task.short_name:42s} {task.split:5s} {np.mean(rand):10.1f} {fmt(row.get('demonstrator_score'), '10.1f'):>10s} "
               f"{fmt(ref.get('random_score'), '9.1f'):>9s} {fmt(ref.get('expert_score'), '9.1f'):>9s} "
               f"{fmt(norm, '6.2f'):>6s}  {status}  ({time.perf_counter() - t0:.0f} s)", flush=True)
         if args.write:

@@ -28,6 +28,7 @@ class Recipe:
     algo: str = "sac"
     steps: int = 1_000_000
     kwargs: dict[str, Any] = field(default_factory=dict)
+    normalize: bool = False  # VecNormalize observations (and rewards, for learning only); the stats ship with the actor
 
 
 # Budgets are what the 2-core CPU machine can afford where that is enough (measured: docs/domains/mujoco.md);
@@ -37,7 +38,7 @@ RECIPES: dict[str, Recipe] = {
     "InvertedPendulum": Recipe("sac", 30_000, {"learning_starts": 1_000}),
     "InvertedDoublePendulum": Recipe("sac", 100_000, {"learning_starts": 1_000}),
     "Reacher": Recipe("sac", 60_000, {"learning_starts": 1_000}),
-    "Swimmer": Recipe("ppo", 300_000, {"gamma": 0.9999}),
+    "Swimmer": Recipe("ppo", 400_000, {"gamma": 0.9999}, normalize=True),
     "Hopper": Recipe("sac", 300_000, {"learning_starts": 10_000}),
     "HalfCheetah": Recipe("sac", 200_000, {"learning_starts": 10_000}),
     "Walker2d": Recipe("sac", 1_000_000, {"learning_starts": 10_000}),
@@ -48,6 +49,11 @@ RECIPES: dict[str, Recipe] = {
 }
 
 
+def kwargs_gamma(recipe: Recipe) -> float:
+    """The discount VecNormalize's return normaliser must share with the algorithm."""
+    return float(recipe.kwargs.get("gamma", 0.99))
+
+
 def recipe_for(env_id: str) -> Recipe:
     base = env_id.split("-v")[0]
     if base not in RECIPES:
@@ -55,8 +61,9 @@ def recipe_for(env_id: str) -> Recipe:
     return RECIPES[base]
 
 
-def export_actor(model, action_space) -> dict[str, np.ndarray]:
-    """The deterministic actor of an SB3 SAC or PPO model as NumpyActor arrays."""
+def export_actor(model, action_space, obs_rms=None, clip_obs: float = 10.0) -> dict[str, np.ndarray]:
+    """The deterministic actor of an SB3 SAC or PPO model as NumpyActor arrays (with VecNormalize's
+    observation statistics ``obs_rms`` where the model was trained on normalised observations)."""
     pol = model.policy
     if hasattr(pol, "actor") and hasattr(pol.actor, "mu"):          # SAC / TD3-style squashed actor
         linears = [m for m in pol.actor.latent_pi if hasattr(m, "weight")] + [pol.actor.mu]
@@ -72,6 +79,9 @@ def export_actor(model, action_space) -> dict[str, np.ndarray]:
     for i, m in enumerate(linears):
         arrays[f"w{i}"] = m.weight.detach().cpu().numpy().astype(np.float32)
         arrays[f"b{i}"] = m.bias.detach().cpu().numpy().astype(np.float32)
+    if obs_rms is not None:
+        arrays.update(obs_mean=np.asarray(obs_rms.mean, np.float64), obs_var=np.asarray(obs_rms.var, np.float64),
+                      clip_obs=np.array(float(clip_obs)))
     return arrays
 
 
@@ -100,7 +110,14 @@ def train_demonstrator(env_id: str, out: str | Path, *, steps: int | None = None
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     best_path, log_path, zip_path = out / f"{env_id}.npz", out / "train_log.json", out / "sb3_model.zip"
+    norm_path = out / "vec_normalize.pkl"
     env, eval_env = gym.make(env_id), gym.make(env_id)
+    action_space = env.action_space
+    if recipe.normalize:
+        from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+        venv = DummyVecEnv([lambda: gym.make(env_id)])
+        env = (VecNormalize.load(str(norm_path), venv) if resume and norm_path.exists()
+               else VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=kwargs_gamma(recipe)))
     cls = {"sac": sb3.SAC, "td3": sb3.TD3, "ppo": sb3.PPO}[algo]
     kwargs = dict(recipe.kwargs) if algo == recipe.algo else {}
     if resume and zip_path.exists():
@@ -118,7 +135,9 @@ def train_demonstrator(env_id: str, out: str | Path, *, steps: int | None = None
             nonlocal best
             if self.num_timesteps % eval_every and self.num_timesteps != steps:
                 return True
-            arrays = export_actor(self.model, env.action_space)
+            vec = self.model.get_vec_normalize_env()
+            arrays = export_actor(self.model, action_space, vec.obs_rms if vec is not None else None,
+                                  vec.clip_obs if vec is not None else 10.0)
             rets = [r for r, _ in run_episodes(eval_env, NumpyActor(arrays), eval_episodes, seed=10_000)]
             mean = float(np.mean(rets))
             log["evals"].append({"steps": int(self.num_timesteps), "mean_return": mean, "std": float(np.std(rets)),
@@ -130,6 +149,8 @@ def train_demonstrator(env_id: str, out: str | Path, *, steps: int | None = None
                 _save_npz_atomic(best_path, arrays)
                 log["best"] = {"steps": int(self.num_timesteps), "mean_return": mean}
             self.model.save(zip_path)
+            if vec is not None:
+                vec.save(str(norm_path))
             tmp = log_path.with_suffix(".tmp")
             tmp.write_text(json.dumps(log, indent=1))
             os.replace(tmp, log_path)

@@ -161,6 +161,23 @@ def test_exported_actor_matches_sb3(mj, algo):
         actor(np.zeros(5))
 
 
+def test_exported_actor_applies_the_observation_normaliser(mj):
+    sb3 = pytest.importorskip("stable_baselines3")
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from flowdpt.demonstrators.train import export_actor
+    vec = VecNormalize(DummyVecEnv([lambda: gym.make("Swimmer-v4")]), gamma=0.9999)
+    vec.reset()
+    for _ in range(50):  # moves the running statistics away from (0, 1)
+        vec.step(np.array([vec.action_space.sample()]))
+    model = sb3.PPO("MlpPolicy", vec, seed=0, device="cpu")
+    actor = NumpyActor(export_actor(model, vec.action_space, vec.obs_rms, vec.clip_obs))
+    raw = np.stack([gym.make("Swimmer-v4").reset(seed=s)[0] for s in range(4)]) * 3.0
+    want, _ = model.predict(vec.normalize_obs(raw), deterministic=True)
+    np.testing.assert_allclose(np.stack([actor(o) for o in raw]), want, atol=1e-5)
+
+
 def test_scores_file_matches_catalog():
     scores = mjd.measured_scores()
     for name, s in scores.items():

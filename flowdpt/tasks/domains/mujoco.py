@@ -13,6 +13,7 @@ held-out physics variants.
 """
 from __future__ import annotations
 
+import warnings
 from importlib import resources
 from typing import Any
 
@@ -74,7 +75,9 @@ def _make_env(task: Task, seed: int | None) -> gym.Env:
     if env_id in NOT_RUNNABLE:
         raise FlowDPTError(f"task {task.name!r}: {NOT_RUNNABLE[env_id]}")
     _import_mujoco(task)
-    env = gym.make(env_id)
+    with warnings.catch_warnings():  # v4 is our deliberate default: gymnasium's "out of date" warning is noise
+        warnings.filterwarnings("ignore", message=r".*is out of date.*")
+        env = gym.make(env_id)
     apply_physics(env, **task.params.get("physics", {}))
     if seed is not None:
         env.reset(seed=seed)

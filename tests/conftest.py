@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -27,6 +28,15 @@ if sys.path[0] != str(REPO):
     sys.path.insert(0, str(REPO))
 
 # ------------------------------------------------------------------------------------------------ env
+@pytest.fixture
+def no_network(monkeypatch):
+    """Any attempt to open a connection fails the test: suites must run from what is installed."""
+    def refuse(*a, **k):
+        raise AssertionError("a network connection was attempted")
+    monkeypatch.setattr(socket.socket, "connect", refuse)
+    monkeypatch.setattr(socket, "create_connection", refuse)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def flowdpt_cache(tmp_path_factory):
     """Point the index cache at a temp dir for the whole session (and for CLI subprocesses)."""

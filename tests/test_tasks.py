@@ -9,7 +9,7 @@ import pytest
 from flowdpt import cli
 from flowdpt.demonstrators import LQRController
 from flowdpt.errors import FlowDPTError, MissingExtraError, UnknownTaskError
-from flowdpt.tasks import all_tasks, families, get_task, register_family, run_episodes, select_tasks
+from flowdpt.tasks import all_tasks, families, get_task, register_family, policy_episodes, select_tasks
 from flowdpt.tasks import linear_lqr, point_goal
 
 
@@ -185,7 +185,7 @@ def test_plugin_family_collects_through_the_cli(plugin_module, run_cli, tmp_path
 
 # ------------------------------------------------------------------------------ the built-in families
 def _rollout(env, policy, episodes=10, seed=0):
-    return float(np.mean([r for r, _ in run_episodes(env, policy, episodes, seed)]))
+    return float(np.mean([e.ret for e in policy_episodes(env, policy, episodes, seed)]))
 
 
 def _random_score(task, episodes=10):

@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 from .. import __version__
 from ..data.format import history_files, metadata_path, read_layout, write_history, write_json_atomic
 from ..errors import FlowDPTError
-from ..tasks import Task, get_task, load_plugins, run_episodes, select_tasks
+from ..tasks import Task, get_task, load_plugins, policy_episodes, select_tasks
 from .schedules import make_schedule
 
 
@@ -64,8 +64,8 @@ def score_rollouts(task: Task, policy: str, episodes: int,
     demo = task.make_demonstrator(env) if policy == "demonstrator" else None
     env.action_space.seed(int(seed.generate_state(2)[1]))
     act = demo if demo is not None else (lambda _obs: env.action_space.sample())
-    runs = run_episodes(env, act, episodes, int(seed.generate_state(1)[0]))
-    returns, successes = [r for r, _ in runs], [_episode_success(info) for _, info in runs]
+    runs = policy_episodes(env, act, episodes, int(seed.generate_state(1)[0]))
+    returns, successes = [e.ret for e in runs], [_episode_success(e.info) for e in runs]
     env.close()
     return returns, successes
 

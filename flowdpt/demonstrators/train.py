@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import FlowDPTError, MissingExtraError
-from ..tasks.base import run_episodes
+from ..tasks.base import policy_episodes
 from .actor import NumpyActor
 
 
@@ -138,7 +138,7 @@ def train_demonstrator(env_id: str, out: str | Path, *, steps: int | None = None
             vec = self.model.get_vec_normalize_env()
             arrays = export_actor(self.model, action_space, vec.obs_rms if vec is not None else None,
                                   vec.clip_obs if vec is not None else 10.0)
-            rets = [r for r, _ in run_episodes(eval_env, NumpyActor(arrays), eval_episodes, seed=10_000)]
+            rets = [e.ret for e in policy_episodes(eval_env, NumpyActor(arrays), eval_episodes, seed=10_000)]
             mean = float(np.mean(rets))
             log["evals"].append({"steps": int(self.num_timesteps), "mean_return": mean, "std": float(np.std(rets)),
                                  "minutes": (time.perf_counter() - t0) / 60})

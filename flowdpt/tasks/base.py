@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, NamedTuple, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -89,23 +89,31 @@ class Task:
         }
 
 
-def run_episodes(env: gym.Env, policy: Callable[[np.ndarray], Any], episodes: int,
-                 seed: int) -> list[tuple[float, dict]]:
-    """(return, last step's info) of ``episodes`` episodes of ``policy``, reset with seeds seed, seed+1, ...
+class Episode(NamedTuple):
+    """One finished episode: its return, its length and the last step's info."""
+    ret: float
+    steps: int
+    info: dict
+
+
+def policy_episodes(env: gym.Env, policy: Callable[[np.ndarray], Any], episodes: int,
+                    seed: int) -> list[Episode]:
+    """Run ``policy`` (observation -> action) for ``episodes`` episodes, reset with seeds seed, seed+1, ...
 
     ``policy.reset()`` is called before each episode where it exists (scripted demonstrators keep phase state).
+    (The agent's batched evaluation is ``flowdpt.evaluation.rollout.run_episodes``.)
     """
     out = []
     for k in range(episodes):
         obs, _ = env.reset(seed=seed + k)
         if hasattr(policy, "reset"):
             policy.reset()
-        total, done, info = 0.0, False, {}
+        total, n, done, info = 0.0, 0, False, {}
         while not done:
             obs, r, term, trunc, info = env.step(policy(obs))
-            total += float(r)
+            total, n = total + float(r), n + 1
             done = term or trunc
-        out.append((total, info))
+        out.append(Episode(total, n, info))
     return out
 
 

@@ -2,7 +2,6 @@
 the LP demonstrator and collection run only where CityLearn 2.1.2 is installed (skipped otherwise)."""
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 
@@ -10,7 +9,7 @@ import numpy as np
 import pytest
 
 from flowdpt.errors import MissingExtraError
-from flowdpt.tasks import get_task, select_tasks
+from flowdpt.tasks import get_task, policy_episodes, select_tasks
 
 
 # ------------------------------------------------------------------------------------------ without the suite
@@ -44,26 +43,14 @@ def test_missing_suite_names_the_install(monkeypatch):
 
 
 # ------------------------------------------------------------------------------------------ with the suite
-@pytest.fixture
-def no_network(monkeypatch):
-    def refuse(*a, **k):
-        raise AssertionError("a network connection was attempted")
-    monkeypatch.setattr(socket.socket, "connect", refuse)
-    monkeypatch.setattr(socket, "create_connection", refuse)
-
-
 @pytest.fixture(scope="module")
 def cl():
     return pytest.importorskip("citylearn.citylearn")
 
 
 def _run(env, policy):
-    obs, _ = env.reset(seed=0)
-    total, n, done = 0.0, 0, False
-    while not done:
-        obs, r, term, trunc, _ = env.step(policy(obs))
-        total, n, done = total + r, n + 1, term or trunc
-    return total, n
+    (ep,) = policy_episodes(env, policy, 1, seed=0)
+    return ep.ret, ep.steps
 
 
 def test_env_api_and_reward(cl, no_network):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from flowdpt.errors import MissingExtraError
-from flowdpt.tasks import get_task, run_episodes, select_tasks
+from flowdpt.tasks import get_task, policy_episodes, select_tasks
 from flowdpt.tasks.domains import controlgym as cgd
 
 
@@ -99,7 +99,7 @@ def test_wrapper_is_clean_gymnasium(cg):
 
 
 def _mean_return(env, policy, episodes):
-    return float(np.mean([r for r, _ in run_episodes(env, policy, episodes, seed=0)]))
+    return float(np.mean([e.ret for e in policy_episodes(env, policy, episodes, seed=0)]))
 
 
 @pytest.mark.parametrize("name", ["aircraft_1", "cable_1", "pde_convection_diffusion_reaction"])

@@ -2,7 +2,6 @@
 its private seeding, the shipped PPO demonstrator and collection run only where the suite is installed."""
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 
@@ -10,7 +9,7 @@ import numpy as np
 import pytest
 
 from flowdpt.errors import MissingExtraError
-from flowdpt.tasks import get_task, select_tasks
+from flowdpt.tasks import get_task, policy_episodes, select_tasks
 
 
 # ------------------------------------------------------------------------------------------ without the suite
@@ -49,27 +48,15 @@ def test_missing_suite_names_the_extra(monkeypatch):
 
 
 # ------------------------------------------------------------------------------------------ with the suite
-@pytest.fixture
-def no_network(monkeypatch):
-    def refuse(*a, **k):
-        raise AssertionError("a network connection was attempted")
-    monkeypatch.setattr(socket.socket, "connect", refuse)
-    monkeypatch.setattr(socket, "create_connection", refuse)
-
-
 @pytest.fixture(scope="module")
 def ib():
     pytest.importorskip("scipy")
     return pytest.importorskip("industrial_benchmark_python.IDS")
 
 
-def _episode(env, policy, seed=None):
-    obs, _ = env.reset(seed=seed)
-    total, n, done = 0.0, 0, False
-    while not done:
-        obs, r, term, trunc, _ = env.step(policy(obs))
-        total, n, done = total + r, n + 1, term or trunc
-    return total, n
+def _episode(env, policy, seed):
+    (ep,) = policy_episodes(env, policy, 1, seed)
+    return ep.ret, ep.steps
 
 
 def test_global_rng_untouched_and_per_env_seeding(ib, no_network):

@@ -29,18 +29,10 @@ from flowdpt.tasks.domains import controlgym as cgm
 from flowdpt.tasks.domains import metaworld as mwm
 
 
-def run_episode(env, policy, seed: int | None):
-    obs, info = env.reset(seed=seed)
-    if hasattr(policy, "reset"):
-        policy.reset()
-    total, steps, done, info = 0.0, 0, False, {}
-    while not done:
-        a = policy(obs)
-        obs, r, term, trunc, info = env.step(a)
-        total += float(r)
-        steps += 1
-        done = term or trunc
-    return total, float(info.get("success", 0.0)), steps
+def run_episode(env, policy, seed: int):
+    """(return, success at any step, length) of one episode."""
+    (ep,) = T.policy_episodes(env, policy, 1, seed)
+    return ep.ret, float(ep.info.get("success", 0.0)), ep.steps
 
 
 def metaworld_scores(tasks, episodes: int) -> dict:

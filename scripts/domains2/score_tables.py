@@ -18,22 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
-from flowdpt.tasks import get_task, select_tasks
+from flowdpt.tasks import get_task, policy_episodes, select_tasks
 
 DATA = Path(__file__).resolve().parents[2] / "flowdpt" / "tasks" / "domains" / "data"
 
 
 def rollout(env, policy, seed: int) -> tuple[float, int]:
-    obs, _ = env.reset(seed=seed)
-    if hasattr(policy, "reset"):
-        policy.reset()
-    total, n, done = 0.0, 0, False
-    while not done:
-        obs, r, term, trunc, _ = env.step(policy(obs))
-        total += float(r)
-        n += 1
-        done = term or trunc
-    return total, n
+    (ep,) = policy_episodes(env, policy, 1, seed)
+    return ep.ret, ep.steps
 
 
 def random_policy(env, seed: int):

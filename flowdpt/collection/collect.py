@@ -9,6 +9,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import time
+import warnings
 import zlib
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
@@ -194,6 +195,13 @@ def collect(patterns: str, out: str | Path, cfg: CollectConfig | None = None, *,
     cfg = cfg or CollectConfig()
     load_plugins(plugins)
     tasks = select_tasks(patterns)
+    named = {p.strip() for p in patterns.split(",")}
+    # A task no install can run (Pusher-v4 needs mujoco < 3) is skipped by a glob, with a warning; naming it
+    # runs it, which raises its own error.
+    unavailable = [t for t in tasks if t.params.get("unavailable") and not named & {t.name, t.short_name}]
+    for t in unavailable:
+        warnings.warn(f"collect: skipping {t.name}: {t.params['unavailable']}", stacklevel=2)
+    tasks = [t for t in tasks if t not in unavailable]
     for t in tasks:
         if not t.runnable:
             t.make_env()  # raises the clear missing-suite error

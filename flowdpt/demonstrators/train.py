@@ -41,10 +41,10 @@ RECIPES: dict[str, Recipe] = {
     "Swimmer": Recipe("ppo", 400_000, {"gamma": 0.9999}, normalize=True),
     "Hopper": Recipe("sac", 300_000, {"learning_starts": 10_000}),
     "HalfCheetah": Recipe("sac", 200_000, {"learning_starts": 10_000}),
-    "Walker2d": Recipe("sac", 1_000_000, {"learning_starts": 10_000}),
-    "Ant": Recipe("sac", 1_000_000, {"learning_starts": 10_000}),
-    "Humanoid": Recipe("sac", 1_000_000, {"learning_starts": 10_000}),
-    "HumanoidStandup": Recipe("sac", 1_000_000, {"learning_starts": 10_000}),
+    "Walker2d": Recipe("ppo", 1_000_000, normalize=True),
+    "Ant": Recipe("ppo", 1_000_000, normalize=True),
+    "Humanoid": Recipe("ppo", 1_000_000, normalize=True),
+    "HumanoidStandup": Recipe("ppo", 1_000_000, normalize=True),
     "Pusher": Recipe("sac", 300_000, {"learning_starts": 10_000}),
 }
 

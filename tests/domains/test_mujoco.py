@@ -122,13 +122,42 @@ def test_shipped_demonstrators_beat_random(mj):
         assert total > rand, f"{env}: demonstrator {total:.1f} <= random {rand:.1f} over {n} steps"
 
 
-def test_missing_demonstrator_says_how_to_train(mj):
-    missing = [e for e in mjd.ENVS if e not in _shipped() and e != "Pusher"]
-    if not missing:
-        pytest.skip("every demonstrator is shipped")
-    task = get_task(f"mujoco/{missing[0]}-v4")
-    with pytest.raises(FlowDPTError, match="flowdpt demonstrators train --env"):
+def test_missing_demonstrator_says_how_to_train(mj, monkeypatch, tmp_path):
+    monkeypatch.setattr(mjd, "actor_resource", lambda env_id: tmp_path / f"{env_id}.npz")  # an empty weights dir
+    task = get_task("mujoco/Walker2d-v5")
+    with pytest.raises(FlowDPTError, match="flowdpt demonstrators train --env Walker2d-v4"):
         task.make_demonstrator(task.make_env(0))
+
+
+@pytest.mark.parametrize("env", ["Reacher", "InvertedDoublePendulum", "Ant", "Humanoid", "HumanoidStandup"])
+def test_v4_observation_reproduces_gymnasium_v4(mj, env):
+    e = get_task(f"mujoco/{env}-v4").make_env(3)
+    obs, _ = e.reset(seed=3)
+    for _ in range(5):
+        np.testing.assert_allclose(mjd.v4_observation(env, e.unwrapped.data), obs, rtol=0, atol=1e-12)
+        obs, *_ = e.step(e.action_space.sample())
+
+
+def test_v5_tasks_with_another_layout_use_the_v4_actor_on_the_v4_view(mj):
+    v4, v5 = get_task("mujoco/Reacher-v4"), get_task("mujoco/Reacher-v5")
+    e4, e5 = v4.make_env(0), v5.make_env(0)
+    d4, d5 = v4.make_demonstrator(e4), v5.make_demonstrator(e5)
+    assert isinstance(d5, mjd.V4View) and isinstance(d4, NumpyActor)
+    obs4, _ = e4.reset(seed=2)
+    obs5, _ = e5.reset(seed=2)
+    assert obs5.shape == (10,) and obs4.shape == (11,)
+    e5.unwrapped.set_state(e4.unwrapped.data.qpos.copy(), e4.unwrapped.data.qvel.copy())
+    np.testing.assert_allclose(d5(obs5), d4(obs4), atol=1e-6)
+
+
+def test_a_glob_skips_pusher_v4_but_naming_it_raises(mj, tmp_path):
+    from flowdpt.collection import CollectConfig, collect
+    cfg = CollectConfig(episodes=2, score_episodes=1, workers=1)
+    with pytest.warns(UserWarning, match="skipping mujoco/Pusher-v4: .*mujoco<3"):
+        rows = collect("mujoco/Pusher-v[45]", tmp_path, cfg, progress=False)
+    assert [r["task"] for r in rows] == ["mujoco/Pusher-v5"]
+    with pytest.raises(FlowDPTError, match="Pusher-v5"):
+        collect("mujoco/Pusher-v4", tmp_path, cfg, progress=False)
 
 
 def test_short_collection(mj, tmp_path):

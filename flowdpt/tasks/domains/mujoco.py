@@ -9,7 +9,8 @@ held-out physics variants.
   ``model.opt`` once after ``make`` (reset does not reload the model, so they persist). Same group as the base
   task, split ``test``. Those that change nothing for an env (``NO_OP_VARIANTS``) are left out.
 * Demonstrators are trained actors shipped as ``data/mujoco/<Env>-v4.npz`` (``flowdpt demonstrators train``);
-  variants use their base task's actor. Where none is shipped, making the demonstrator says how to train one.
+  variants use their base task's actor, and so do the v5 tasks (through the v4 view of their state where the
+  layout changed). Where none is shipped, making the demonstrator says how to train one.
 """
 from __future__ import annotations
 
@@ -89,17 +90,53 @@ def actor_resource(env_id: str) -> Any:
     return resources.files("flowdpt.tasks.domains").joinpath(f"{WEIGHTS_DIR}/{env_id}.npz")
 
 
+def v4_observation(base: str, data: Any) -> np.ndarray:
+    """The v4 observation of a simulator state. v4 and v5 share each env's model and differ only in what the
+    observation shows, so this lets a v4 actor drive the v5 tasks whose layout changed (checked by the tests
+    against gymnasium's own v4 envs)."""
+    qpos, qvel = np.asarray(data.qpos), np.asarray(data.qvel)
+    if base == "Reacher":
+        theta = qpos[:2]
+        tip_to_target = data.body("fingertip").xpos - data.body("target").xpos
+        parts = [np.cos(theta), np.sin(theta), qpos[2:], qvel[:2], tip_to_target]
+    elif base == "InvertedDoublePendulum":
+        parts = [qpos[:1], np.sin(qpos[1:]), np.cos(qpos[1:]), np.clip(qvel, -10, 10),
+                 np.clip(data.qfrc_constraint, -10, 10)]
+    elif base == "Ant":  # v4's default leaves the contact forces out
+        parts = [qpos[2:], qvel]
+    elif base in ("Humanoid", "HumanoidStandup"):
+        parts = [qpos[2:], qvel, data.cinert.flat, data.cvel.flat, data.qfrc_actuator.flat, data.cfrc_ext.flat]
+    else:
+        raise FlowDPTError(f"{base}: v4 and v5 observations already agree")
+    return np.concatenate([np.ravel(p) for p in parts]).astype(np.float64)
+
+
+class V4View:
+    """A v4 actor acting in a v5 env with another observation layout: it reads the state from the env."""
+
+    def __init__(self, actor: Any, env: gym.Env, base: str):
+        self.actor, self.env, self.base = actor, env, base
+
+    def reset(self) -> None:
+        self.actor.reset()
+
+    def __call__(self, observation: np.ndarray) -> np.ndarray:
+        return self.actor(v4_observation(self.base, self.env.unwrapped.data))
+
+
 def _make_demonstrator(task: Task, env: gym.Env):
     from ...demonstrators.actor import NumpyActor
     env_id = task.params["env_id"]
-    candidates = [env_id]
     base, version = env_id.rsplit("-v", 1)
-    if version != "4" and ENVS[base][0] == ENVS[base][1]:
-        candidates.append(f"{base}-v4")  # same observation layout: the v4 actor serves v5 as well
+    same_layout = ENVS[base][0] == ENVS[base][1]
+    candidates = [env_id] + ([f"{base}-v4"] if version != "4" else [])
     for c in candidates:
         res = actor_resource(c)
         if res.is_file():
-            return NumpyActor.load(res)
+            actor = NumpyActor.load(res)
+            if c == env_id or same_layout:
+                return actor
+            return V4View(actor, env, base)  # the v4 actor, fed the v4 view of the v5 state
     raise FlowDPTError(f"task {task.name!r}: no demonstrator is shipped for {env_id}; train one with "
                        f"`flowdpt demonstrators train --env {candidates[-1]}` and put the .npz in "
                        f"flowdpt/tasks/domains/{WEIGHTS_DIR}/")
@@ -129,7 +166,8 @@ def _tasks() -> list[Task]:
                     name=f"{DOMAIN}/{name}", domain=DOMAIN, group=group, split=split, obs_dim=obs, action_dim=act,
                     episode_length=length, reward_scale=rs, episode_sparsity=sparsity,
                     random_score=s.get("random_score"), demonstrator_score=s.get("demonstrator_score"),
-                    params={"env_id": env_id, "physics": physics},
+                    params={"env_id": env_id, "physics": physics,
+                            **({"unavailable": NOT_RUNNABLE[env_id]} if env_id in NOT_RUNNABLE else {})},
                     extra=EXTRA, aliases=(name,)))
     return out
 

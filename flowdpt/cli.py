@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from typing import Any, Sequence
 
 from .errors import FlowDPTError
@@ -55,7 +56,14 @@ def cmd_collect(a) -> int:
     cfg = CollectConfig(episodes=a.episodes, histories=a.histories, schedule=a.schedule,
                         schedule_kwargs={"p": a.power} if a.schedule == "power" else {},
                         score_episodes=a.score_episodes, seed=a.seed, workers=a.workers)
-    rows = collect(a.tasks, a.out, cfg, plugins=tuple(a.plugin or ()))
+    with warnings.catch_warnings(record=True) as caught:  # shown as one plain line each, not with source lines
+        warnings.simplefilter("always", UserWarning)
+        rows = collect(a.tasks, a.out, cfg, plugins=tuple(a.plugin or ()))
+    for w in caught:
+        if issubclass(w.category, UserWarning) and str(w.message).startswith("collect:"):
+            print(f"warning: {w.message}", file=sys.stderr)
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     done = [r for r in rows if not r["skipped"]]
     skipped = len(rows) - len(done)
     if done:

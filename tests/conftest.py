@@ -37,6 +37,14 @@ def no_network(monkeypatch):
     monkeypatch.setattr(socket, "create_connection", refuse)
 
 
+def assert_import_is_cheap(task_names: list[str], suite_modules: list[str]) -> None:
+    """In a fresh interpreter, looking tasks up must import none of ``suite_modules`` (suites load only when
+    an env is made)."""
+    code = (f"import sys; from flowdpt.tasks import get_task; [get_task(n) for n in {task_names!r}]; "
+            f"bad = [m for m in {suite_modules!r} if m in sys.modules]; assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def flowdpt_cache(tmp_path_factory):
     """Point the index cache at a temp dir for the whole session (and for CLI subprocesses)."""

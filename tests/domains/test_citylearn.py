@@ -2,7 +2,6 @@
 the LP demonstrator and collection run only where CityLearn 2.1.2 is installed (skipped otherwise)."""
 from __future__ import annotations
 
-import subprocess
 import sys
 
 import numpy as np
@@ -10,6 +9,8 @@ import pytest
 
 from flowdpt.errors import MissingExtraError
 from flowdpt.tasks import get_task, policy_episodes, select_tasks
+
+from conftest import assert_import_is_cheap
 
 
 # ------------------------------------------------------------------------------------------ without the suite
@@ -30,9 +31,7 @@ def test_catalogue_matches_reference_table():
 
 
 def test_import_is_cheap_and_suite_free():
-    code = ("import sys; from flowdpt.tasks import get_task; get_task('citylearn/2022_phase_1_task_00'); "
-            "assert 'citylearn' not in sys.modules and 'gym' not in sys.modules and 'highspy' not in sys.modules")
-    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+    assert_import_is_cheap(['citylearn/2022_phase_1_task_00'], ['citylearn', 'gym', 'highspy'])
 
 
 def test_missing_suite_names_the_install(monkeypatch):

@@ -2,7 +2,6 @@
 its private seeding, the shipped PPO demonstrator and collection run only where the suite is installed."""
 from __future__ import annotations
 
-import subprocess
 import sys
 
 import numpy as np
@@ -10,6 +9,8 @@ import pytest
 
 from flowdpt.errors import MissingExtraError
 from flowdpt.tasks import get_task, policy_episodes, select_tasks
+
+from conftest import assert_import_is_cheap
 
 
 # ------------------------------------------------------------------------------------------ without the suite
@@ -26,9 +27,7 @@ def test_catalogue_matches_reference_table():
 
 
 def test_import_is_cheap_and_suite_free():
-    code = ("import sys; from flowdpt.tasks import get_task; get_task('industrial-benchmark-40-v1'); "
-            "assert 'industrial_benchmark_python' not in sys.modules and 'stable_baselines3' not in sys.modules")
-    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+    assert_import_is_cheap(['industrial-benchmark-40-v1'], ['industrial_benchmark_python', 'stable_baselines3'])
 
 
 def test_weights_are_small_package_data():

@@ -2,7 +2,6 @@
 the demonstrator and a short collection run only where metaworld is installed."""
 from __future__ import annotations
 
-import subprocess
 import sys
 
 import numpy as np
@@ -11,6 +10,8 @@ import pytest
 from flowdpt.errors import MissingExtraError
 from flowdpt.tasks import get_task, select_tasks
 from flowdpt.tasks.domains import metaworld as mwd
+
+from conftest import assert_import_is_cheap
 
 
 # ------------------------------------------------------------------------------------------ without the suite
@@ -37,10 +38,7 @@ def test_missing_suite_raises_naming_the_extra(monkeypatch):
 
 
 def test_import_is_cheap_and_suite_free():
-    code = ("import sys; from flowdpt.tasks import get_task; get_task('reach-v2'); get_task('aircraft_1'); "
-            "bad = [m for m in ('metaworld', 'controlgym', 'mujoco') if m in sys.modules];"
-            "assert not bad, bad")
-    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+    assert_import_is_cheap(['reach-v2', 'aircraft_1'], ['metaworld', 'controlgym', 'mujoco'])
 
 
 def test_goal_tables_held_out_goals_are_unused():

@@ -8,8 +8,10 @@ from typing import Any
 
 # The one install path for every suite together (docs/domains/README.md). ControlGym and CityLearn go in with
 # --no-deps because their pins (gymnasium==0.29.1; pandas==1.3.5, scikit-learn==1.0.2) cannot be resolved beside
-# Meta-World or on Python 3.11; the `domains` extra brings what they really need at run time.
-INSTALL_ALL = "pip install 'flowdpt[domains]' && pip install --no-deps controlgym==1.0.0 citylearn==2.1.2"
+# Meta-World or on Python 3.11 (SinerGym 3.5.1, opyplus and eppy: see requirements/no-deps.txt); the `domains`
+# extra brings what they really need at run time.
+INSTALL_ALL = ("pip install 'flowdpt[domains]' && pip install --no-deps controlgym==1.0.0 citylearn==2.1.2 "
+               "sinergym==3.5.1 opyplus==2.0.7 eppy==0.6.7")
 
 
 def package_json(relpath: str) -> dict[str, Any]:

@@ -43,8 +43,8 @@ RECIPES: dict[str, Recipe] = {
     "HalfCheetah": Recipe("sac", 200_000, {"learning_starts": 10_000}),
     "Walker2d": Recipe("ppo", 1_000_000, normalize=True),
     "Ant": Recipe("ppo", 1_000_000, normalize=True),
-    "Humanoid": Recipe("ppo", 1_000_000, normalize=True),
-    "HumanoidStandup": Recipe("ppo", 1_000_000, normalize=True),
+    "Humanoid": Recipe("sac", 1_000_000, {"learning_starts": 10_000}),  # PPO stalled near 580 here
+    "HumanoidStandup": Recipe("sac", 1_000_000, {"learning_starts": 10_000}),  # PPO stalled near 91k
     "Pusher": Recipe("sac", 300_000, {"learning_starts": 10_000}),
 }
 

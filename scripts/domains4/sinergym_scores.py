@@ -29,7 +29,7 @@ STD_FLOOR = 1e-6  # a variable that never moves in the train tasks (e.g. none so
 
 
 def run(task, policy: str, episodes: int, seed: int):
-    """Returns, months, steps/s and the raw observations the policy saw."""
+    """Returns, months, steps/s, the raw observations the policy saw and the env's observation variables."""
     env = sgd.make_env(task, seed, normalise=False)
     try:
         env.action_space.seed(seed)
@@ -47,10 +47,11 @@ def run(task, policy: str, episodes: int, seed: int):
             eps += policy_episodes(env, act, 1, seed + k)
             months.append(env.month)
         dt = time.perf_counter() - t0
+        names = list(env.observation_variables)
     finally:
         env.close()
     steps = sum(e.steps for e in eps)
-    return [e.ret for e in eps], months, steps / dt, np.stack(seen)
+    return [e.ret for e in eps], months, steps / dt, np.stack(seen), names
 
 
 def main() -> None:
@@ -70,8 +71,8 @@ def main() -> None:
           f"{'steps/s':>8s}", flush=True)
     for task in tasks:
         t0 = time.perf_counter()
-        rand, months_r, sps_r, obs_r = run(task, "random", args.episodes, args.seed)
-        demo, months_d, sps_d, obs_d = run(task, "demonstrator", args.episodes, args.seed)
+        rand, months_r, sps_r, obs_r, names = run(task, "random", args.episodes, args.seed)
+        demo, months_d, sps_d, obs_d, _ = run(task, "demonstrator", args.episodes, args.seed)
         assert months_r == months_d  # same seeds, same months: the two policies face the same episodes
         ref = task.reference or {}
         b = task.params["building"]
@@ -92,10 +93,7 @@ def main() -> None:
             scores[task.name] = row
             scores_path.parent.mkdir(parents=True, exist_ok=True)
             scores_path.write_text(json.dumps(scores, indent=1, sort_keys=True) + "\n")
-        if b not in variables:
-            env = sgd.make_env(task, None, normalise=False)
-            variables[b] = env.observation_variables
-            env.close()
+        variables.setdefault(b, names)
     for b, chunks in pooled.items():
         trained = {t.name for t in tasks if t.params["building"] == b and t.split == "train"}
         every = {f"{sgd.DOMAIN}/{n}" for n in (f"{b}-{w}_{s}" for w, specs in sgd.TASK_MONTHS[b].items()

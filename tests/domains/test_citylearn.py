@@ -31,7 +31,7 @@ def test_catalogue_matches_reference_table():
 
 
 def test_import_is_cheap_and_suite_free():
-    assert_import_is_cheap(['citylearn/2022_phase_1_task_00'], ['citylearn', 'gym', 'highspy'])
+    assert_import_is_cheap(["citylearn/2022_phase_1_task_00"], ["citylearn", "gym", "highspy"])
 
 
 def test_missing_suite_names_the_install(monkeypatch):

@@ -27,7 +27,7 @@ def test_catalogue_matches_reference_table():
 
 
 def test_import_is_cheap_and_suite_free():
-    assert_import_is_cheap(['industrial-benchmark-40-v1'], ['industrial_benchmark_python', 'stable_baselines3'])
+    assert_import_is_cheap(["industrial-benchmark-40-v1"], ["industrial_benchmark_python", "stable_baselines3"])
 
 
 def test_weights_are_small_package_data():

@@ -70,7 +70,7 @@ def test_measured_scores_are_shipped_for_every_task():
 
 
 def test_import_is_cheap_and_suite_free():
-    assert_import_is_cheap(['metadrive/def_S'], ['metadrive', 'panda3d', 'pygame'])
+    assert_import_is_cheap(["metadrive/def_S"], ["metadrive", "panda3d", "pygame"])
 
 
 def test_missing_suite_names_the_install(monkeypatch):

@@ -38,7 +38,7 @@ def test_missing_suite_raises_naming_the_extra(monkeypatch):
 
 
 def test_import_is_cheap_and_suite_free():
-    assert_import_is_cheap(['reach-v2', 'aircraft_1'], ['metaworld', 'controlgym', 'mujoco'])
+    assert_import_is_cheap(["reach-v2", "aircraft_1"], ["metaworld", "controlgym", "mujoco"])
 
 
 def test_goal_tables_held_out_goals_are_unused():

@@ -7,25 +7,8 @@ import sys
 import warnings
 from typing import Any, Sequence
 
+from .console import print_table
 from .errors import FlowDPTError
-
-
-def _fmt(x: Any, nd: int = 2) -> str:
-    if x is None:
-        return "-"
-    if isinstance(x, float):
-        return f"{x:.{nd}f}" if abs(x) < 1e5 else f"{x:.3g}"
-    return str(x)
-
-
-def print_table(rows: list[dict[str, Any]], cols: Sequence[str], file=None) -> None:
-    file = file or sys.stdout
-    cells = [[_fmt(r.get(c)) for c in cols] for r in rows]
-    w = [max(len(c), *(len(row[i]) for row in cells)) if cells else len(c) for i, c in enumerate(cols)]
-    print("  ".join(c.ljust(w[i]) for i, c in enumerate(cols)), file=file)
-    print("  ".join("-" * w[i] for i in range(len(cols))), file=file)
-    for row in cells:
-        print("  ".join(v.ljust(w[i]) for i, v in enumerate(row)), file=file)
 
 
 # ------------------------------------------------------------------------------------------------ tasks
@@ -58,7 +41,7 @@ def cmd_collect(a) -> int:
                         score_episodes=a.score_episodes, seed=a.seed, workers=a.workers)
     with warnings.catch_warnings(record=True) as caught:  # shown as one plain line each, not with source lines
         warnings.simplefilter("always", UserWarning)
-        rows = collect(a.tasks, a.out, cfg, plugins=tuple(a.plugin or ()))
+        rows = collect(a.tasks, a.out, cfg, plugins=tuple(a.plugin or ()), shard=a.shard)
     for w in caught:
         if issubclass(w.category, UserWarning) and str(w.message).startswith("collect:"):
             print(f"warning: {w.message}", file=sys.stderr)
@@ -91,6 +74,13 @@ def cmd_data_check(a) -> int:
     return 0 if rep["ok"] else 1
 
 
+def cmd_data_merge(a) -> int:
+    from .data.check import merge_datasets
+    n = merge_datasets(a.out, a.sources, move=a.move)
+    print(f"merged {n} task(s) into {a.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="flowdpt", description=__doc__)
     p.add_argument("--plugin", action="append", help="import this module first (it may register task families)")
@@ -113,6 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--score-episodes", type=int, default=20)
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--workers", type=int, default=0, help="parallel processes (0: one per core)")
+    c.add_argument("--shard", help="K/N: collect only the K-th of N disjoint slices of the task list")
     c.set_defaults(fn=cmd_collect)
 
     data = sub.add_parser("data", help="dataset tools").add_subparsers(dest="sub", required=True)
@@ -121,6 +112,11 @@ def build_parser() -> argparse.ArgumentParser:
     dc.add_argument("--json", action="store_true")
     dc.add_argument("--fast", action="store_true", help="check layouts only, not every value")
     dc.set_defaults(fn=cmd_data_check)
+    dmg = data.add_parser("merge", help="merge the datasets of collection shards into one directory")
+    dmg.add_argument("out")
+    dmg.add_argument("sources", nargs="+")
+    dmg.add_argument("--move", action="store_true", help="move the task directories instead of copying them")
+    dmg.set_defaults(fn=cmd_data_merge)
 
     _add_model_commands(sub)
     return p
@@ -154,7 +150,8 @@ def _add_model_commands(sub) -> None:
     t.set_defaults(fn=cmd_train)
 
     e = sub.add_parser("eval", help="evaluate a checkpoint online or offline on real environments")
-    e.add_argument("checkpoint")
+    e.add_argument("checkpoint", help="a checkpoint or run directory, or `merge` to merge sharded results")
+    e.add_argument("dirs", nargs="*", help="with `merge`: the evaluation directories of the shards")
     e.add_argument("--tasks", default="test", help="globs, or train / test / all")
     e.add_argument("--mode", choices=["online", "offline"], default="online")
     e.add_argument("--episodes", type=int, default=10)
@@ -166,7 +163,20 @@ def _add_model_commands(sub) -> None:
     e.add_argument("--device", default="auto")
     e.add_argument("--steps", type=int, help="Heun steps (default: the checkpoint's, 32)")
     e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--workers", type=int, default=1, help="tasks evaluated in parallel processes")
+    e.add_argument("--shard", help="K/N: run only the K-th of N disjoint slices of the jobs (then `eval merge`)")
     e.set_defaults(fn=cmd_eval)
+
+    r = sub.add_parser("reproduce", help="collect -> train -> evaluate -> report for a recipe (resumable)")
+    r.add_argument("--recipe", default="cpu", help="a shipped recipe (cpu, paper, smoke) or a YAML path")
+    r.add_argument("--out", help="output directory (data/, train/, eval/, results.json, report.md)")
+    r.add_argument("--stage", action="append", choices=["collect", "train", "evaluate", "report"],
+                   help="run only this stage (repeatable); default: all four")
+    r.add_argument("--dry-run", action="store_true", help="print the plan and the expected time; run nothing")
+    r.add_argument("--workers", type=int, help="evaluation processes (default: the recipe's)")
+    r.add_argument("--shard", help="K/N: evaluate only the K-th of N slices of the jobs (a SLURM array)")
+    r.add_argument("--no-progress", action="store_true")
+    r.set_defaults(fn=cmd_reproduce)
 
     d = sub.add_parser("demo", help="the end-to-end demo: collect, train tiny, evaluate held-out tasks")
     d.add_argument("--out", default="runs/demo")
@@ -253,23 +263,73 @@ def cmd_train(a) -> int:
 
 def cmd_eval(a) -> int:
     from pathlib import Path
-    from .evaluation.evaluate import evaluate, select_checkpoint_tasks, write_results
-    from .inference import Agent
-    from .training.checkpoint import resolve_checkpoint
-    agent = Agent.load(a.checkpoint, device=a.device, seed=a.seed, steps=a.steps)
-    tasks = select_checkpoint_tasks(agent.metadata, a.tasks)
-    sizes = a.prompt_size or ([agent.context_len] if a.mode == "offline" else [])
-    records = evaluate(agent, tasks, a.mode, a.episodes, a.seeds, sizes, a.prompt_source, a.data, seed0=a.seed)
-    out = Path(a.out) if a.out else resolve_checkpoint(a.checkpoint) / f"eval-{a.mode}"
-    res = write_results(out, records, a.mode, {k: v for k, v in vars(a).items() if k != "fn"})
-    x = "episode" if a.mode == "online" else "prompt_size"
+    from .evaluation.evaluate import select_checkpoint_tasks, write_results
+    from .evaluation.jobs import EvalJob, load_records, run_jobs
+    from .shards import take_shard
+    from .training.checkpoint import read_checkpoint_info
+    if a.checkpoint == "merge" and not Path("merge").exists():
+        return cmd_eval_merge(a)
+    config, metadata, ck = read_checkpoint_info(a.checkpoint)
+    tasks = select_checkpoint_tasks(metadata, a.tasks)
+    if a.mode == "offline":
+        sizes = a.prompt_size or [int(config["model"]["context_len"])]
+        jobs = [EvalJob(t, "offline", a.episodes, a.seeds, int(k), a.prompt_source, label="own")
+                for t in tasks for k in sizes]
+    else:
+        jobs = [EvalJob(t, "online", a.episodes, a.seeds, label="online") for t in tasks]
+    out = Path(a.out) if a.out else ck / f"eval-{a.mode}"
+    mine = take_shard(jobs, a.shard, key=lambda j: j.key)
+    done = run_jobs(ck, mine, out, workers=a.workers, data=a.data, device=a.device, seed0=a.seed,
+                    plugins=tuple(a.plugin or ()))
+    print(f"{done['done']} job(s) run, {done['skipped']} already done -> {out / 'jobs'}")
+    if a.shard:
+        print(f"shard {a.shard} done; once every shard has run: flowdpt eval merge --mode {a.mode} --out OUT "
+              f"DIR [DIR ...]")
+        return 0
+    res = write_results(out, load_records(out, jobs), a.mode, {k: v for k, v in vars(a).items() if k != "fn"})
+    _print_eval(res, a.mode, out)
+    return 0
+
+
+def cmd_eval_merge(a) -> int:
+    from pathlib import Path
+    from .evaluation.evaluate import write_results
+    from .evaluation.jobs import load_records
+    from .errors import FlowDPTError
+    if not a.dirs or not a.out:
+        raise FlowDPTError("usage: flowdpt eval merge --mode MODE --out OUT DIR [DIR ...]")
+    records = [r for r in load_records(a.dirs) if r.get("mode") == a.mode]
+    if not records:
+        raise FlowDPTError(f"no {a.mode} job results under {', '.join(a.dirs)} (expected <dir>/jobs/*.json)")
+    out = Path(a.out)
+    res = write_results(out, records, a.mode, {"merged_from": a.dirs})
+    _print_eval(res, a.mode, out)
+    return 0
+
+
+def _print_eval(res, mode: str, out) -> None:
+    x = "episode" if mode == "online" else "prompt_size"
     rows = [{x: c[x], "iqm": c["iqm"], "ci_low": c["low"], "ci_high": c["high"]}
             for c in res["summary"]["overall"]["curve"]]
     print_table(rows, [x, "iqm", "ci_low", "ci_high"])
     per = [{"task": t, "mean_normalized": s["mean"]} for t, s in res["summary"]["overall"]["per_task"].items()]
     print_table(per, ["task", "mean_normalized"])
-    print(f"results: {out / 'results.json'}  plot: {out / (a.mode + '.png')}")
-    return 0
+    print(f"results: {out / 'results.json'}  plot: {out / (mode + '.png')}")
+
+
+def cmd_reproduce(a) -> int:
+    from .reproduce.recipe import Recipe
+    recipe = Recipe.load(a.recipe)
+    if a.dry_run:
+        from .reproduce.plan import plan, print_plan
+        print_plan(plan(recipe))
+        return 0
+    if not a.out:
+        from .errors import FlowDPTError
+        raise FlowDPTError("flowdpt reproduce needs --out DIR (or --dry-run)")
+    from .reproduce.pipeline import run
+    return run(recipe, a.out, a.stage, workers=a.workers, shard=a.shard, plugins=tuple(a.plugin or ()),
+               progress=not a.no_progress)
 
 
 def cmd_demo(a) -> int:

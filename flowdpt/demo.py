@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .collection import CollectConfig, collect
+from .console import print_table
 from .evaluation.evaluate import evaluate, summarize
 from .evaluation.scores import aggregate, group_records, iqm_ci, iqm_episode_range
 from .tasks import select_tasks
@@ -99,7 +100,6 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | No
     checks[f"point-goal online: episodes {episodes - 2}-{episodes} >= episode 1 + {THRESHOLDS['online_gain']}"] = \
         late.iqm >= first.iqm + THRESHOLDS["online_gain"]
 
-    from .cli import print_table
     print()
     cols = list(table[0])
     print_table(table, cols)

@@ -164,6 +164,36 @@ def test_register_family_in_process_and_duplicates(plugin_module):
                                             episode_length=8)])
 
 
+def test_reference_task_and_unregister():
+    """The public hooks suite adapters use instead of the registry's private tables."""
+    from flowdpt.tasks import registry
+    hopper = registry.reference_task("mujoco/Hopper-v4")
+    assert hopper is get_task("mujoco/Hopper-v4") and hopper.reference["reward_scale"] == 0.1
+    assert registry.reference_task("Hopper-v4") is None  # full names only: aliases are not resolved
+    assert registry.reference_task("no-such-family/x") is None  # never raises
+    # MetaWorld took the authors' v2 rows over under v3 names: the old row is gone, its name an alias
+    assert registry.reference_task("metaworld/reach-v2") is None
+    assert get_task("metaworld/reach-v2") is get_task("reach-v2") is registry.reference_task("metaworld/reach-v3")
+    assert get_task("metaworld/reach-v3").reference is not None
+
+    rows = [dict(name=f"u{i}", group="g", split="train", obs_dim=1, action_dim=1, episode_length=2,
+                 aliases=(f"tiny-unreg-u{i}",)) for i in range(2)]
+    u0, u1 = register_family("tiny-unreg", rows)
+    assert registry.unregister(["tiny-unreg/u0"]) == [u0]
+    assert registry.reference_task("tiny-unreg/u0") is None and families()["tiny-unreg"] == ["tiny-unreg/u1"]
+    for gone in ("tiny-unreg/u0", "tiny-unreg-u0"):  # the name and the aliases that led to it
+        with pytest.raises(UnknownTaskError):
+            get_task(gone)
+    with pytest.raises(UnknownTaskError, match=r"cannot unregister 'tiny-unreg/nope'.*full name"):
+        registry.unregister(["tiny-unreg/u1", "tiny-unreg/nope"])
+    assert get_task("tiny-unreg-u1") is u1  # a failed unregister removes nothing
+    with pytest.raises(UnknownTaskError, match="aliases are not accepted"):
+        registry.unregister(["tiny-unreg-u1"])
+    assert registry.unregister(["tiny-unreg/u1"]) == [u1] and families()["tiny-unreg"] == []
+    assert register_family("tiny-unreg", rows[:1])[0].name == "tiny-unreg/u0"  # the name is free again
+    registry.unregister(["tiny-unreg/u0"])
+
+
 def test_plugin_family_collects_through_the_cli(plugin_module, run_cli, tmp_path):
     d, mod = plugin_module
     out = tmp_path / "ds"

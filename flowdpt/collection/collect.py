@@ -22,6 +22,7 @@ from tqdm.auto import tqdm
 from .. import __version__
 from ..data.format import history_files, metadata_path, read_layout, write_history, write_json_atomic
 from ..errors import FlowDPTError
+from ..shards import take_shard
 from ..tasks import Task, get_task, load_plugins, policy_episodes, select_tasks
 from .schedules import make_schedule
 
@@ -190,8 +191,9 @@ def collect_task(task_name: str, out: str, cfg: CollectConfig, plugins: tuple[st
 
 
 def collect(patterns: str, out: str | Path, cfg: CollectConfig | None = None, *, plugins: tuple[str, ...] = (),
-            progress: bool = True) -> list[dict[str, Any]]:
-    """Collect every task matching ``patterns`` into ``out``, in parallel, skipping complete tasks."""
+            progress: bool = True, shard: str | None = None) -> list[dict[str, Any]]:
+    """Collect every task matching ``patterns`` into ``out``, in parallel, skipping complete tasks.
+    ``shard="K/N"`` keeps the K-th of N disjoint slices of the task list (one SLURM array job each)."""
     cfg = cfg or CollectConfig()
     load_plugins(plugins)
     tasks = select_tasks(patterns)
@@ -201,7 +203,7 @@ def collect(patterns: str, out: str | Path, cfg: CollectConfig | None = None, *,
     unavailable = [t for t in tasks if t.params.get("unavailable") and not named & {t.name, t.short_name}]
     for t in unavailable:
         warnings.warn(f"collect: skipping {t.name}: {t.params['unavailable']}", stacklevel=2)
-    tasks = [t for t in tasks if t not in unavailable]
+    tasks = take_shard([t for t in tasks if t not in unavailable], shard, key=lambda t: t.name)
     for t in tasks:
         if not t.runnable:
             t.make_env()  # raises the clear missing-suite error

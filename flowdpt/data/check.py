@@ -68,3 +68,37 @@ def check_dataset(root: str | Path, deep: bool = True) -> dict[str, Any]:
         transitions += td.transitions
     return {"ok": not errors, "root": str(root), "tasks": len(tasks), "groups": len(groups), "files": files,
             "episodes": episodes, "transitions": transitions, "errors": errors, "per_task": tasks}
+
+
+def merge_datasets(out: str | Path, sources: list[str | Path], move: bool = False) -> int:
+    """Gather the complete task directories of several collection shards under ``out`` (same relative
+    paths). A task found complete in two places is an error unless the copies hold the same files."""
+    import json
+    import shutil
+    out = Path(out)
+    merged = 0
+    for src in map(Path, sources):
+        if not src.is_dir():
+            raise DatasetError(f"{src}: no such dataset directory")
+        for d in find_task_dirs(src):
+            mp = metadata_path(d)
+            meta = json.loads(mp.read_text()) if mp.exists() else {}
+            if not meta.get("complete"):
+                raise DatasetError(f"{d}: not a complete task (its collection did not finish); rerun that shard's "
+                                   f"`flowdpt collect` first")
+            dest = out / d.relative_to(src)
+            if dest.exists():
+                old = json.loads(metadata_path(dest).read_text()) if metadata_path(dest).exists() else {}
+                if old.get("files") == meta.get("files"):
+                    continue
+                raise DatasetError(f"{dest} exists and differs from {d}: two shards collected the same task")
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            tmp = dest.with_name(dest.name + ".merging")
+            shutil.rmtree(tmp, ignore_errors=True)
+            if move:
+                shutil.move(str(d), str(tmp))
+            else:
+                shutil.copytree(d, tmp)
+            tmp.rename(dest)
+            merged += 1
+    return merged

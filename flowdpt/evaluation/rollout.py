@@ -13,33 +13,93 @@ from ..tasks import Task
 from .scores import normalize
 
 
-def run_episodes(agent, task: Task, episodes: int, seeds: int, prompt=None, seed0: int = 0,
-                 on_step: Callable[[], None] | None = None) -> np.ndarray:
-    """Returns raw returns of shape (seeds, episodes). Env i is seeded with seed0 + i."""
-    envs = [task.make_env(seed0 + i) for i in range(seeds)]
-    agent.reset(task.name, prompt=prompt, num_envs=seeds, seeds=[seed0 * 7919 + i for i in range(seeds)])
-    obs = np.stack([np.asarray(e.reset(seed=seed0 + i)[0], np.float32) for i, e in enumerate(envs)])
-    returns = np.zeros((seeds, episodes))
-    ep = np.zeros(seeds, int)
-    while (ep < episodes).any():
-        active = ep < episodes
-        acts = agent.act(obs, active=active)
-        rews = np.zeros(seeds, np.float32)
-        dones = np.zeros(seeds, bool)
+def _make_task_env(task_name: str, seed: int, plugins: tuple[str, ...] = ()):
+    """Module-level (picklable) env factory for subprocess environments."""
+    from ..tasks import get_task, load_plugins
+    load_plugins(plugins)
+    return get_task(task_name).make_env(seed)
+
+
+class _ProcessEnvs:
+    """Each seed's environment in its own process (gymnasium's AsyncVectorEnv, same-step autoreset), for
+    suites that allow one simulator per process (MetaDrive). Finished envs are stepped with a mid-box
+    action and ignored, since a vector env steps all of its members together."""
+
+    def __init__(self, task: Task, seeds: list[int], plugins: tuple[str, ...]):
+        import gymnasium as gym
+        from functools import partial
+        fns = [partial(_make_task_env, task.name, s, plugins) for s in seeds]
+        self.vec = gym.vector.AsyncVectorEnv(fns, context="spawn", shared_memory=False,
+                                             autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        space = self.vec.single_action_space
+        self.idle = ((np.asarray(space.low) + np.asarray(space.high)) / 2).astype(np.float32)
+        self.seeds = seeds
+
+    def reset(self) -> np.ndarray:
+        return np.asarray(self.vec.reset(seed=self.seeds)[0], np.float32)
+
+    def step(self, acts: np.ndarray, active: np.ndarray, again: np.ndarray):
+        acts = np.where(active[:, None], np.nan_to_num(acts), self.idle[None]).astype(np.float32)
+        obs, r, term, trunc, _ = self.vec.step(acts)
+        return np.asarray(obs, np.float32), np.asarray(r, np.float32), np.asarray(term | trunc, bool)
+
+    def close(self) -> None:
+        self.vec.close()
+
+
+class _LocalEnvs:
+    """The seeds' environments in this process, stepped one after another (no IPC cost)."""
+
+    def __init__(self, task: Task, seeds: list[int]):
+        self.envs, self.seeds = [task.make_env(s) for s in seeds], seeds
+
+    def reset(self) -> np.ndarray:
+        return np.stack([np.asarray(e.reset(seed=s)[0], np.float32) for e, s in zip(self.envs, self.seeds)])
+
+    def step(self, acts: np.ndarray, active: np.ndarray, again: np.ndarray):
+        """``again``: envs to reset when their episode ends (not after their last one: a reset can cost
+        seconds, e.g. EnergyPlus)."""
+        n = len(self.envs)
+        obs = np.zeros((n, self.envs[0].observation_space.shape[0]), np.float32)
+        rews, dones = np.zeros(n, np.float32), np.zeros(n, bool)
         for i in np.flatnonzero(active):
-            o, r, term, trunc, _ = envs[i].step(acts[i])
+            o, r, term, trunc, _ = self.envs[i].step(acts[i])
             rews[i], dones[i] = r, term or trunc
-            returns[i, ep[i]] += r
-            obs[i] = o
-        agent.observe(rews, dones)
-        for i in np.flatnonzero(dones):
-            ep[i] += 1
-            if ep[i] < episodes:
-                obs[i] = envs[i].reset()[0]
-        if on_step:
-            on_step()
-    for e in envs:
-        e.close()
+            obs[i] = self.envs[i].reset()[0] if dones[i] and again[i] else o
+        return obs, rews, dones
+
+    def close(self) -> None:
+        for e in self.envs:
+            e.close()
+
+
+def run_episodes(agent, task: Task, episodes: int, seeds: int, prompt=None, seed0: int = 0,
+                 on_step: Callable[[], None] | None = None, processes: bool | None = None,
+                 plugins: tuple[str, ...] = ()) -> np.ndarray:
+    """Returns raw returns of shape (seeds, episodes). Env i is seeded with seed0 + i. ``processes``: run each
+    env in a worker process (None: where the task's suite allows one simulator per process only)."""
+    if processes is None:
+        processes = bool(task.params.get("env_per_process"))
+    env_seeds = [seed0 + i for i in range(seeds)]
+    envs = _ProcessEnvs(task, env_seeds, plugins) if processes else _LocalEnvs(task, env_seeds)
+    try:
+        agent.reset(task.name, prompt=prompt, num_envs=seeds, seeds=[seed0 * 7919 + i for i in range(seeds)])
+        obs = envs.reset()
+        returns = np.zeros((seeds, episodes))
+        ep = np.zeros(seeds, int)
+        while (ep < episodes).any():
+            active = ep < episodes
+            acts = agent.act(obs, active=active)
+            new_obs, rews, dones = envs.step(acts, active, ep < episodes - 1)
+            dones &= active
+            returns[active, ep[active]] += rews[active]
+            obs[active] = new_obs[active]
+            agent.observe(np.where(active, rews, 0.0), dones)
+            ep += dones
+            if on_step:
+                on_step()
+    finally:
+        envs.close()
     return returns
 
 

@@ -47,6 +47,42 @@ def register_family(name: str, tasks: Iterable[Task | Mapping[str, Any]], make_e
     return _register(name, tasks, make_env, make_demonstrator, extra=extra, replace=replace)
 
 
+def reference_task(name: str) -> Task | None:
+    """The task registered under the full name ``name`` right now, or ``None``; never raises.
+
+    Until a suite adapter replaces it this is the authors'-table row, so an adapter building its own rows
+    calls this to carry the authors' values (``reward_scale``, ``episode_sparsity``, ``.reference``) over.
+    Unlike :func:`get_task` it resolves no aliases and suggests nothing: an adapter must tell "no such row
+    yet" from "a row of that name exists" without a try/except around a lookup error.
+    """
+    _ensure_loaded()
+    return _TASKS.get(name)
+
+
+def unregister(names: Iterable[str]) -> list[Task]:
+    """Remove the tasks with these full names (their family entries and the aliases that lead to them) and
+    return them, in the order given.
+
+    ``register_family(replace=True)`` replaces rows of the *same* name only; an adapter whose tasks take
+    over rows under a *new* name (MetaWorld's ``<c>-v3`` tasks keep the authors' ``metaworld/<c>-v2`` rows'
+    names as aliases) removes the old rows with this first, then registers. An unknown name is an error
+    naming it, and then nothing is removed. A family left with no tasks stays in :func:`families`, empty.
+    """
+    _ensure_loaded()
+    names = list(dict.fromkeys(names))
+    missing = [n for n in names if n not in _TASKS]
+    if missing:
+        raise UnknownTaskError(f"cannot unregister {', '.join(repr(n) for n in missing)}: no task is registered "
+                               f"under that full name (aliases are not accepted)")
+    removed = [_TASKS.pop(n) for n in names]
+    gone = set(names)
+    for alias in [a for a, target in _ALIASES.items() if target in gone]:
+        del _ALIASES[alias]
+    for family, members in _FAMILIES.items():  # a family left empty keeps its key (and place) for a re-register
+        _FAMILIES[family] = [n for n in members if n not in gone]
+    return removed
+
+
 def _register(name, tasks, make_env, make_demonstrator, *, extra=None, replace=False) -> list[Task]:
     if "/" in name or not name:
         raise FlowDPTError(f"family name {name!r} must be non-empty and contain no '/'")

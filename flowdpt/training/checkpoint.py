@@ -64,6 +64,12 @@ def resolve_checkpoint(path: str | Path) -> Path:
                        f"checkpoints/latest)")
 
 
+def read_checkpoint_info(path: str | Path) -> tuple[dict, dict, Path]:
+    """(config, metadata, dir) without loading the weights: enough to plan an evaluation."""
+    ck = resolve_checkpoint(path)
+    return json.loads((ck / CONFIG_FILE).read_text()), json.loads((ck / META_FILE).read_text()), ck
+
+
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[FlowDPT, dict, dict, Path]:
     """Rebuild the model from config.json and load the weights. Returns (model, config, metadata, dir)."""
     ck = resolve_checkpoint(path)

@@ -1,5 +1,5 @@
 """The Industrial Benchmark demonstrator at inference: a small tanh MLP (exported from a Stable-Baselines3
-PPO policy by ``scripts/domains2/train_ib.py``) evaluated in numpy, so flowdpt needs no SB3 to run it."""
+PPO policy by ``scripts/train_ib_demonstrator.py``) evaluated in numpy, so flowdpt needs no SB3 to run it."""
 from __future__ import annotations
 
 from importlib import resources
@@ -34,4 +34,4 @@ class MLPPolicy(NumpyActor):
             return super().load(src)
         except FlowDPTError as e:
             raise FlowDPTError(f"the Industrial Benchmark demonstrator weights are missing ({src}); "
-                               f"retrain them with `python scripts/domains2/train_ib.py`") from e
+                               f"retrain them with `python scripts/train_ib_demonstrator.py`") from e

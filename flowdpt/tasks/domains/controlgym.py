@@ -333,7 +333,7 @@ def _tasks() -> tuple[list[Task], list[Task]]:
         if name in EXCLUDED:
             continue
         s = scores.get(f"{DOMAIN}/{name}", {})
-        old = registry._TASKS.get(f"{DOMAIN}/{name}")
+        old = registry.reference_task(f"{DOMAIN}/{name}")
         ref = (old.reference if old is not None else None) or {}
         base = Task(name=f"{DOMAIN}/{name}", domain=DOMAIN, group=group_of(obs, act), split=split,
                     obs_dim=obs, action_dim=act, episode_length=length,
@@ -359,10 +359,10 @@ def _tasks() -> tuple[list[Task], list[Task]]:
 
 
 def _register_all() -> None:
-    registry._ensure_loaded()  # the authors' rows must exist: their reward_scale is kept
-    main, perturbed = _tasks()
-    registry._register(DOMAIN, main, _make_env, _make_demonstrator, extra=EXTRA, replace=True)
-    registry._register(PERTURBED_DOMAIN, perturbed, _make_env, _make_demonstrator, extra=EXTRA, replace=True)
+    main, perturbed = _tasks()  # reference_task loads the authors' rows first: their reward_scale is kept
+    registry.register_family(DOMAIN, main, _make_env, _make_demonstrator, extra=EXTRA, replace=True)
+    registry.register_family(PERTURBED_DOMAIN, perturbed, _make_env, _make_demonstrator, extra=EXTRA,
+                             replace=True)
 
 
 _register_all()

@@ -6,7 +6,7 @@ As the authors' tasks: ``industrial-benchmark-{p}-v1``, 250-step episodes, 6-dim
 each instance privately and never touches numpy's global RNG.
 
 The demonstrator is one setpoint-conditioned PPO policy (Stable-Baselines3, trained by
-``scripts/domains2/train_ib.py``), shipped as a small numpy MLP (``data/ib/ppo_policy.npz``) that reads
+``scripts/train_ib_demonstrator.py``), shipped as a small numpy MLP (``data/ib/ppo_policy.npz``) that reads
 the simulator's true state, so running it needs neither SB3 nor torch.
 
 Needs ``industrial-benchmark-python`` and scipy (``pip install 'flowdpt[ib]'``); imported only inside the

@@ -50,7 +50,7 @@ SCORES_FILE = "data/metadrive/scores.json"
 
 # task -> (block string, map seed, accident_prob, demonstrator). The authors' def_S / cones_S have no map seed
 # (their map followed the episode seed); we fix scenario 0. cones_C_520 really has 4 curve blocks (the authors'
-# config), unlike def_C_520. Demonstrators: chosen by measurement (scripts/domains4/metadrive_scores.py): the
+# config), unlike def_C_520. Demonstrators: chosen by measurement (scripts/score_tables/metadrive_scores.py): the
 # roundabouts use "route" because the stock expert leaves the road from spawn lane 2 there and IDM from every lane.
 TASKS: dict[str, tuple[str, int, float, str]] = {
     "def_S": ("SSSSSS", 0, 0.0, "expert"),
@@ -350,7 +350,7 @@ def _tasks() -> list[Task]:
     scores = measured_scores()
     out = []
     for name, (blocks, map_seed, acc, demo) in TASKS.items():
-        ref = registry._TASKS.get(f"{DOMAIN}/{name}")
+        ref = registry.reference_task(f"{DOMAIN}/{name}")
         s = scores.get(f"{DOMAIN}/{name}", {})
         out.append(Task(
             name=f"{DOMAIN}/{name}", domain=DOMAIN, group=GROUP, split="test" if name in TEST_TASKS else "train",
@@ -360,7 +360,8 @@ def _tasks() -> list[Task]:
             params={"blocks": blocks, "map_seed": map_seed, "accident_prob": acc, "lane_num": LANE_NUM,
                     "traffic_density": 0.0, "horizon": EPISODE_LENGTH, "lidar": dict(LIDAR),
                     "obs_correction": list(CORRECTED), "demonstrator": demo,
-                    "demonstrator_why": DEMONSTRATOR_WHY[demo]},
+                    "demonstrator_why": DEMONSTRATOR_WHY[demo],
+                    "env_per_process": True},
             extra=EXTRA, aliases=(name,)))
     return out
 
@@ -377,8 +378,8 @@ def _make_demonstrator(task: Task, env: gym.Env):
 
 
 def _register_all() -> None:
-    registry._ensure_loaded()  # the authors' rows first, so their reference values carry over
-    registry._register(DOMAIN, _tasks(), _make_env, _make_demonstrator, extra=EXTRA, replace=True)
+    tasks = _tasks()  # reference_task loads the authors' rows first, so their reference values carry over
+    registry.register_family(DOMAIN, tasks, _make_env, _make_demonstrator, extra=EXTRA, replace=True)
 
 
 _register_all()

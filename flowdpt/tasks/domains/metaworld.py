@@ -267,7 +267,8 @@ def _make_demonstrator(task: Task, env: gym.Env) -> MetaWorldExpert:
 # ---------------------------------------------------------------------------------------------- catalog
 
 def measured_scores() -> dict[str, dict[str, Any]]:
-    """Scores measured by ``scripts/domains1/score_tables.py --write`` (package data), keyed by task name."""
+    """Scores measured by ``scripts/score_tables/metaworld_controlgym_scores.py --write`` (package data), keyed by
+    task name."""
     return package_json(SCORES_FILE).get("tasks", {})
 
 
@@ -298,22 +299,17 @@ def _tasks() -> tuple[list[Task], list[Task]]:
 
 
 def _supersede(tasks: list[Task]) -> list[Task]:
-    """Drop registered rows whose full name is now an alias of a new task (the authors' ``metaworld/<c>-v2``
-    rows), carrying their ``reference`` over.
-
-    Work-around: ``registry._register(replace=True)`` only replaces rows of the *same* name; see the report
-    for the registry change that would make this unnecessary.
+    """Unregister the rows whose full name is now an alias of a new task (the authors' ``metaworld/<c>-v2``
+    rows), carrying their ``reference`` over: ``register_family(replace=True)`` only replaces rows of the
+    *same* name.
     """
     out = []
     for t in tasks:
         for a in t.aliases:
-            old = registry._TASKS.get(a)
+            old = registry.reference_task(a)
             if old is None or old.name == t.name:
                 continue
-            del registry._TASKS[a]
-            fam = registry._FAMILIES.get(old.domain)
-            if fam is not None and a in fam:
-                fam.remove(a)
+            registry.unregister([a])
             if t.reference is None and old.reference is not None:
                 t = t.replace(reference=old.reference)
         out.append(t)
@@ -321,10 +317,10 @@ def _supersede(tasks: list[Task]) -> list[Task]:
 
 
 def _register_all() -> None:
-    registry._ensure_loaded()  # the authors' rows must exist before they are taken over
     main, ml1 = _tasks()
-    registry._register(DOMAIN, _supersede(main), _make_env, _make_demonstrator, extra=EXTRA, replace=True)
-    registry._register(ML1_DOMAIN, ml1, _make_env, _make_demonstrator, extra=EXTRA, replace=True)
+    main = _supersede(main)  # reference_task loads the authors' rows first, so they exist to be taken over
+    registry.register_family(DOMAIN, main, _make_env, _make_demonstrator, extra=EXTRA, replace=True)
+    registry.register_family(ML1_DOMAIN, ml1, _make_env, _make_demonstrator, extra=EXTRA, replace=True)
 
 
 _register_all()

@@ -150,7 +150,7 @@ def _tasks() -> list[Task]:
     scores = measured_scores()
     out = []
     for env, (obs4, obs5, act, length) in ENVS.items():
-        ref = registry._TASKS.get(f"{DOMAIN}/{env}-v4")
+        ref = registry.reference_task(f"{DOMAIN}/{env}-v4")
         rs = ref.reward_scale if ref else 0.1
         sparsity = ref.episode_sparsity if ref else 5.0
         for version, obs in (("4", obs4), ("5", obs5)):
@@ -173,8 +173,8 @@ def _tasks() -> list[Task]:
 
 
 def _register_all() -> None:
-    registry._ensure_loaded()  # the authors' rows first, so their reference values carry over
-    registry._register(DOMAIN, _tasks(), _make_env, _make_demonstrator, extra=EXTRA, replace=True)
+    tasks = _tasks()  # reference_task loads the authors' rows first, so their reference values carry over
+    registry.register_family(DOMAIN, tasks, _make_env, _make_demonstrator, extra=EXTRA, replace=True)
 
 
 _register_all()

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Collect CND histories for issue-5 tasks, validate every file, print first- vs last-tenth returns.
 
-    OMP_NUM_THREADS=1 nice -n 19 python scripts/domains2/collect_check.py \
+    OMP_NUM_THREADS=1 nice -n 19 python scripts/check_collection.py \
         --tasks 'industrial_benchmark/*' --episodes 30 --score-episodes 5 --out /tmp/ib_data
 """
 from __future__ import annotations

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """MuJoCo acceptance table: each task's random and demonstrator returns beside the authors' scores.
 
-    OMP_NUM_THREADS=1 python scripts/domains3/score_tables.py [--tasks 'mujoco/*'] [--episodes 10] [--write]
+    OMP_NUM_THREADS=1 python scripts/score_tables/mujoco_scores.py [--tasks 'mujoco/*'] [--episodes 10] [--write]
 
 Random = uniform actions in the action box; demonstrator = the shipped actor (``data/mujoco/<Env>-v4.npz``),
 deterministic. ``norm`` = (demonstrator - reference random) / (reference expert - reference random), the issue's

@@ -2,8 +2,9 @@
 """MetaDrive acceptance table: random and demonstrator returns per task, the demonstrator's arrive_dest rate, and
 the authors' random / expert scores beside them.
 
-    OMP_NUM_THREADS=1 python scripts/domains4/metadrive_scores.py [--tasks 'metadrive/*'] [--episodes 10] [--write]
-    OMP_NUM_THREADS=1 python scripts/domains4/metadrive_scores.py --demonstrator idm   # try the other policy
+    OMP_NUM_THREADS=1 python scripts/score_tables/metadrive_scores.py [--tasks 'metadrive/*'] [--episodes 10] \
+        [--write]
+    OMP_NUM_THREADS=1 python scripts/score_tables/metadrive_scores.py --demonstrator idm   # try the other policy
 
 Random = uniform actions in [-1, 1]^2; demonstrator = the task's ``params["demonstrator"]`` (PPO ``expert`` or
 ``idm``) unless --demonstrator names one. The acceptance: the demonstrator arrives in >= 90 % of the episodes on

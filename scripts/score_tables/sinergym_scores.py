@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """SinerGym: each task's random and demonstrator (RBC) returns beside the authors', and the fixed obs normalisation.
 
-    OMP_NUM_THREADS=1 python scripts/domains4/sinergym_scores.py [--tasks 'sinergym/*'] [--episodes 4] [--write]
+    OMP_NUM_THREADS=1 python scripts/score_tables/sinergym_scores.py [--tasks 'sinergym/*'] [--episodes 4] [--write]
 
 Per task, ``--episodes`` episodes of each policy, reset with seeds seed, seed+1, ... (each episode is one month
 drawn from the task's list by that seed): random = uniform actions in our [-1, 1] box, demonstrator = SinerGym's

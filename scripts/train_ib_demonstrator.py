@@ -5,7 +5,7 @@ over all 21 setpoints, then export its MLP to ``flowdpt/tasks/domains/data/ib/pp
 The policy reads privileged simulator state (``policy_features``: hidden fatigue, goldstone state, the
 operational-cost buffer), which a DPT demonstrator may do. Retrain the shipped weights with:
 
-    OMP_NUM_THREADS=1 nice -n 19 python scripts/domains2/train_ib.py --steps 1000000 --seed 0
+    OMP_NUM_THREADS=1 nice -n 19 python scripts/train_ib_demonstrator.py --steps 1000000 --seed 0
 
 Needs: industrial-benchmark-python, scipy, stable-baselines3 (``pip install 'flowdpt[ib,train]'``).
 """
@@ -23,7 +23,7 @@ from flowdpt.tasks.domains._ib_env import POLICY_FEATURES, IndustrialBenchmarkEn
 from flowdpt.tasks.domains._ib_policy import MLPPolicy
 
 SETPOINTS = list(range(0, 101, 5))
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = REPO / "flowdpt" / "tasks" / "domains" / "data" / "ib"
 
 
@@ -159,7 +159,7 @@ def main() -> None:
     cb._eval()
     if args.save_sb3:
         model.save(args.save_sb3)
-    summary = {"command": f"python scripts/domains2/train_ib.py --steps {args.steps} --seed {args.seed}",
+    summary = {"command": f"python scripts/train_ib_demonstrator.py --steps {args.steps} --seed {args.seed}",
                "budget_steps": args.steps, "best_steps": best.get("steps"), "best_worst_ratio": best["ratio"],
                "minutes": (time.time() - t0) / 60, "evaluations": log}
     (args.out / "train_log.json").write_text(json.dumps(summary, indent=1))

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Acceptance tables for issue 5: demonstrator vs random vs the authors' scores, per task.
 
-    OMP_NUM_THREADS=1 nice -n 19 python scripts/domains2/score_tables.py --domain all --write-scores
+    OMP_NUM_THREADS=1 nice -n 19 python scripts/score_tables/citylearn_ib_scores.py --domain all --write-scores
 
 CityLearn: the LP demonstrator's return must reach the reference expert_score on >= 80 % of the 24 tasks
 and beat random on all. Industrial Benchmark: the shipped PPO demonstrator must stay within 5 % of the

@@ -1,7 +1,7 @@
 """Measure and print the Meta-World and ControlGym acceptance tables; optionally store the scores as package data.
 
-    python scripts/domains1/score_tables.py [--domain metaworld|controlgym|all] [--episodes 10]
-                                            [--cg-episodes 20] [--ml1] [--perturbed N] [--write]
+    python scripts/score_tables/metaworld_controlgym_scores.py \
+        [--domain metaworld|controlgym|all] [--episodes 10] [--cg-episodes 20] [--ml1] [--perturbed N] [--write]
 
 Meta-World: for each of the 50 classes, ``--episodes`` episodes of 100 steps, episode k on goal k of the class's
 ML45 goal table (a fresh env per goal; the goal is hidden in the agent's observation, the demonstrator is shown

@@ -1,7 +1,7 @@
 """Build the Meta-World goal tables (ML45(seed=0) goals; ML1(<class>, seed=0) held-out goals) with the installed
 metaworld and write them as package data, flowdpt/tasks/domains/metaworld_goals.json.
 
-    python scripts/domains1/build_metaworld_goals.py [--out PATH]
+    python scripts/build_metaworld_goals.py [--out PATH]
 
 Without the package-data file, flowdpt builds the same tables on first use (about 90 s) and caches them under
 ~/.cache/flowdpt/metaworld-<version>/.

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Does a short PPO run beat the RBC demonstrator on one SinerGym task? (decides whether to train PPO experts)
 
-    OMP_NUM_THREADS=1 python scripts/domains4/sinergym_ppo_probe.py [--task sinergym/5zone-hot_sep] [--steps 40000]
+    OMP_NUM_THREADS=1 python scripts/sinergym_ppo_probe.py [--task sinergym/5zone-hot_sep] [--steps 40000]
 
 Trains Stable-Baselines3 PPO (default hyper-parameters, MlpPolicy) on our env (fixed normalisation, [-1, 1]
 actions) for ``--steps`` steps, then runs ``--eval`` deterministic episodes of PPO, the RBC and random actions

@@ -1,0 +1,32 @@
+# The whole system on this 2-core CPU in at most 2 hours: all seven installed suites, one tiny model,
+# held-out tasks of every suite. Budgets were measured on this machine (docs/REPRODUCE.md has the runs).
+name: cpu
+description: seven suites, tiny model, collect + train + evaluate + report in <= 2 h on 2 CPU cores
+suites:
+  industrial_benchmark: {train_episodes: 30, test_episodes: 4, score_episodes: 5, eval_seeds: 3,
+                         online_episodes: 3, eval_train_tasks: 8, collect_steps_per_s: 8000, eval_steps_per_s: 80}
+  controlgym: {train_episodes: 40, test_episodes: 4, score_episodes: 5, eval_seeds: 3, online_episodes: 3,
+               collect_steps_per_s: 15000, eval_steps_per_s: 80}
+  mujoco: {train_episodes: 24, test_episodes: 3, score_episodes: 5, eval_seeds: 3, online_episodes: 2,
+           eval_train_tasks: 11, eval_test_tasks: 12, collect_steps_per_s: 6000, eval_steps_per_s: 80}
+  metaworld: {tasks: "metaworld/*,metaworld-ml1/*", train_episodes: 50, test_episodes: 3, score_episodes: 5,
+              eval_seeds: 3, online_episodes: 3, eval_train_tasks: 15, eval_test_tasks: 15,
+              collect_steps_per_s: 2000, eval_steps_per_s: 80}
+  citylearn: {train_episodes: 8, test_episodes: 2, score_episodes: 2, eval_seeds: 2, online_episodes: 2,
+              eval_train_tasks: 6, collect_steps_per_s: 400, eval_steps_per_s: 70}
+  metadrive: {train_episodes: 8, test_episodes: 2, score_episodes: 2, eval_seeds: 2, online_episodes: 2,
+              eval_train_tasks: 6, collect_steps_per_s: 300, eval_steps_per_s: 60}
+  sinergym: {train_episodes: 3, test_episodes: 1, score_episodes: 1, eval_seeds: 2, online_episodes: 2,
+             eval_train_tasks: 4, eval_test_tasks: 6, online_test: false, collect_steps_per_s: 900,
+             eval_steps_per_s: 70}
+collect: {workers: 2}
+train:
+  model: {n_layers: 4, n_heads: 4, d_model: 128, d_ff: 512, obs_emb: 63, act_emb: 63, rew_emb: 2, context_len: 128}
+  data: {weights: domain, obs_norm: group}
+  optim: {lr: 1.5e-3, weight_decay: 0.01, warmup_ratio: 0.05, min_lr_ratio: 0.05}
+  batch_size: 32
+  steps: 7000
+  save_every: 500
+  log_every: 50
+eval: {workers: 2}
+expect: {train_step_s: 0.375}

@@ -1,0 +1,198 @@
+"""The reproduction report: per suite and split, online (first and last episode) and offline IQM with 95 %
+stratified-bootstrap CIs, the context gain, the paper's numbers beside ours, and the figures.
+
+Everything is computed from ``results.json`` alone, so ``--stage report`` rebuilds it without rerunning.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from .scores import IQMResult, aggregate, iqm_ci
+
+# Vintix II on held-out tasks (the paper's appendix table "Vintix vs Vintix II", online / offline IQM)
+PAPER_TEST = {"citylearn": (0.78, 0.78), "controlgym": (0.99, 1.00), "industrial_benchmark": (0.98, 0.96),
+              "metaworld": (0.14, 0.69), "metadrive": (1.02, 1.02), "mujoco": (1.00, 1.00),
+              "sinergym": (0.86, 0.92)}
+# training tasks: the paper's single-vs-multi-domain table (multi-domain model, online / offline)
+PAPER_TRAIN = {"industrial_benchmark": (0.99, 1.02), "metaworld": (0.85, 1.00), "sinergym": (1.00, 0.99)}
+# Meta-World ML1 held-out goals, online (paper section 5)
+PAPER_ML1_ONLINE = 0.85
+
+
+def _runs(records: Sequence[Mapping[str, Any]]) -> np.ndarray:
+    """(seeds, tasks) matrix of each (task, seed)'s mean normalised score over its episodes."""
+    tasks, seeds = sorted({r["task"] for r in records}), sorted({r["seed"] for r in records})
+    acc: dict[tuple[str, int], list[float]] = {}
+    for r in records:
+        acc.setdefault((r["task"], r["seed"]), []).append(float(r["normalized"]))
+    m = np.full((len(seeds), len(tasks)), np.nan)
+    for (t, s), v in acc.items():
+        m[seeds.index(s), tasks.index(t)] = np.mean(v)
+    return m
+
+
+def _iqm(records: Sequence[Mapping[str, Any]], seed: int = 0) -> IQMResult | None:
+    return iqm_ci(_runs(records), seed=seed) if records else None
+
+
+def _task_means(records: Sequence[Mapping[str, Any]]) -> dict[str, float]:
+    acc: dict[str, list[float]] = {}
+    for r in records:
+        acc.setdefault(r["task"], []).append(float(r["normalized"]))
+    return {t: float(np.mean(v)) for t, v in acc.items()}
+
+
+def _view(suite: str, domain: str, split: str) -> str:
+    """The row a (suite, domain, split) lands in: Meta-World's ML1 goals are their own row."""
+    if domain == "metaworld-ml1":
+        return "test (ML1 goals)"
+    if domain == "metaworld" and split == "test":
+        return "test (ML45)"
+    return split
+
+
+def summarize_reproduction(res: Mapping[str, Any], seed: int = 0) -> dict[str, Any]:
+    """Per (suite, split) row: online first/last episode, offline own prompt, other task's prompt, context
+    gain (per task: own - other, and own - online episode 1), with the IQM and its CI."""
+    recs = res["records"]
+    cells: dict[tuple[str, str], list[dict]] = {}
+    for r in recs:
+        cells.setdefault((r["suite"], _view(r["suite"], r["family"], r["split"])), []).append(r)
+    rows = []
+    for (suite, split), rs in sorted(cells.items()):
+        online = [r for r in rs if r["mode"] == "online"]
+        own = [r for r in rs if r.get("condition") == "own"]
+        other = [r for r in rs if r.get("condition") == "other"]
+        row: dict[str, Any] = {"suite": suite, "split": split, "tasks": len({r["task"] for r in rs})}
+        if online:
+            last = max(r["episode"] for r in online)
+            row["online_episodes"] = last
+            row["online_first"] = _iqm([r for r in online if r["episode"] == 1], seed)
+            row["online_last"] = _iqm([r for r in online if r["episode"] == last], seed)
+        row["offline"] = _iqm(own, seed)
+        if other:
+            row["offline_other"] = _iqm(other, seed)
+            mo, mt = _task_means(own), _task_means(other)
+            gains = {t: mo[t] - mt[t] for t in mt if t in mo}
+            row["context_gain"] = float(np.mean(list(gains.values())))
+            row["context_gain_per_task"] = gains
+        if online and own:
+            first = _task_means([r for r in online if r["episode"] == 1])
+            mo = _task_means(own)
+            row["gain_over_empty"] = float(np.mean([mo[t] - first[t] for t in mo if t in first]))
+        paper = PAPER_TEST.get(suite) if split.startswith("test") else PAPER_TRAIN.get(suite)
+        if split == "test (ML1 goals)":
+            paper = (PAPER_ML1_ONLINE, None)
+        row["paper_online"], row["paper_offline"] = paper if paper else (None, None)
+        rows.append(row)
+    return {"rows": rows, "per_task": {t: v for t, v in _task_means(
+        [r for r in recs if r.get("condition") == "own"]).items()}}
+
+
+def _cell(x: IQMResult | None) -> str:
+    return "–" if x is None else f"{x.iqm:.2f} [{x.low:.2f}, {x.high:.2f}]"
+
+
+def _num(x: float | None) -> str:
+    return "–" if x is None else f"{x:.2f}"
+
+
+def _table(rows: list[dict[str, Any]]) -> str:
+    head = ("| suite | split | tasks | online ep. 1 | online last ep. | offline (own prompt) | offline (other task's "
+            "prompt) | context gain | paper online | paper offline |")
+    lines = [head, "|" + "---|" * 10]
+    for r in rows:
+        last = f" (ep. {r['online_episodes']})" if "online_episodes" in r else ""
+        lines.append(f"| {r['suite']} | {r['split']} | {r['tasks']} | {_cell(r.get('online_first'))} | "
+                     f"{_cell(r.get('online_last'))}{last} | {_cell(r.get('offline'))} | "
+                     f"{_cell(r.get('offline_other'))} | {_num(r.get('context_gain'))} | "
+                     f"{_num(r.get('paper_online'))} | {_num(r.get('paper_offline'))} |")
+    return "\n".join(lines)
+
+
+def _plots(res: Mapping[str, Any], rows: list[dict[str, Any]], out: Path) -> list[str]:
+    from .plots import plot_online
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    made = []
+    for split in ("train", "test"):
+        online = [r for r in res["records"] if r["mode"] == "online" and r["split"] == split]
+        curves = {}
+        for suite in sorted({r["suite"] for r in online}):
+            curves[suite] = aggregate([r for r in online if r["suite"] == suite], x="episode").curve
+        if curves:
+            name = f"online_{split}.png"
+            plot_online(curves, out / name, title=f"{'Training' if split == 'train' else 'Held-out'} tasks, "
+                                                 f"online from an empty context")
+            made.append(name)
+    for split_key in ("train", "test"):
+        sel = [r for r in rows if r["split"].startswith(split_key) and r.get("offline") is not None]
+        if not sel:
+            continue
+        fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(sel)), 3.6))
+        x = np.arange(len(sel))
+        labels = [r["suite"] + ("\n" + r["split"][len(split_key):].strip(" ()") if r["split"] != split_key else "")
+                  for r in sel]
+        bars = [("online ep. 1", "online_first"), ("online last", "online_last"), ("offline", "offline")]
+        w = 0.8 / (len(bars) + 1)
+        for k, (lab, key) in enumerate(bars):
+            v = [r[key].iqm if r.get(key) is not None else np.nan for r in sel]
+            lo = [r[key].iqm - r[key].low if r.get(key) is not None else 0 for r in sel]
+            hi = [r[key].high - r[key].iqm if r.get(key) is not None else 0 for r in sel]
+            ax.bar(x + (k - 1.5) * w, v, w, yerr=[lo, hi], label=lab, capsize=2)
+        pv = [r.get("paper_offline") if r.get("paper_offline") is not None else np.nan for r in sel]
+        ax.bar(x + 1.5 * w, pv, w, label="paper offline", color="0.75", hatch="//")
+        ax.axhline(1.0, color="k", lw=0.6, ls="--")
+        ax.set_xticks(x, labels, fontsize=8)
+        ax.set_ylabel("normalised score (IQM, 95% CI)")
+        ax.set_title(f"{'Training' if split_key == 'train' else 'Held-out'} tasks by domain")
+        ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.18))
+        fig.tight_layout()
+        name = f"domains_{split_key}.png"
+        fig.savefig(out / name, dpi=120)
+        plt.close(fig)
+        made.append(name)
+    return made
+
+
+def write_report(res: Mapping[str, Any], out: str | Path, timings: Mapping[str, Any] | None = None) -> Path:
+    out = Path(out)
+    summ = summarize_reproduction(res)
+    rows = summ["rows"]
+    figs = _plots(res, rows, out)
+    b = res.get("budgets", {})
+    lines = [f"# Reproduction report: recipe `{res['recipe']}`", "",
+             "Normalised scores, (raw − random) / (demonstrator − random), with the random and demonstrator "
+             "anchors measured at collection; IQM over (task, seed) runs with 95 % stratified-bootstrap CIs "
+             f"(tasks are the strata). Offline: a fixed prompt of {res['prompt_size']} transitions, the end of the "
+             "task's collected history (the demonstrator's last episode); *other task's prompt*: the same from "
+             "another task of the group. Context gain: own − other prompt, mean over tasks. Online: the context "
+             "starts empty and grows FIFO.", "", _table(rows), ""]
+    if timings and timings.get("stages"):
+        st = timings["stages"]
+        lines += ["## Wall time", "", "| stage | minutes |", "|---|---|"]
+        lines += [f"| {k} | {v / 60:.1f} |" for k, v in st.items()]
+        lines += [f"| **total** | **{sum(st.values()) / 60:.1f}** |", ""]
+    if b:
+        lines += ["## Evaluation budget per suite", "", "Tasks evaluated are per domain of the suite, evenly spaced "
+                  "by name; 'all' means every task of the split.", "",
+                  "| suite | seeds | online episodes | offline episodes | training tasks evaluated | held-out tasks "
+                  "evaluated | held-out online |", "|---|---|---|---|---|---|---|"]
+        lines += [f"| {s} | {v['eval_seeds']} | {v['online_episodes']} | {v['offline_episodes']} | "
+                  f"{v['eval_train_tasks'] or 'all'} | {v.get('eval_test_tasks') or 'all'} | "
+                  f"{'yes' if v.get('online_test', True) else 'no'} |" for s, v in b.items()]
+        lines.append("")
+    lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figs] + [""]
+    gains = [(r["suite"], r["split"], r["context_gain_per_task"]) for r in rows if "context_gain_per_task" in r]
+    if gains:
+        lines += ["## Context gain per held-out task", "", "| suite | split | task | own − other |", "|---|---|---|---|"]
+        for s, sp, g in gains:
+            lines += [f"| {s} | {sp} | {t} | {v:.2f} |" for t, v in sorted(g.items())]
+        lines.append("")
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path

@@ -1,0 +1,234 @@
+"""``flowdpt reproduce``: collect -> train -> evaluate -> report for one recipe, resumable stage by stage.
+
+Every stage skips what is done: collection skips complete tasks, training resumes from its last checkpoint
+(and does nothing once it reached the recipe's steps), evaluation skips jobs whose result file exists, and
+the report is rebuilt from results.json alone. A suite whose package is not installed is skipped with one line.
+"""
+from __future__ import annotations
+
+import copy
+import importlib.util
+import json
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from ..collection import CollectConfig, collect
+from ..data.format import write_json_atomic
+from ..errors import FlowDPTError
+from ..evaluation.jobs import EvalJob
+from ..tasks import Task, select_tasks
+from .recipe import Recipe, SuiteBudget
+
+STAGES = ("collect", "train", "evaluate", "report")
+# the Python package each suite needs (None: flowdpt ships what it needs)
+SUITE_PACKAGES = {"mujoco": "mujoco", "metaworld": "metaworld", "controlgym": "controlgym",
+                  "industrial_benchmark": None, "citylearn": "citylearn", "metadrive": "metadrive",
+                  "sinergym": "sinergym", "point-goal": None, "linear-lqr": None}
+
+
+def suite_tasks(suite: str, budget: SuiteBudget, split: str) -> list[Task]:
+    """The suite's runnable tasks of one split (tasks no install can run, e.g. Pusher-v4, left out)."""
+    return [t for t in select_tasks(budget.patterns(suite), split=split) if not t.params.get("unavailable")]
+
+
+def missing_package(suite: str, budget: SuiteBudget) -> str | None:
+    """The missing Python package that keeps ``suite`` from running here, or None when it can run."""
+    pkg = SUITE_PACKAGES.get(suite, suite)
+    if pkg and importlib.util.find_spec(pkg) is None:
+        return pkg
+    tasks = suite_tasks(suite, budget, "train") + suite_tasks(suite, budget, "test")
+    if not tasks:
+        return f"(no task matches {budget.patterns(suite)!r})"
+    return None
+
+
+def evenly_spaced(tasks: Sequence[Task], k: int) -> list[Task]:
+    """Up to ``k`` tasks of each domain, spread over its sorted list (all of them for k <= 0), so a suite with
+    two domains (Meta-World's ML45 classes and ML1 goals) keeps both."""
+    out = []
+    for dom in sorted({t.domain for t in tasks}):
+        ts = sorted((t for t in tasks if t.domain == dom), key=lambda t: t.name)
+        if 0 < k < len(ts):
+            ts = [ts[i] for i in np.unique(np.round(np.linspace(0, len(ts) - 1, k)).astype(int))]
+        out += ts
+    return out
+
+
+def other_task(task: Task, pool: Sequence[Task]) -> Task | None:
+    """Another task of the same group for the wrong-prompt control: the one half-way round the group's sorted
+    list, so that it is as unlike this one as the group's naming allows (neighbours are often similar)."""
+    same = sorted((t for t in pool if t.group == task.group and t.obs_dim == task.obs_dim
+                   and t.action_dim == task.action_dim), key=lambda t: t.name)
+    if len(same) < 2:
+        return None
+    names = [t.name for t in same]
+    return same[(names.index(task.name) + len(same) // 2) % len(same)]
+
+
+def eval_jobs(recipe: Recipe, suites: Sequence[str], prompt_size: int) -> list[EvalJob]:
+    """The recipe's evaluation: training tasks online + offline, held-out tasks offline (own prompt and another
+    task's prompt, for the context gain) and online."""
+    jobs: list[EvalJob] = []
+    for s in suites:
+        b = recipe.suites[s]
+        train, test = suite_tasks(s, b, "train"), suite_tasks(s, b, "test")
+        for split, tasks in (("train", evenly_spaced(train, b.eval_train_tasks)),
+                             ("test", evenly_spaced(test, b.eval_test_tasks))):
+            for t in tasks:
+                if split == "train" or b.online_test:
+                    jobs.append(EvalJob(t.name, "online", b.online_episodes, b.eval_seeds, label="online"))
+                jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, prompt_size, label="own"))
+                other = other_task(t, train + test) if split == "test" and recipe.eval.context_gain else None
+                if other is not None:
+                    jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, prompt_size,
+                                        prompt_task=other.name, label="other"))
+    return jobs
+
+
+# ---------------------------------------------------------------------------------------------- stages
+class Reproduction:
+    def __init__(self, recipe: Recipe, out: str | Path, *, plugins: tuple[str, ...] = (), progress: bool = True):
+        self.recipe, self.out, self.plugins, self.progress = recipe, Path(out), plugins, progress
+        self.data, self.run_dir, self.eval_dir = self.out / "data", self.out / "train", self.out / "eval"
+        self.suites: list[str] = []
+        for s, b in recipe.suites.items():
+            why = missing_package(s, b)
+            if why:
+                print(f"skipping suite {s}: {why} is not installed (see docs/domains/README.md)")
+            else:
+                self.suites.append(s)
+        if not self.suites:
+            raise FlowDPTError(f"recipe {recipe.name!r}: none of its suites ({', '.join(recipe.suites)}) can run here")
+
+    @property
+    def prompt_size(self) -> int:
+        return self.recipe.eval.prompt_size or int(self.recipe.train.model.context_len)
+
+    def collect(self) -> None:
+        r = self.recipe
+        for s in self.suites:
+            b = r.suites[s]
+            for split, episodes in (("train", b.train_episodes), ("test", b.test_episodes)):
+                names = [t.name for t in suite_tasks(s, b, split)]
+                if not names or episodes < 1:
+                    continue
+                cfg = CollectConfig(episodes=episodes, score_episodes=b.score_episodes, workers=r.collect.workers,
+                                    seed=r.collect.seed)
+                t0 = time.perf_counter()
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", UserWarning)
+                    rows = collect(",".join(names), self.data, cfg, plugins=self.plugins, progress=self.progress)
+                new = [x for x in rows if not x["skipped"]]
+                print(f"  collect {s} {split}: {len(names)} tasks ({len(new)} new, "
+                      f"{sum(x['transitions'] for x in new):,} new transitions) in {time.perf_counter() - t0:.0f} s",
+                      flush=True)
+
+    def train_config(self):
+        cfg = copy.deepcopy(self.recipe.train)
+        cfg.data.root, cfg.out_dir = str(self.data), str(self.run_dir)
+        patterns = [p for s in self.suites for p in self.recipe.suites[s].patterns(s).split(",")]
+        cfg.data.tasks = ",".join(patterns)
+        return cfg
+
+    def train(self) -> Path:
+        from ..training import train
+        from ..training.checkpoint import resolve_checkpoint
+        cfg = self.train_config()
+        final = self._final_checkpoint(cfg.steps)
+        if final is not None:
+            print(f"  train: {final} is at step {cfg.steps} already")
+            return final
+        path = train(cfg, resume=True, progress=self.progress)
+        return Path(path) if path else resolve_checkpoint(self.run_dir)
+
+    def _final_checkpoint(self, steps: int) -> Path | None:
+        from ..training.checkpoint import resolve_checkpoint
+        try:
+            ck = resolve_checkpoint(self.run_dir)
+        except FlowDPTError:
+            return None
+        step = int(ck.name.split("-")[-1]) if ck.name.startswith("step-") else -1
+        return ck if step >= steps else None
+
+    def jobs(self) -> list[EvalJob]:
+        return eval_jobs(self.recipe, self.suites, self.prompt_size)
+
+    def evaluate(self, workers: int | None = None, shard: str | None = None) -> dict[str, Any] | None:
+        from ..evaluation.jobs import load_records, run_jobs
+        from ..shards import take_shard
+        from ..training.checkpoint import resolve_checkpoint
+        ck = resolve_checkpoint(self.run_dir)
+        jobs = self.jobs()
+        mine = take_shard(jobs, shard, key=lambda j: j.key)
+        e = self.recipe.eval
+        res = run_jobs(ck, mine, self.eval_dir, workers=workers or e.workers, data=self.data, device=e.device,
+                       seed0=e.seed, plugins=self.plugins, progress=self.progress)
+        print(f"  evaluate: {res['done']} job(s) run, {res['skipped']} already done ({len(jobs)} in the recipe)")
+        if shard:
+            print(f"  shard {shard}: merge with `flowdpt reproduce --recipe ... --out {self.out} --stage evaluate` "
+                  f"once every shard's eval/jobs/*.json is in {self.eval_dir / 'jobs'}")
+            return None
+        return self.write_results(load_records(self.eval_dir, jobs))
+
+    def write_results(self, records: list[dict]) -> dict[str, Any]:
+        suite_of = {}
+        for s in self.suites:
+            b = self.recipe.suites[s]
+            for t in suite_tasks(s, b, "train") + suite_tasks(s, b, "test"):
+                suite_of[t.name] = s
+        for r in records:
+            r["suite"] = suite_of.get(r["task"], r["family"])
+        res = {"recipe": self.recipe.name, "suites": self.suites, "prompt_size": self.prompt_size,
+               "budgets": {s: vars(self.recipe.suites[s]) for s in self.suites}, "records": records}
+        write_json_atomic(self.out / "results.json", res)
+        return res
+
+    def report(self) -> Path:
+        from ..evaluation.report import write_report
+        path = self.out / "results.json"
+        if not path.exists():
+            raise FlowDPTError(f"{path} does not exist: run the evaluate stage first")
+        timings = json.loads((self.out / "timings.json").read_text()) if (self.out / "timings.json").exists() else {}
+        return write_report(json.loads(path.read_text()), self.out, timings=timings)
+
+
+def run(recipe: Recipe, out: str | Path, stages: Sequence[str] | None = None, *, workers: int | None = None,
+        shard: str | None = None, plugins: tuple[str, ...] = (), progress: bool = True) -> int:
+    stages = list(stages or STAGES)
+    bad = [s for s in stages if s not in STAGES]
+    if bad:
+        raise FlowDPTError(f"unknown stage(s) {bad}; expected some of {', '.join(STAGES)}")
+    rep = Reproduction(recipe, out, plugins=plugins, progress=progress)
+    rep.out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(rep.out / "recipe.json", recipe.to_dict())
+    tpath = rep.out / "timings.json"
+    timings = json.loads(tpath.read_text()) if tpath.exists() else {"stages": {}, "runs": []}
+    this_run: dict[str, float] = {}
+    for stage in STAGES:
+        if stage not in stages:
+            continue
+        print(f"[{stage}] recipe {recipe.name!r} -> {rep.out}", flush=True)
+        t0 = time.perf_counter()
+        if stage == "evaluate":
+            rep.evaluate(workers=workers, shard=shard)
+        else:
+            getattr(rep, stage)()
+        dt = time.perf_counter() - t0
+        this_run[stage] = dt
+        # wall seconds summed over every run of the stage, so a resumed stage counts all the work it did
+        timings["stages"][stage] = timings["stages"].get(stage, 0.0) + dt
+        write_json_atomic(tpath, {**timings, "runs": timings["runs"] + [this_run]})
+        print(f"[{stage}] {dt / 60:.1f} min (all runs of this stage: {timings['stages'][stage] / 60:.1f} min)",
+              flush=True)
+        if stage == "evaluate" and shard:
+            break
+    timings["runs"].append(this_run)
+    write_json_atomic(tpath, timings)
+    if "report" in this_run:
+        rep.report()  # rewrite with the final timings
+        print(f"report: {rep.out / 'report.md'}")
+    return 0

@@ -1,0 +1,123 @@
+"""Reproduction recipes: which suites, how much data, which model, how long, and how it is evaluated.
+
+A recipe is a typed dataclass loaded from YAML (``flowdpt/configs/recipes/<name>.yaml`` or a path). Every
+field has a default that works, so a user's recipe only names what it changes. ``plan()`` turns a recipe
+into the numbers ``--dry-run`` prints: tasks, episodes, transitions, model size, steps and expected time.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from ..errors import FlowDPTError
+from ..training.config import TrainConfig
+
+
+@dataclass
+class SuiteBudget:
+    """One environment suite's share of the recipe. ``tasks`` are globs; train and test tasks come from the
+    catalog's split. Test tasks are collected too (few episodes): their random/demonstrator anchors and the
+    demonstrator prompt of offline evaluation come from that history."""
+
+    tasks: str = ""                    # comma-separated globs; "" means "<suite>/*"
+    train_episodes: int = 20           # CND episodes per training task's history
+    test_episodes: int = 2             # episodes per held-out task (the last one is the demonstrator's)
+    score_episodes: int = 5            # rollouts for each of the random and demonstrator anchors
+    eval_seeds: int = 3                # environments (seeds) per evaluated task
+    online_episodes: int = 4           # online: episodes from an empty context
+    offline_episodes: int = 1          # offline: episodes per seed with the fixed prompt
+    eval_train_tasks: int = 0          # training tasks evaluated per domain (evenly spaced by name); 0: all
+    eval_test_tasks: int = 0           # held-out tasks evaluated per domain (evenly spaced by name); 0: all
+    online_test: bool = True           # evaluate held-out tasks online too
+    # measured costs for --dry-run (this machine, 2 cores): environment steps per second
+    collect_steps_per_s: float = 2000.0  # collection, both cores
+    eval_steps_per_s: float = 150.0    # evaluation of one task (agent + env, one core), seeds batched
+
+    def patterns(self, suite: str) -> str:
+        return self.tasks or f"{suite}/*"
+
+
+@dataclass
+class CollectStage:
+    workers: int = 2
+    seed: int = 0
+
+
+@dataclass
+class EvalStage:
+    workers: int = 2
+    prompt_size: int = 0               # transitions in the offline prompt; 0: the model's context length
+    seed: int = 0
+    device: str = "auto"
+    context_gain: bool = True          # held-out tasks also run with another task's prompt (the context gain)
+
+
+@dataclass
+class Expect:
+    """Measured costs the dry run multiplies with (quote the machine they were measured on)."""
+    train_step_s: float = 0.4          # seconds per optimizer step of this recipe's model and batch
+    device: str = "this 2-core CPU"
+    gpu_count: int = 0                 # > 0: report GPU-hours for training (torchrun on that many GPUs)
+
+
+@dataclass
+class Recipe:
+    name: str = "custom"
+    description: str = ""
+    suites: dict[str, SuiteBudget] = field(default_factory=dict)
+    collect: CollectStage = field(default_factory=CollectStage)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalStage = field(default_factory=EvalStage)
+    expect: Expect = field(default_factory=Expect)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Recipe":
+        d = dict(d or {})
+        _check_keys(cls, d, "recipe")
+        suites = {}
+        for name, s in (d.pop("suites", None) or {}).items():
+            s = dict(s or {})
+            _check_keys(SuiteBudget, s, f"suites.{name}")
+            suites[name] = SuiteBudget(**s)
+        out = cls(suites=suites, **{k: v for k, v in d.items() if k in ("name", "description")})
+        for key, kind in (("collect", CollectStage), ("eval", EvalStage), ("expect", Expect)):
+            if key in d:
+                _check_keys(kind, d[key] or {}, key)
+                setattr(out, key, kind(**(d[key] or {})))
+        if "train" in d:
+            out.train = TrainConfig.from_dict(d["train"] or {})
+        return out
+
+    @classmethod
+    def load(cls, name_or_path: str | Path) -> "Recipe":
+        """A shipped recipe by name (``cpu``, ``paper``) or a YAML path."""
+        p = Path(name_or_path)
+        if p.is_file():
+            text = p.read_text()
+        elif p.suffix == "" and p.name in shipped_recipes():
+            text = resources.files("flowdpt.configs").joinpath("recipes", f"{p.name}.yaml").read_text()
+        else:
+            raise FlowDPTError(f"recipe {str(name_or_path)!r} not found: expected a YAML file or one of the shipped "
+                               f"recipes ({', '.join(shipped_recipes())})")
+        return cls.from_dict(yaml.safe_load(text) or {})
+
+
+def _check_keys(kind, d: dict[str, Any], where: str) -> None:
+    if not isinstance(d, dict):
+        raise FlowDPTError(f"recipe section {where!r} must be a mapping, got {type(d).__name__}")
+    known = {f.name for f in fields(kind)}
+    bad = sorted(set(d) - known)
+    if bad:
+        raise FlowDPTError(f"unknown field(s) {bad} in recipe section {where!r}; expected some of {sorted(known)}")
+
+
+def shipped_recipes() -> list[str]:
+    folder = resources.files("flowdpt.configs").joinpath("recipes")
+    return sorted(f.name[:-5] for f in folder.iterdir() if f.name.endswith(".yaml"))

@@ -1,0 +1,168 @@
+"""The reproduction pipeline: recipes, dry runs, sharding, resumable evaluation (a kill half-way), the report."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flowdpt.cli import main
+from flowdpt.errors import FlowDPTError
+from flowdpt.evaluation.jobs import EvalJob, load_records
+from flowdpt.reproduce import Recipe, shipped_recipes
+from flowdpt.reproduce.pipeline import Reproduction, run
+from flowdpt.shards import parse_shard, take_shard
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("name", shipped_recipes())
+def test_every_shipped_recipe_dry_runs(name, capsys):
+    assert main(["reproduce", "--recipe", name, "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "nothing is run" in out and "parameters" in out and "expected on" in out
+    recipe = Recipe.load(name)
+    for suite in recipe.suites:  # every suite of the recipe has a row
+        assert suite in out
+
+
+def test_shipped_recipes_are_the_documented_ones():
+    assert {"cpu", "paper", "smoke"} <= set(shipped_recipes())
+    cpu = Recipe.load("cpu")
+    assert set(cpu.suites) == {"mujoco", "metaworld", "controlgym", "industrial_benchmark", "citylearn",
+                               "metadrive", "sinergym"}
+    assert Recipe.load("paper").expect.gpu_count > 0
+
+
+def test_recipe_errors_name_the_field(tmp_path):
+    p = tmp_path / "r.yaml"
+    p.write_text("suites:\n  point-goal: {train_epsiodes: 3}\n")
+    with pytest.raises(FlowDPTError, match=r"train_epsiodes.*suites\.point-goal"):
+        Recipe.load(p)
+    with pytest.raises(FlowDPTError, match="shipped recipes"):
+        Recipe.load("no-such-recipe")
+
+
+def test_shards_are_disjoint_and_cover_the_list():
+    items = [f"t{i:02d}" for i in range(11)]
+    parts = [take_shard(items, f"{k}/3") for k in (1, 2, 3)]
+    assert sorted(sum(parts, [])) == items
+    assert all(not set(a) & set(b) for i, a in enumerate(parts) for b in parts[i + 1:])
+    assert take_shard(list(reversed(items)), "2/3") == parts[1]  # order of the input does not matter
+    assert parse_shard(None) is None
+    for bad in ("0/3", "4/3", "a/b", "3"):
+        with pytest.raises(FlowDPTError, match="--shard"):
+            parse_shard(bad)
+
+
+def test_a_missing_suite_is_skipped_with_one_line(capsys):
+    recipe = Recipe.from_dict({"suites": {"point-goal": {"tasks": "point-goal/angle-00*"},
+                                          "kinetix": {}}})
+    rep = Reproduction(recipe, "unused")
+    assert rep.suites == ["point-goal"]
+    assert "skipping suite kinetix: kinetix is not installed" in capsys.readouterr().out
+
+
+def test_eval_jobs_have_distinct_keys_and_the_other_prompt_is_another_task():
+    recipe = Recipe.load("smoke")
+    rep = Reproduction(recipe, "unused")
+    jobs = rep.jobs()
+    keys = [j.key for j in jobs]
+    assert len(keys) == len(set(keys))
+    other = [j for j in jobs if j.label == "other"]
+    assert other and all(j.prompt_task and j.prompt_task != j.task for j in other)
+    with pytest.raises(FlowDPTError, match="prompt_size"):
+        EvalJob("point-goal/angle-000.0", "offline", 1, 1)
+
+
+# ------------------------------------------------------------------------------ the smoke recipe, for real
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """The smoke recipe's collect and train stages (real data, a real, tiny model)."""
+    out = tmp_path_factory.mktemp("smoke") / "run"
+    assert run(Recipe.load("smoke"), out, ["collect", "train"], progress=False) == 0
+    return out
+
+
+def _evaluate(src: Path, dst: Path, *extra: str) -> subprocess.Popen:
+    """The evaluate stage in its own process (so that it can be killed), on a copy of data/ and train/."""
+    if not dst.exists():
+        dst.mkdir(parents=True)
+        for d in ("data", "train"):
+            shutil.copytree(src / d, dst / d)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    return subprocess.Popen([sys.executable, "-m", "flowdpt.cli", "reproduce", "--recipe", "smoke", "--out", str(dst),
+                             "--stage", "evaluate", "--no-progress", *extra], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def test_killed_evaluation_resumes_to_the_same_results(trained, tmp_path):
+    whole = _evaluate(trained, tmp_path / "whole")
+    assert whole.wait(timeout=600) == 0, whole.stdout.read()
+    reference = json.loads((tmp_path / "whole" / "results.json").read_text())
+    total = len(list((tmp_path / "whole" / "eval" / "jobs").glob("*.json")))
+
+    killed = _evaluate(trained, tmp_path / "killed")
+    jobs_dir = tmp_path / "killed" / "eval" / "jobs"
+    deadline = time.time() + 600
+    while time.time() < deadline and len(list(jobs_dir.glob("*.json"))) < total // 3:
+        time.sleep(0.05)
+    killed.send_signal(signal.SIGKILL)
+    killed.wait()
+    done = len(list(jobs_dir.glob("*.json")))
+    assert 0 < done < total, f"the kill should land half-way, {done} of {total} jobs were done"
+    assert not (tmp_path / "killed" / "results.json").exists()
+
+    again = _evaluate(trained, tmp_path / "killed")
+    out = again.communicate(timeout=600)[0]
+    assert again.returncode == 0, out
+    assert f"{total - done} job(s) run, {done} already done" in out
+    assert json.loads((tmp_path / "killed" / "results.json").read_text()) == reference
+
+
+def test_sharded_evaluation_merges_to_the_whole(trained, tmp_path):
+    for k in (1, 2):
+        p = _evaluate(trained, tmp_path / f"shard{k}", "--shard", f"{k}/2")
+        assert p.wait(timeout=600) == 0, p.stdout.read()
+        assert not (tmp_path / f"shard{k}" / "results.json").exists()
+    rep = Reproduction(Recipe.load("smoke"), trained)
+    merged = load_records([tmp_path / "shard1" / "eval", tmp_path / "shard2" / "eval"], rep.jobs())
+    whole = _evaluate(trained, tmp_path / "whole")
+    assert whole.wait(timeout=600) == 0
+    assert merged == load_records(tmp_path / "whole" / "eval", rep.jobs())
+    with pytest.raises(FlowDPTError, match="have no result"):
+        load_records(tmp_path / "shard1" / "eval", rep.jobs())
+
+
+def test_report_is_rebuilt_from_results_alone(trained, tmp_path):
+    out = tmp_path / "rep"
+    p = _evaluate(trained, out)
+    assert p.wait(timeout=600) == 0
+    assert run(Recipe.load("smoke"), out, ["report"], progress=False) == 0
+    text = (out / "report.md").read_text()
+    for needle in ("| point-goal | test |", "| linear-lqr | train |", "context gain", "online_test.png",
+                   "domains_test.png"):
+        assert needle in text
+    for png in ("online_train.png", "online_test.png", "domains_train.png", "domains_test.png"):
+        assert (out / png).stat().st_size > 5000
+    timings = json.loads((out / "timings.json").read_text())
+    assert set(timings["stages"]) == {"evaluate", "report"}
+
+
+def test_process_envs_match_in_process_envs(trained):
+    """The worker-process path (MetaDrive's) gives the same returns as stepping envs here."""
+    from flowdpt.evaluation.rollout import run_episodes
+    from flowdpt.inference import Agent
+    from flowdpt.tasks import get_task
+    agent = Agent.load(trained / "train", device="cpu")
+    task = get_task("point-goal/angle-004.5")
+    here = run_episodes(agent, task, episodes=2, seeds=2, seed0=3, processes=False)
+    there = run_episodes(agent, task, episodes=2, seeds=2, seed0=3, processes=True)
+    np.testing.assert_allclose(here, there, rtol=1e-6)

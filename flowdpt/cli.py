@@ -163,6 +163,9 @@ def _add_model_commands(sub) -> None:
     e.add_argument("--device", default="auto")
     e.add_argument("--steps", type=int, help="Heun steps (default: the checkpoint's, 32)")
     e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--other-prompt", action="store_true",
+                   help="offline: also run each task with another task's prompt (same group) and report the "
+                        "context gain, own - other")
     e.add_argument("--workers", type=int, default=1, help="tasks evaluated in parallel processes")
     e.add_argument("--shard", help="K/N: run only the K-th of N disjoint slices of the jobs (then `eval merge`)")
     e.set_defaults(fn=cmd_eval)
@@ -275,6 +278,14 @@ def cmd_eval(a) -> int:
         sizes = a.prompt_size or [int(config["model"]["context_len"])]
         jobs = [EvalJob(t, "offline", a.episodes, a.seeds, int(k), a.prompt_source, label="own")
                 for t in tasks for k in sizes]
+        if a.other_prompt:  # the context gain: the same tasks with another task's prompt
+            from .evaluation.jobs import other_task
+            from .tasks import get_task
+            pool = [get_task(n) for n in metadata]
+            for t in tasks:
+                o = other_task(get_task(t), pool)
+                jobs += [EvalJob(t, "offline", a.episodes, a.seeds, int(k), a.prompt_source, o.name, "other")
+                         for k in sizes] if o is not None else []
     else:
         jobs = [EvalJob(t, "online", a.episodes, a.seeds, label="online") for t in tasks]
     out = Path(a.out) if a.out else ck / f"eval-{a.mode}"
@@ -286,8 +297,19 @@ def cmd_eval(a) -> int:
         print(f"shard {a.shard} done; once every shard has run: flowdpt eval merge --mode {a.mode} --out OUT "
               f"DIR [DIR ...]")
         return 0
-    res = write_results(out, load_records(out, jobs), a.mode, {k: v for k, v in vars(a).items() if k != "fn"})
+    records = load_records(out, jobs)
+    own = [r for r in records if r.get("condition") != "other"]
+    res = write_results(out, own, a.mode, {k: v for k, v in vars(a).items() if k != "fn"})
     _print_eval(res, a.mode, out)
+    other = [r for r in records if r.get("condition") == "other"]
+    if other:
+        from .data.format import write_json_atomic
+        from .evaluation.report import context_gains
+        res["context_gain"] = context_gains(own, other)
+        res["records_other_prompt"] = other
+        write_json_atomic(out / "results.json", res)
+        print("context gain (own prompt - another task's prompt, mean normalised score):")
+        print_table([{"task": t, **g} for t, g in res["context_gain"].items()], ["task", "own", "other", "gain"])
     return 0
 
 

@@ -17,7 +17,7 @@ import numpy as np
 from .collection import CollectConfig, collect
 from .console import print_table
 from .evaluation.evaluate import evaluate, summarize
-from .evaluation.scores import aggregate, group_records, iqm_ci, iqm_episode_range
+from .evaluation.scores import aggregate, group_records, iqm_ci, iqm_episode_range, run_matrix
 from .tasks import select_tasks
 from .training import TrainConfig, train
 
@@ -129,14 +129,7 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | No
 
 def _per_run(records, fam):
     """IQM over (task, seed) runs of the offline episodes' mean score for one family."""
-    rs = [r for r in records if r["family"] == fam]
-    tasks, seeds = sorted({r["task"] for r in rs}), sorted({r["seed"] for r in rs})
-    m = np.full((len(seeds), len(tasks)), np.nan)
-    for s_i, s in enumerate(seeds):
-        for t_i, t in enumerate(tasks):
-            v = [r["normalized"] for r in rs if r["task"] == t and r["seed"] == s]
-            m[s_i, t_i] = np.mean(v)
-    return iqm_ci(m)
+    return iqm_ci(run_matrix([r for r in records if r["family"] == fam]))
 
 
 def _plots(out: Path, online, offline, wrong) -> None:

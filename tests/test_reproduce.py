@@ -100,7 +100,7 @@ def _evaluate(src: Path, dst: Path, *extra: str) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
     return subprocess.Popen([sys.executable, "-m", "flowdpt.cli", "reproduce", "--recipe", "smoke", "--out", str(dst),
                              "--stage", "evaluate", "--no-progress", *extra], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
 
 
 def test_killed_evaluation_resumes_to_the_same_results(trained, tmp_path):
@@ -114,8 +114,9 @@ def test_killed_evaluation_resumes_to_the_same_results(trained, tmp_path):
     deadline = time.time() + 600
     while time.time() < deadline and len(list(jobs_dir.glob("*.json"))) < total // 3:
         time.sleep(0.05)
-    killed.send_signal(signal.SIGKILL)
+    os.killpg(killed.pid, signal.SIGKILL)  # the whole group, its evaluation workers too (as SLURM or Ctrl-C would)
     killed.wait()
+    time.sleep(0.5)
     done = len(list(jobs_dir.glob("*.json")))
     assert 0 < done < total, f"the kill should land half-way, {done} of {total} jobs were done"
     assert not (tmp_path / "killed" / "results.json").exists()
@@ -150,7 +151,8 @@ def test_report_is_rebuilt_from_results_alone(trained, tmp_path):
     for needle in ("| point-goal | test |", "| linear-lqr | train |", "context gain", "online_test.png",
                    "domains_test.png"):
         assert needle in text
-    for png in ("online_train.png", "online_test.png", "domains_train.png", "domains_test.png"):
+    assert "Training loss by context size" in text  # from the training log's per-group context curve
+    for png in ("online_train.png", "online_test.png", "domains_train.png", "domains_test.png", "context_curve.png"):
         assert (out / png).stat().st_size > 5000
     timings = json.loads((out / "timings.json").read_text())
     assert set(timings["stages"]) == {"evaluate", "report"}
@@ -166,3 +168,17 @@ def test_process_envs_match_in_process_envs(trained):
     here = run_episodes(agent, task, episodes=2, seeds=2, seed0=3, processes=False)
     there = run_episodes(agent, task, episodes=2, seeds=2, seed0=3, processes=True)
     np.testing.assert_allclose(here, there, rtol=1e-6)
+
+
+def test_eval_other_prompt_reports_the_context_gain(trained, tmp_path, capsys):
+    out = tmp_path / "ev"
+    assert main(["eval", str(trained / "train"), "--mode", "offline", "--tasks", "test", "--episodes", "1",
+                 "--seeds", "1", "--prompt-source", "dataset", "--data", str(trained / "data"), "--other-prompt",
+                 "--out", str(out)]) == 0
+    assert "context gain" in capsys.readouterr().out
+    res = json.loads((out / "results.json").read_text())
+    assert set(res["context_gain"]) == {r["task"] for r in res["records"]}
+    for t, g in res["context_gain"].items():
+        assert g["gain"] == pytest.approx(g["own"] - g["other"])
+    assert all(r["prompt_task"] != r["task"] for r in res["records_other_prompt"])
+    assert all(r["prompt_task"] == r["task"] for r in res["records"])

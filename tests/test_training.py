@@ -185,6 +185,12 @@ def test_trained_checkpoint_metadata_and_config(tiny_run, collected):
     assert [r["step"] for r in rows] == [5, 10, 15, 20, 25, 30]
     assert all(r["tokens_per_s"] > 0 and math.isfinite(r["loss"]) and r["lr"] >= 0 for r in rows)
     assert rows[0]["lr"] > 0 and rows[-1]["loss"] < rows[0]["loss"]
+    # the context-use curve: per group, the loss from the query-only position to the full context
+    groups = {m["group_name"] for m in meta.values() if m["split"] == "train"}
+    for r in rows:
+        assert set(r["context_curve"]) <= groups and r["context_curve"]
+        for curve in r["context_curve"].values():
+            assert next(iter(curve)) == "0" and all(math.isfinite(v) and v >= 0 for v in curve.values())
 
 
 # ------------------------------------------------------------------------------------------ exact resume
@@ -231,3 +237,18 @@ def test_trainer_rejects_a_batch_larger_than_an_epoch(collected, tmp_path):
     with pytest.raises(ValueError, match="batch_size"):
         Trainer(tiny_train_config(collected.root, tmp_path / "x", batch_size=4, data={"samples_per_epoch": 3}),
                 progress=False)
+
+
+def test_context_curve_pools_positions_per_group():
+    import torch
+    from flowdpt.training.context_curve import ContextCurve, buckets, context_gain
+    assert buckets(9) == [(0, 1), (1, 2), (2, 4), (4, 8), (8, 9)]
+    c = ContextCurve()
+    per_pos = torch.stack([torch.arange(9.0), torch.arange(9.0) * 2, torch.full((9,), 5.0)])
+    c.add(["a", "b"], [2, 1], per_pos)  # rows 0-1 are group a, row 2 is group b
+    out = c.flush()
+    assert list(out["a"]) == ["0", "1", "2-3", "4-7", "8"]
+    assert out["a"]["0"] == 0.0 and out["a"]["2-3"] == pytest.approx(1.5 * 2.5)  # mean of 1.5*[2, 3]
+    assert out["b"] == {k: 5.0 for k in out["b"]}
+    assert context_gain(out["a"]) == pytest.approx(-12.0) and context_gain(out["b"]) == 0.0
+    assert c.flush() == {}  # a flush starts a new interval

@@ -19,6 +19,7 @@ from tqdm.auto import tqdm
 
 from ..data.format import write_json_atomic
 from ..errors import FlowDPTError
+from ..tasks import Task
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,17 @@ class EvalJob:
             parts += [f"p{self.prompt_size}", self.prompt_source, self.prompt_task or "self"]
         parts += [f"e{self.episodes}", f"s{self.seeds}"]
         return re.sub(r"[^A-Za-z0-9._=-]+", "_", "__".join(parts))
+
+
+def other_task(task: Task, pool: Sequence[Task]) -> Task | None:
+    """Another task of the same group for the wrong-prompt control: the one half-way round the group's sorted
+    list, so that it is as unlike this one as the group's naming allows (neighbours are often similar)."""
+    same = sorted((t for t in pool if t.group == task.group and t.obs_dim == task.obs_dim
+                   and t.action_dim == task.action_dim), key=lambda t: t.name)
+    if len(same) < 2:
+        return None
+    names = [t.name for t in same]
+    return same[(names.index(task.name) + len(same) // 2) % len(same)]
 
 
 def job_path(out_dir: str | Path, job: EvalJob) -> Path:
@@ -118,17 +130,53 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
             _work(j, str(out_dir), data, seed0, plugins)
             bar.update()
     else:
-        # spawn, never fork: the parent may have run torch (training) and OpenMP does not survive a fork
-        ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, initializer=_init_worker,
-                                 initargs=(str(checkpoint), device, seed0, plugins, 1)) as pool:
-            futs = {pool.submit(_work, j, str(out_dir), data, seed0, plugins): j for j in todo}
-            for fut in as_completed(futs):
-                fut.result()
-                bar.set_postfix_str(futs[fut].task[-28:])
-                bar.update()
+        failed = _run_pool(todo, str(checkpoint), str(out_dir), data, device, seed0, plugins, workers, bar)
+        if failed:
+            bar.close()
+            lines = "; ".join(f"{k}: {e}" for k, e in sorted(failed.items())[:3])
+            raise FlowDPTError(f"{len(failed)} of {len(todo)} evaluation job(s) failed ({lines}{'; ...' if len(failed) > 3 else ''}); "
+                               f"the other jobs' results are kept, rerun the same command to retry the failed ones")
     bar.close()
     return {"done": len(todo), "skipped": len(jobs) - len(todo)}
+
+
+def _run_pool(todo: list[EvalJob], checkpoint: str, out_dir: str, data: str | None, device: str, seed0: int,
+              plugins: tuple[str, ...], workers: int, bar, restarts: int = 3) -> dict[str, str]:
+    """Run the jobs in spawned workers; returns {job key: error} for the jobs that failed. A job that raises is
+    reported and the others go on. A worker that dies (a simulator's segfault) breaks the pool: a new pool
+    takes the jobs that have no result yet, up to ``restarts`` times."""
+    from concurrent.futures.process import BrokenProcessPool
+    failed: dict[str, str] = {}
+    # spawn, never fork: the parent may have run torch (training) and OpenMP does not survive a fork
+    ctx = mp.get_context("spawn")
+    for attempt in range(restarts + 1):
+        left = [j for j in todo if j.key not in failed and not _valid(job_path(out_dir, j))]
+        if not left:
+            break
+        broken = False
+        with ProcessPoolExecutor(min(workers, len(left)), mp_context=ctx, initializer=_init_worker,
+                                 initargs=(checkpoint, device, seed0, plugins, 1)) as pool:
+            futs = {pool.submit(_work, j, out_dir, data, seed0, plugins): j for j in left}
+            for fut in as_completed(futs):
+                job = futs[fut]
+                try:
+                    fut.result()
+                except BrokenProcessPool:
+                    broken = True
+                    continue
+                except Exception as e:  # the job's own error: report it, keep the rest going
+                    failed[job.key] = f"{type(e).__name__}: {e}"
+                    print(f"eval: job {job.key} failed: {type(e).__name__}: {e}", flush=True)
+                bar.set_postfix_str(job.task[-28:])
+                bar.update()
+        if not broken:
+            break
+        print(f"eval: a worker died (attempt {attempt + 1}); restarting the pool for the jobs without a result",
+              flush=True)
+    for j in todo:
+        if j.key not in failed and not _valid(job_path(out_dir, j)):
+            failed[j.key] = "its worker process died (see the log above)"
+    return failed
 
 
 def _valid(path: Path) -> bool:

@@ -10,7 +10,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .scores import IQMResult, aggregate, iqm_ci
+from .scores import IQMResult, aggregate, iqm_ci, run_matrix
 
 # Vintix II on held-out tasks (the paper's appendix table "Vintix vs Vintix II", online / offline IQM)
 PAPER_TEST = {"citylearn": (0.78, 0.78), "controlgym": (0.99, 1.00), "industrial_benchmark": (0.98, 0.96),
@@ -22,20 +22,8 @@ PAPER_TRAIN = {"industrial_benchmark": (0.99, 1.02), "metaworld": (0.85, 1.00), 
 PAPER_ML1_ONLINE = 0.85
 
 
-def _runs(records: Sequence[Mapping[str, Any]]) -> np.ndarray:
-    """(seeds, tasks) matrix of each (task, seed)'s mean normalised score over its episodes."""
-    tasks, seeds = sorted({r["task"] for r in records}), sorted({r["seed"] for r in records})
-    acc: dict[tuple[str, int], list[float]] = {}
-    for r in records:
-        acc.setdefault((r["task"], r["seed"]), []).append(float(r["normalized"]))
-    m = np.full((len(seeds), len(tasks)), np.nan)
-    for (t, s), v in acc.items():
-        m[seeds.index(s), tasks.index(t)] = np.mean(v)
-    return m
-
-
 def _iqm(records: Sequence[Mapping[str, Any]], seed: int = 0) -> IQMResult | None:
-    return iqm_ci(_runs(records), seed=seed) if records else None
+    return iqm_ci(run_matrix(records), seed=seed) if records else None
 
 
 def _task_means(records: Sequence[Mapping[str, Any]]) -> dict[str, float]:
@@ -43,6 +31,12 @@ def _task_means(records: Sequence[Mapping[str, Any]]) -> dict[str, float]:
     for r in records:
         acc.setdefault(r["task"], []).append(float(r["normalized"]))
     return {t: float(np.mean(v)) for t, v in acc.items()}
+
+
+def context_gains(own: Sequence[Mapping[str, Any]], other: Sequence[Mapping[str, Any]]) -> dict[str, dict]:
+    """Per task: mean normalised score with its own prompt, with another task's, and the difference."""
+    mo, mt = _task_means(own), _task_means(other)
+    return {t: {"own": mo[t], "other": mt[t], "gain": mo[t] - mt[t]} for t in sorted(mt) if t in mo}
 
 
 def _view(suite: str, domain: str, split: str) -> str:
@@ -75,8 +69,7 @@ def summarize_reproduction(res: Mapping[str, Any], seed: int = 0) -> dict[str, A
         row["offline"] = _iqm(own, seed)
         if other:
             row["offline_other"] = _iqm(other, seed)
-            mo, mt = _task_means(own), _task_means(other)
-            gains = {t: mo[t] - mt[t] for t in mt if t in mo}
+            gains = {t: g["gain"] for t, g in context_gains(own, other).items()}
             row["context_gain"] = float(np.mean(list(gains.values())))
             row["context_gain_per_task"] = gains
         if online and own:
@@ -159,11 +152,36 @@ def _plots(res: Mapping[str, Any], rows: list[dict[str, Any]], out: Path) -> lis
     return made
 
 
-def write_report(res: Mapping[str, Any], out: str | Path, timings: Mapping[str, Any] | None = None) -> Path:
+def _curve_plot(curves: Mapping[str, Mapping[str, float]], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for suite, c in curves.items():
+        x = [int(k.split("-")[0]) for k in c]
+        ax.plot([max(v, 0.5) for v in x], list(c.values()), marker="o", ms=3, label=suite)
+    ax.set_xscale("log", base=2)
+    ax.axhline(1.0, color="k", lw=0.6, ls="--")
+    ax.set_xlabel("context transitions seen (position; 0 plotted at 0.5)")
+    ax.set_ylabel("training loss / query-only loss")
+    ax.set_title("Does the model read its context? (end of training)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_report(res: Mapping[str, Any], out: str | Path, timings: Mapping[str, Any] | None = None,
+                 context_curves: Mapping[str, Mapping[str, float]] | None = None) -> Path:
+    """report.md and its PNGs in ``out``. ``context_curves``: per suite, the training loss at each
+    context-size bucket over the query-only loss (from the training log), drawn when given."""
     out = Path(out)
     summ = summarize_reproduction(res)
     rows = summ["rows"]
     figs = _plots(res, rows, out)
+    if context_curves:
+        _curve_plot(context_curves, out / "context_curve.png")
+        figs.append("context_curve.png")
     b = res.get("budgets", {})
     lines = [f"# Reproduction report: recipe `{res['recipe']}`", "",
              "Normalised scores, (raw − random) / (demonstrator − random), with the random and demonstrator "
@@ -187,6 +205,15 @@ def write_report(res: Mapping[str, Any], out: str | Path, timings: Mapping[str, 
                   f"{'yes' if v.get('online_test', True) else 'no'} |" for s, v in b.items()]
         lines.append("")
     lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figs] + [""]
+    if context_curves:
+        keys = list(next(iter(context_curves.values())))
+        lines += ["## Training loss by context size (relative to the query-only loss)", "",
+                  "Below 1: the model predicts the demonstrator's action better once it sees context. Flat at 1: "
+                  "it acts from the query alone. Mean over the suite's groups, last 20 log rows of training.", "",
+                  "| suite | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+        lines += [f"| {s} | " + " | ".join(f"{c.get(k, float('nan')):.2f}" for k in keys) + " |"
+                  for s, c in context_curves.items()]
+        lines.append("")
     gains = [(r["suite"], r["split"], r["context_gain_per_task"]) for r in rows if "context_gain_per_task" in r]
     if gains:
         lines += ["## Context gain per held-out task", "", "| suite | split | task | own − other |", "|---|---|---|---|"]

@@ -32,6 +32,7 @@ __all__ = [
     "normalize",
     "iqm",
     "iqm_ci",
+    "run_matrix",
     "aggregate",
     "iqm_episode_range",
     "group_records",
@@ -416,3 +417,17 @@ def group_records(records: Iterable[Mapping[str, Any]], by: str) -> dict[Any, li
     for i, rec in enumerate(records):
         out.setdefault(_record_value(rec, by, i), []).append(rec)
     return out
+
+
+def run_matrix(records: Iterable[Mapping[str, Any]], key: str = "normalized") -> np.ndarray:
+    """(seeds, tasks) matrix of each (task, seed) run's mean score over its episodes; NaN where a run is missing.
+    An offline run's episodes are one run, not several: this is what ``iqm_ci`` should see for them."""
+    records = list(records)
+    tasks, seeds = sorted({r["task"] for r in records}), sorted({r["seed"] for r in records})
+    acc: dict[tuple[str, int], list[float]] = {}
+    for r in records:
+        acc.setdefault((r["task"], r["seed"]), []).append(float(r[key]))
+    m = np.full((len(seeds), len(tasks)), np.nan)
+    for (t, s), v in acc.items():
+        m[seeds.index(s), tasks.index(t)] = np.mean(v)
+    return m

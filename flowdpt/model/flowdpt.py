@@ -298,7 +298,8 @@ class FlowDPT(nn.Module):
             start += n
         per_pos = torch.cat(losses, dim=0)
         return {"loss": per_pos.mean(), "loss_query_only": per_pos[:, 0].mean().detach(),
-                "loss_last": per_pos[:, -1].mean().detach(), "per_sample": per_pos.mean(1).detach()}
+                "loss_last": per_pos[:, -1].mean().detach(), "per_sample": per_pos.mean(1).detach(),
+                "per_position": per_pos.detach()}
 
     @torch.no_grad()
     def act(self, group: str, query_obs: torch.Tensor, ctx_obs: torch.Tensor, ctx_act: torch.Tensor,

@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import importlib.util
 import json
+import os
 import time
 import warnings
 from pathlib import Path
@@ -19,7 +20,7 @@ import numpy as np
 from ..collection import CollectConfig, collect
 from ..data.format import write_json_atomic
 from ..errors import FlowDPTError
-from ..evaluation.jobs import EvalJob
+from ..evaluation.jobs import EvalJob, other_task
 from ..tasks import Task, select_tasks
 from .recipe import Recipe, SuiteBudget
 
@@ -56,17 +57,6 @@ def evenly_spaced(tasks: Sequence[Task], k: int) -> list[Task]:
             ts = [ts[i] for i in np.unique(np.round(np.linspace(0, len(ts) - 1, k)).astype(int))]
         out += ts
     return out
-
-
-def other_task(task: Task, pool: Sequence[Task]) -> Task | None:
-    """Another task of the same group for the wrong-prompt control: the one half-way round the group's sorted
-    list, so that it is as unlike this one as the group's naming allows (neighbours are often similar)."""
-    same = sorted((t for t in pool if t.group == task.group and t.obs_dim == task.obs_dim
-                   and t.action_dim == task.action_dim), key=lambda t: t.name)
-    if len(same) < 2:
-        return None
-    names = [t.name for t in same]
-    return same[(names.index(task.name) + len(same) // 2) % len(same)]
 
 
 def eval_jobs(recipe: Recipe, suites: Sequence[str], prompt_size: int) -> list[EvalJob]:
@@ -193,7 +183,31 @@ class Reproduction:
         if not path.exists():
             raise FlowDPTError(f"{path} does not exist: run the evaluate stage first")
         timings = json.loads((self.out / "timings.json").read_text()) if (self.out / "timings.json").exists() else {}
-        return write_report(json.loads(path.read_text()), self.out, timings=timings)
+        return write_report(json.loads(path.read_text()), self.out, timings=timings,
+                            context_curves=self.context_curves())
+
+    def context_curves(self, last_rows: int = 20) -> dict[str, dict[str, float]]:
+        """Per suite, the training loss at each context-size bucket relative to the query-only loss, averaged
+        over the groups of the suite and the last ``last_rows`` log rows of training (metrics.jsonl)."""
+        from ..tasks import get_task
+        path = self.run_dir / "metrics.jsonl"
+        if not path.exists():
+            return {}
+        rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+        rows = [r["context_curve"] for r in rows if r.get("context_curve")][-last_rows:]
+        suite_of_group = {}
+        for s in self.suites:
+            for t in suite_tasks(s, self.recipe.suites[s], "train"):
+                suite_of_group[get_task(t.name).group] = s
+        acc: dict[str, dict[str, list[float]]] = {}
+        for row in rows:
+            for g, curve in row.items():
+                s = suite_of_group.get(g)
+                if s is None or not curve.get("0"):
+                    continue
+                for k, v in curve.items():
+                    acc.setdefault(s, {}).setdefault(k, []).append(v / curve["0"])
+        return {s: {k: float(np.mean(v)) for k, v in c.items()} for s, c in sorted(acc.items())}
 
 
 def run(recipe: Recipe, out: str | Path, stages: Sequence[str] | None = None, *, workers: int | None = None,
@@ -202,6 +216,13 @@ def run(recipe: Recipe, out: str | Path, stages: Sequence[str] | None = None, *,
     bad = [s for s in stages if s not in STAGES]
     if bad:
         raise FlowDPTError(f"unknown stage(s) {bad}; expected some of {', '.join(STAGES)}")
+    rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and stages != ["train"]:
+        raise FlowDPTError(f"under torchrun (WORLD_SIZE={world}) run the train stage alone (--stage train); "
+                           f"collect, evaluate and report run as plain processes (they shard with --shard K/N)")
+    if rank != 0:  # a DDP rank other than 0 trains and writes nothing else
+        Reproduction(recipe, out, plugins=plugins, progress=False).train()
+        return 0
     rep = Reproduction(recipe, out, plugins=plugins, progress=progress)
     rep.out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(rep.out / "recipe.json", recipe.to_dict())

@@ -28,6 +28,7 @@ from ..data.sampler import DPTBatchSampler, DPTDataset, collate_groups
 from ..model import FlowDPT
 from .checkpoint import STATE_FILE, prune_checkpoints, resolve_checkpoint, save_checkpoint
 from .config import TrainConfig
+from .context_curve import ContextCurve
 
 
 def configure_optimizer(model: torch.nn.Module, lr: float, betas, weight_decay: float) -> torch.optim.AdamW:
@@ -203,6 +204,7 @@ class Trainer:
         self.model.train()
         t_last, n_last, last_path = time.perf_counter(), self.step, None
         acc = {"loss": 0.0, "loss_query_only": 0.0, "loss_last": 0.0, "n": 0}
+        curve = ContextCurve()
         try:
             for batch in self._batches():
                 if self.step >= cfg.steps:
@@ -219,6 +221,8 @@ class Trainer:
                 for k in ("loss", "loss_query_only", "loss_last"):
                     acc[k] += float(out[k].detach())
                 acc["n"] += 1
+                curve.add([g.group for g in batch], [g.query_observation.shape[0] for g in batch],
+                          out["per_position"])
                 bar.update()
                 if self.step % cfg.log_every == 0 or self.step == cfg.steps:
                     dt = time.perf_counter() - t_last
@@ -229,7 +233,7 @@ class Trainer:
                         row = dict(zip(row, (v / self.world).tolist()))
                     row.update(step=self.step, lr=self.scheduler.get_last_lr()[0], grad_norm=float(gnorm),
                                tokens_per_s=tokens_per_step * (self.step - n_last) / max(dt, 1e-9),
-                               time=time.time())
+                               time=time.time(), context_curve=curve.flush())
                     if self.rank == 0:
                         metrics.write(json.dumps(row) + "\n")
                         metrics.flush()

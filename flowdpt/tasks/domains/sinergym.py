@@ -373,7 +373,10 @@ def _tasks() -> list[Task]:
                     random_score=s.get("random_score"), demonstrator_score=s.get("demonstrator_score"),
                     params={"building": building, "weather": weather, "months": list(months),
                             "env_id": f"Eplus-{building}-{weather}-continuous-stochastic-v1",
-                            "episode_steps": {str(m): month_steps(m) for m in months}},
+                            "episode_steps": {str(m): month_steps(m) for m in months},
+                            # two EnergyPlus runs in one process crash it (a segfault in its C API, seen
+                            # in evaluation with two seeds): each env gets its own process
+                            "env_per_process": True},
                     extra=EXTRA, aliases=(name,)))
     return out
 

@@ -1,0 +1,54 @@
+"""The context-use diagnostic of training: per group, the flow loss at growing context sizes.
+
+Position k of a training sequence sees k context transitions, so the loss by position is a curve from the
+query-only loss (k = 0) to the full-context loss (k = L). A group whose curve stays flat has not learned to
+read its context; it acts from the query alone. The loss is noisy per position (random t and x0), so
+positions are pooled in power-of-two buckets (0, 1, 2-3, 4-7, ...) and averaged over the logging interval.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def buckets(n_positions: int) -> list[tuple[int, int]]:
+    """[lo, hi) position ranges: 0, 1, 2-3, 4-7, ... up to n_positions."""
+    out, lo = [(0, 1)], 1
+    while lo < n_positions:
+        hi = min(2 * lo, n_positions)
+        out.append((lo, hi))
+        lo = hi
+    return out
+
+
+class ContextCurve:
+    """Accumulates per-group sums of the per-position loss between two log rows."""
+
+    def __init__(self):
+        self.sums: dict[str, np.ndarray] = {}
+        self.rows: dict[str, int] = {}
+
+    def add(self, groups: list[str], counts: list[int], per_position: torch.Tensor) -> None:
+        pp = per_position.float().cpu().numpy()
+        start = 0
+        for g, n in zip(groups, counts):
+            block = pp[start:start + n].sum(0)
+            self.sums[g] = self.sums.get(g, 0.0) + block
+            self.rows[g] = self.rows.get(g, 0) + n
+            start += n
+
+    def flush(self) -> dict[str, dict[str, float]]:
+        """{group: {"0": loss, "1": ..., "2-3": ..., ...}} for the interval, then start over."""
+        out = {}
+        for g, s in sorted(self.sums.items()):
+            mean = s / self.rows[g]
+            out[g] = {(f"{lo}" if hi - lo == 1 else f"{lo}-{hi - 1}"): float(mean[lo:hi].mean())
+                      for lo, hi in buckets(len(mean))}
+        self.sums, self.rows = {}, {}
+        return out
+
+
+def context_gain(curve: dict[str, float]) -> float:
+    """Query-only loss minus the loss of the largest context bucket: > 0 when the context helps."""
+    vals = list(curve.values())
+    return float(vals[0] - vals[-1])

@@ -5,10 +5,10 @@ description: seven suites, tiny model, collect + train + evaluate + report in <=
 suites:
   industrial_benchmark: {train_episodes: 30, test_episodes: 4, score_episodes: 5, eval_seeds: 3,
                          online_episodes: 3, eval_train_tasks: 8, collect_steps_per_s: 10000, eval_steps_per_s: 80}
-  controlgym: {train_episodes: 40, test_episodes: 4, score_episodes: 5, eval_seeds: 3, online_episodes: 3,
+  controlgym: {train_episodes: 40, test_episodes: 4, score_episodes: 5, eval_seeds: 3, online_episodes: 2,
                collect_steps_per_s: 12000, eval_steps_per_s: 80}
   mujoco: {train_episodes: 24, test_episodes: 3, score_episodes: 5, eval_seeds: 3, online_episodes: 2,
-           eval_train_tasks: 11, eval_test_tasks: 12, collect_steps_per_s: 10000, eval_steps_per_s: 80}
+           eval_train_tasks: 8, eval_test_tasks: 9, collect_steps_per_s: 10000, eval_steps_per_s: 80}
   metaworld: {tasks: "metaworld/*,metaworld-ml1/*", train_episodes: 50, test_episodes: 3, score_episodes: 5,
               eval_seeds: 3, online_episodes: 3, eval_train_tasks: 15, eval_test_tasks: 15,
               collect_steps_per_s: 2000, eval_steps_per_s: 80}
@@ -17,7 +17,7 @@ suites:
   metadrive: {train_episodes: 8, test_episodes: 2, score_episodes: 2, eval_seeds: 2, online_episodes: 2,
               eval_train_tasks: 6, collect_steps_per_s: 800, eval_steps_per_s: 60}
   sinergym: {train_episodes: 3, test_episodes: 1, score_episodes: 1, eval_seeds: 2, online_episodes: 2,
-             eval_train_tasks: 4, eval_test_tasks: 6, online_test: false, collect_steps_per_s: 1300,
+             eval_train_tasks: 4, eval_test_tasks: 4, online_test: false, collect_steps_per_s: 1300,
              eval_steps_per_s: 70}
 collect: {workers: 2}
 train:
@@ -29,4 +29,4 @@ train:
   save_every: 500
   log_every: 50
 eval: {workers: 2}
-expect: {train_step_s: 0.375}
+expect: {train_step_s: 0.42}

@@ -182,3 +182,15 @@ def test_eval_other_prompt_reports_the_context_gain(trained, tmp_path, capsys):
         assert g["gain"] == pytest.approx(g["own"] - g["other"])
     assert all(r["prompt_task"] != r["task"] for r in res["records_other_prompt"])
     assert all(r["prompt_task"] == r["task"] for r in res["records"])
+
+
+def test_a_running_stage_keeps_its_time_on_disk(tmp_path):
+    """A killed run keeps (nearly) all of its stage time: the heartbeat writes it while the stage runs."""
+    from flowdpt.reproduce.pipeline import _Heartbeat
+    path = tmp_path / "timings.json"
+    timings = {"stages": {"evaluate": 100.0}, "runs": []}
+    with _Heartbeat(path, timings, {}, "evaluate", 100.0, every=0.05):
+        time.sleep(0.3)
+        on_disk = json.loads(path.read_text())
+    assert on_disk["running"] == "evaluate" and 100.1 < on_disk["stages"]["evaluate"] < 101.0
+    assert 0.1 < on_disk["runs"][-1]["evaluate"] < 1.0

@@ -10,6 +10,7 @@ import copy
 import importlib.util
 import json
 import os
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -210,6 +211,35 @@ class Reproduction:
         return {s: {k: float(np.mean(v)) for k, v in c.items()} for s, c in sorted(acc.items())}
 
 
+class _Heartbeat:
+    """Writes the running stage's elapsed time to timings.json every ``every`` seconds."""
+
+    def __init__(self, path: Path, timings: dict, this_run: dict, stage: str, base: float, every: float = 15.0):
+        self.path, self.timings, self.this_run, self.stage, self.base, self.every = \
+            path, timings, this_run, stage, base, every
+        self.t0 = time.perf_counter()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def _beat(self) -> None:
+        while not self._stop.wait(self.every):
+            t = self.elapsed()
+            snap = {**self.timings, "stages": {**self.timings["stages"], self.stage: self.base + t},
+                    "runs": self.timings["runs"] + [{**self.this_run, self.stage: t}], "running": self.stage}
+            write_json_atomic(self.path, snap)
+
+    def __enter__(self) -> "_Heartbeat":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
 def run(recipe: Recipe, out: str | Path, stages: Sequence[str] | None = None, *, workers: int | None = None,
         shard: str | None = None, plugins: tuple[str, ...] = (), progress: bool = True) -> int:
     stages = list(stages or STAGES)
@@ -233,15 +263,17 @@ def run(recipe: Recipe, out: str | Path, stages: Sequence[str] | None = None, *,
         if stage not in stages:
             continue
         print(f"[{stage}] recipe {recipe.name!r} -> {rep.out}", flush=True)
-        t0 = time.perf_counter()
-        if stage == "evaluate":
-            rep.evaluate(workers=workers, shard=shard)
-        else:
-            getattr(rep, stage)()
-        dt = time.perf_counter() - t0
+        # wall seconds summed over every run of the stage, so a resumed stage counts all the work it did; a
+        # heartbeat keeps the running stage's time on disk, so a killed run loses at most a few seconds of it
+        base = timings["stages"].get(stage, 0.0)
+        with _Heartbeat(tpath, timings, this_run, stage, base) as hb:
+            if stage == "evaluate":
+                rep.evaluate(workers=workers, shard=shard)
+            else:
+                getattr(rep, stage)()
+        dt = hb.elapsed()
         this_run[stage] = dt
-        # wall seconds summed over every run of the stage, so a resumed stage counts all the work it did
-        timings["stages"][stage] = timings["stages"].get(stage, 0.0) + dt
+        timings["stages"][stage] = base + dt
         write_json_atomic(tpath, {**timings, "runs": timings["runs"] + [this_run]})
         print(f"[{stage}] {dt / 60:.1f} min (all runs of this stage: {timings['stages'][stage] / 60:.1f} min)",
               flush=True)

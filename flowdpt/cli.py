@@ -291,7 +291,7 @@ def cmd_eval(a) -> int:
     out = Path(a.out) if a.out else ck / f"eval-{a.mode}"
     mine = take_shard(jobs, a.shard, key=lambda j: j.key)
     done = run_jobs(ck, mine, out, workers=a.workers, data=a.data, device=a.device, seed0=a.seed,
-                    plugins=tuple(a.plugin or ()))
+                    plugins=tuple(a.plugin or ()), steps=a.steps)
     print(f"{done['done']} job(s) run, {done['skipped']} already done -> {out / 'jobs'}")
     if a.shard:
         print(f"shard {a.shard} done; once every shard has run: flowdpt eval merge --mode {a.mode} --out OUT "

@@ -194,3 +194,12 @@ def test_a_running_stage_keeps_its_time_on_disk(tmp_path):
         on_disk = json.loads(path.read_text())
     assert on_disk["running"] == "evaluate" and 100.1 < on_disk["stages"]["evaluate"] < 101.0
     assert 0.1 < on_disk["runs"][-1]["evaluate"] < 1.0
+
+
+def test_eval_steps_reach_the_agent_of_every_worker(trained):
+    """`flowdpt eval --steps N` sets the Heun steps of the agent each job runs with (in-process and in workers)."""
+    from flowdpt.evaluation import jobs
+    jobs._init_worker(str(trained / "train"), "cpu", 0, (), 0, steps=3)
+    assert jobs._AGENT.steps == 3
+    jobs._init_worker(str(trained / "train"), "cpu", 0, (), 0)
+    assert jobs._AGENT.steps == jobs._AGENT.model.cfg.flow_steps

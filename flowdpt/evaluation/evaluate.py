@@ -17,7 +17,7 @@ from tqdm.auto import tqdm
 
 from ..errors import FlowDPTError
 from ..tasks import get_task
-from .rollout import records_from_returns, run_episodes
+from .jobs import EvalJob, run_job
 from .scores import aggregate, group_records
 
 
@@ -61,22 +61,16 @@ def evaluate(agent, tasks: Sequence[str], mode: str = "online", episodes: int = 
     that the model reads its context: a prompt from another task should hurt)."""
     if mode not in ("online", "offline"):
         raise FlowDPTError(f"--mode must be 'online' or 'offline', got {mode!r}")
-    records: list[dict] = []
-    jobs = [(t, None) for t in tasks] if mode == "online" else [(t, k) for t in tasks for k in prompt_sizes]
     if mode == "offline" and not prompt_sizes:
         raise FlowDPTError("offline evaluation needs at least one --prompt-size")
-    bar = tqdm(jobs, desc=f"eval {mode}", unit="task", disable=not progress)
-    for name, k in bar:
-        task = get_task(name)
-        r, d = anchors(agent.metadata[name], name)
-        prompt = None
-        if k is not None:
-            src = (prompt_task or {}).get(name, name)
-            prompt = make_prompt(prompt_source, src, int(k), data, seed0)
-        returns = run_episodes(agent, task, episodes, seeds, prompt=prompt, seed0=seed0)
-        extra = {"mode": mode} if k is None else {"mode": mode, "prompt_size": int(k),
-                                                  "prompt_task": (prompt_task or {}).get(name, name)}
-        records += records_from_returns(task, returns, r, d, **extra)
+    if mode == "online":
+        jobs = [EvalJob(t, "online", episodes, seeds) for t in tasks]
+    else:
+        jobs = [EvalJob(t, "offline", episodes, seeds, int(k), prompt_source, (prompt_task or {}).get(t, ""))
+                for t in tasks for k in prompt_sizes]
+    records: list[dict] = []
+    for job in tqdm(jobs, desc=f"eval {mode}", unit="task", disable=not progress):
+        records += run_job(agent, job, data, seed0)
     return records
 
 

@@ -3,7 +3,7 @@ records written to its own JSON file the moment it finishes.
 
 A killed evaluation loses only the jobs that were running; rerunning the same command skips every job whose
 file exists. Every job is seeded from its own fields alone, so the records do not depend on which worker
-ran it or in which order, and ``collect_results`` builds the same results from the same files.
+ran it or in which order, and ``load_records`` builds the same results from the same files.
 """
 from __future__ import annotations
 
@@ -87,7 +87,8 @@ def run_job(agent, job: EvalJob, data: str | None, seed0: int = 0, plugins: tupl
 _AGENT = None
 
 
-def _init_worker(checkpoint: str, device: str, seed: int, plugins: tuple[str, ...], threads: int) -> None:
+def _init_worker(checkpoint: str, device: str, seed: int, plugins: tuple[str, ...], threads: int,
+                 steps: int | None = None) -> None:
     global _AGENT
     import torch
     from ..inference import Agent
@@ -95,7 +96,7 @@ def _init_worker(checkpoint: str, device: str, seed: int, plugins: tuple[str, ..
     if threads:
         torch.set_num_threads(threads)
     load_plugins(plugins)
-    _AGENT = Agent.load(checkpoint, device=device, seed=seed)
+    _AGENT = Agent.load(checkpoint, device=device, seed=seed, steps=steps)
 
 
 def _work(job: EvalJob, out_dir: str, data: str | None, seed0: int, plugins: tuple[str, ...]) -> str:
@@ -112,8 +113,9 @@ def _cost(job: EvalJob) -> float:
 
 def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Path, *, workers: int = 1,
              data: str | Path | None = None, device: str = "auto", seed0: int = 0,
-             plugins: tuple[str, ...] = (), progress: bool = True) -> dict[str, int]:
-    """Run every job whose result file is missing. Returns {"done": n, "skipped": n}."""
+             plugins: tuple[str, ...] = (), progress: bool = True, steps: int | None = None) -> dict[str, int]:
+    """Run every job whose result file is missing. Returns {"done": n, "skipped": n}. ``steps``: Heun steps
+    (None: the checkpoint's)."""
     out_dir = Path(out_dir)
     (out_dir / "jobs").mkdir(parents=True, exist_ok=True)
     keys = [j.key for j in jobs]
@@ -125,12 +127,12 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
     data = str(data) if data else None
     bar = tqdm(total=len(todo), desc="eval", unit="job", disable=not progress)
     if workers <= 1 or len(todo) <= 1:
-        _init_worker(str(checkpoint), device, seed0, plugins, threads=0)
+        _init_worker(str(checkpoint), device, seed0, plugins, threads=0, steps=steps)
         for j in todo:
             _work(j, str(out_dir), data, seed0, plugins)
             bar.update()
     else:
-        failed = _run_pool(todo, str(checkpoint), str(out_dir), data, device, seed0, plugins, workers, bar)
+        failed = _run_pool(todo, str(checkpoint), str(out_dir), data, device, seed0, plugins, workers, bar, steps)
         if failed:
             bar.close()
             lines = "; ".join(f"{k}: {e}" for k, e in sorted(failed.items())[:3])
@@ -141,7 +143,8 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
 
 
 def _run_pool(todo: list[EvalJob], checkpoint: str, out_dir: str, data: str | None, device: str, seed0: int,
-              plugins: tuple[str, ...], workers: int, bar, restarts: int = 3) -> dict[str, str]:
+              plugins: tuple[str, ...], workers: int, bar, steps: int | None = None,
+              restarts: int = 3) -> dict[str, str]:
     """Run the jobs in spawned workers; returns {job key: error} for the jobs that failed. A job that raises is
     reported and the others go on. A worker that dies (a simulator's segfault) breaks the pool: a new pool
     takes the jobs that have no result yet, up to ``restarts`` times."""
@@ -155,7 +158,7 @@ def _run_pool(todo: list[EvalJob], checkpoint: str, out_dir: str, data: str | No
             break
         broken = False
         with ProcessPoolExecutor(min(workers, len(left)), mp_context=ctx, initializer=_init_worker,
-                                 initargs=(checkpoint, device, seed0, plugins, 1)) as pool:
+                                 initargs=(checkpoint, device, seed0, plugins, 1, steps)) as pool:
             futs = {pool.submit(_work, j, out_dir, data, seed0, plugins): j for j in left}
             for fut in as_completed(futs):
                 job = futs[fut]

@@ -190,7 +190,6 @@ class Reproduction:
     def context_curves(self, last_rows: int = 20) -> dict[str, dict[str, float]]:
         """Per suite, the training loss at each context-size bucket relative to the query-only loss, averaged
         over the groups of the suite and the last ``last_rows`` log rows of training (metrics.jsonl)."""
-        from ..tasks import get_task
         path = self.run_dir / "metrics.jsonl"
         if not path.exists():
             return {}
@@ -199,7 +198,7 @@ class Reproduction:
         suite_of_group = {}
         for s in self.suites:
             for t in suite_tasks(s, self.recipe.suites[s], "train"):
-                suite_of_group[get_task(t.name).group] = s
+                suite_of_group[t.group] = s
         acc: dict[str, dict[str, list[float]]] = {}
         for row in rows:
             for g, curve in row.items():

@@ -39,16 +39,16 @@ def plan(recipe: Recipe) -> dict[str, Any]:
     prompt = recipe.eval.prompt_size or recipe.train.model.context_len
     jobs = eval_jobs(recipe, suites, prompt)
     from ..tasks import get_task
+    suite_of = {t.name: s for s in suites for sp in ("train", "test") for t in suite_tasks(s, recipe.suites[s], sp)}
     by_suite: dict[str, float] = {}
+    n_jobs: dict[str, int] = {}
     for j in jobs:
-        t = get_task(j.task)
-        suite = next(s for s in suites if t in suite_tasks(s, recipe.suites[s], t.split))
+        suite = suite_of[j.task]
         by_suite[suite] = by_suite.get(suite, 0.0) + \
-            j.episodes * (t.episode_length or 1000) / recipe.suites[suite].eval_steps_per_s
+            j.episodes * (get_task(j.task).episode_length or 1000) / recipe.suites[suite].eval_steps_per_s
+        n_jobs[suite] = n_jobs.get(suite, 0) + 1
     for r in rows:
-        r["eval_jobs"] = sum(1 for j in jobs if any(j.task == t.name for t in
-                                                     suite_tasks(r["suite"], recipe.suites[r["suite"]], "train")
-                                                     + suite_tasks(r["suite"], recipe.suites[r["suite"]], "test")))
+        r["eval_jobs"] = n_jobs.get(r["suite"], 0)
         r["eval_min"] = by_suite.get(r["suite"], 0.0) / 60 / max(recipe.eval.workers, 1)
     eval_s = sum(by_suite.values()) / max(recipe.eval.workers, 1)
     tc = recipe.train

@@ -254,6 +254,34 @@ def test_task_weights(handmade, weights, expected):
         assert ds[i]["task"] == names[ds.plan[i]]
 
 
+def test_domain_share(handmade):
+    n = 20_000
+    ds = DPTDataset(handmade.root, context_len=L, split="train", weights="domain", domain_share={"mujoco": 3},
+                    samples_per_epoch=n, seed=0)
+    freq = dict(zip([t.name for t in ds.tasks], np.bincount(ds.plan, minlength=len(ds.tasks)) / n))
+    assert freq["Hopper-v4"] == pytest.approx(0.75, abs=0.015)  # mujoco 3 : handmade 1, split over its 2 tasks
+    assert freq["handmade/task-b"] == pytest.approx(0.125, abs=0.015)
+
+
+@pytest.mark.parametrize("share", [1.0, 0.5])
+def test_independent_query(handmade, ds_all, share):
+    """The query is a stored transition outside its context with the demonstrator's label at that step; with
+    share p, about p of the queries leave the window's end (p = 0 is the default sampler, draw for draw)."""
+    ds = DPTDataset(handmade.root, context_len=L, split=None, samples_per_epoch=300, seed=7, preload=True,
+                    independent_query=share)
+    stats = {n: task_stats(h) for n, h in handmade.tasks.items()}
+    away = 0
+    for i in range(len(ds)):
+        it = ds[i]
+        _, qg, steps = trace(handmade, it, *stats[it["task"]])  # target = demonstrator action at the query
+        away += qg != steps[steps != qg].max() + 1  # the query is not the step right after its context
+    assert away / len(ds) == pytest.approx(share, abs=0.1), away
+    same = DPTDataset(handmade.root, context_len=L, split=None, samples_per_epoch=600, seed=7, independent_query=0)
+    for i in (0, 17, 599):
+        a, b = same[i], ds_all[i]
+        assert all(np.array_equal(a[k], b[k]) for k in a if k not in ("task", "group"))
+
+
 def test_bad_selection_and_weights(handmade):
     with pytest.raises(DatasetError, match="nope/\\*"):
         DPTDataset(handmade.root, context_len=L, tasks="nope/*")
@@ -261,6 +289,12 @@ def test_bad_selection_and_weights(handmade):
         DPTDataset(handmade.root, context_len=700, tasks="handmade/task-c")
     with pytest.raises(ValueError, match="weights"):
         DPTDataset(handmade.root, context_len=L, weights="bogus")
+    with pytest.raises(ValueError, match=r"domain_share.*\['atari'\].*'handmade', 'mujoco'"):
+        DPTDataset(handmade.root, context_len=L, weights="domain", domain_share={"atari": 2})
+    with pytest.raises(ValueError, match="domain_share needs weights='domain'"):
+        DPTDataset(handmade.root, context_len=L, weights="task", domain_share={"mujoco": 2})
+    with pytest.raises(ValueError, match="independent_query.*1.5"):
+        DPTDataset(handmade.root, context_len=L, independent_query=1.5)
     test_only = DPTDataset(handmade.root, context_len=L, split="test")
     assert [t.name for t in test_only.tasks] == ["handmade/task-d"]
 

@@ -145,14 +145,24 @@ class DPTDataset(Dataset):
     ``obs_norm``: ``"task"`` z-scores with each task's own statistics (the authors' choice); ``"group"`` with
     statistics pooled over the group's training tasks, which works for tasks never seen in training and does
     not leak task identity through the normalisation; ``"none"``.
+    ``domain_share``: with ``weights="domain"``, each domain's share relative to the others (default 1), to
+    spend the steps where the domains are hard.
+    ``independent_query``: the share of samples whose query is a random transition of the same history rather
+    than the window's last one (DPT's independent query state, Lee et al. 2023). The window's end is what online
+    inference sees; a query far from its context is what a fixed offline prompt sees, and the model cannot
+    answer it by copying a neighbouring step, only by reading what task the context shows.
     """
 
     def __init__(self, root: str | Path, context_len: int = 256, tasks: str | Sequence[str] | None = None, *,
                  split: str | None = "train", weights: str | Mapping[str, float] = "volume",
                  obs_norm: str = "task", samples_per_epoch: int | None = None, seed: int = 0,
-                 preload: bool | None = None, use_cache: bool = True, permute: bool = True):
+                 preload: bool | None = None, use_cache: bool = True, permute: bool = True,
+                 domain_share: Mapping[str, float] | None = None, independent_query: float = 0.0):
         if context_len < 1:
             raise ValueError(f"context_len must be >= 1, got {context_len}")
+        if not 0.0 <= independent_query <= 1.0:
+            raise ValueError(f"independent_query is a share of samples in [0, 1], got {independent_query}")
+        self.independent_query = float(independent_query)
         if obs_norm not in ("task", "group", "none"):
             raise ValueError(f"obs_norm must be 'task', 'group' or 'none', got {obs_norm!r}")
         self.root, self.context_len, self.seed, self.permute = Path(root), int(context_len), int(seed), permute
@@ -172,7 +182,7 @@ class DPTDataset(Dataset):
             mean, std = {"task": (t.obs_mean, t.obs_std), "group": gstats[t.group],
                          "none": (np.zeros(t.obs_dim), np.ones(t.obs_dim))}[obs_norm]
             self.norm[t.name] = (np.asarray(mean, np.float32), (np.asarray(std) + 1e-6).astype(np.float32))
-        self.weights = self._weights(weights)
+        self.weights = self._weights(weights, domain_share)
         total_bytes = sum(f.path.stat().st_size for t in self.tasks for f in t.files)
         preload = total_bytes <= PRELOAD_LIMIT_BYTES if preload is None else preload
         self.readers = [[_FileReader(f, preload) for f in t.files] for t in self.tasks]
@@ -183,7 +193,9 @@ class DPTDataset(Dataset):
         self.epoch = 0
         self._plan: np.ndarray | None = None
 
-    def _weights(self, weights) -> np.ndarray:
+    def _weights(self, weights, domain_share=None) -> np.ndarray:
+        if domain_share and weights != "domain":
+            raise ValueError(f"domain_share needs weights='domain', got weights={weights!r}")
         if isinstance(weights, Mapping):
             w = np.array([sum(v for k, v in weights.items() if fnmatch.fnmatchcase(t.name, k)) for t in self.tasks])
         elif weights == "volume":
@@ -192,7 +204,12 @@ class DPTDataset(Dataset):
             w = np.ones(len(self.tasks))
         elif weights == "domain":
             doms = [t.domain for t in self.tasks]
-            w = np.array([1.0 / doms.count(d) for d in doms])
+            share = dict(domain_share or {})
+            unknown = sorted(set(share) - set(doms))
+            if unknown:
+                raise ValueError(f"domain_share names domains with no training task: {unknown}; "
+                                 f"the domains are {sorted(set(doms))}")
+            w = np.array([float(share.get(d, 1.0)) / doms.count(d) for d in doms])
         else:
             raise ValueError(f"weights must be 'volume', 'task', 'domain' or a mapping, got {weights!r}")
         if w.sum() <= 0:
@@ -232,16 +249,35 @@ class DPTDataset(Dataset):
         ranges = gather_window(fi, t0, need, t.episode_sparsity, rng)
         obs, act = reader.read(OBS_KEY, ranges), reader.read(ACT_KEY, ranges)
         rew = reader.read(REW_KEY, ranges).reshape(-1)
-        q = int(ranges[-1, 1])  # the query: last gathered transition
-        target = reader.read("demo", np.array([[q - 1, q]]))[0]
+        q = int(ranges[-1, 1]) - 1  # the query: last gathered transition
+        query = obs[-1]
+        if self.independent_query and rng.random() < self.independent_query:
+            q = self._outside(ranges, fi.length, rng, default=q)
+            query = reader.read(OBS_KEY, np.array([[q, q + 1]]))[0]
+        target = reader.read("demo", np.array([[q, q + 1]]))[0]
         mean, std = self.norm[t.name]
         obs = (obs - mean) / std
+        query = (query - mean) / std
         perm = rng.permutation(self.context_len) if self.permute else np.arange(self.context_len)
         return {"task": t.name, "group": t.group,
-                "query_observation": obs[-1].astype(np.float32), "target_action": target.astype(np.float32),
+                "query_observation": query.astype(np.float32), "target_action": target.astype(np.float32),
                 "context_observations": obs[:-1][perm].astype(np.float32),
                 "context_actions": act[:-1][perm].astype(np.float32),
                 "context_rewards": (rew[:-1][perm] * t.reward_scale).astype(np.float32)}
+
+
+    @staticmethod
+    def _outside(ranges: np.ndarray, length: int, rng: np.random.Generator, default: int) -> int:
+        """A uniformly random step of the file outside the window's ``[start, stop)`` ranges (``default`` when
+        the window is the whole file)."""
+        free = length - int((ranges[:, 1] - ranges[:, 0]).sum())
+        if free <= 0:
+            return default
+        k = int(rng.integers(0, free))
+        for a, b in ranges:  # ranges are sorted: shift k past every range at or before it
+            if k >= a:
+                k += b - a
+        return k
 
 
 # ---------------------------------------------------------------------------------------------- batching

@@ -15,6 +15,8 @@ class DataConfig:
     root: str = "data"
     tasks: str | None = None          # comma-separated globs; None: every training task in root
     weights: Any = "volume"           # volume | task | domain | {task glob: weight}
+    domain_share: dict[str, float] | None = None  # with weights: domain, relative shares (default 1 each)
+    independent_query: float = 0.0    # share of queries drawn anywhere in the history, not at the window's end
     obs_norm: str = "task"            # task (the authors') | group | none
     num_workers: int = 0
     samples_per_epoch: int | None = None

@@ -107,7 +107,8 @@ class Trainer:
         d = cfg.data
         self.dataset = DPTDataset(d.root, cfg.model.context_len, d.tasks, split="train", weights=d.weights,
                                   obs_norm=d.obs_norm, samples_per_epoch=d.samples_per_epoch, seed=cfg.seed,
-                                  preload=d.preload)
+                                  preload=d.preload, domain_share=d.domain_share,
+                                  independent_query=d.independent_query)
         self.metadata = metadata_for_checkpoint(self.dataset.all_tasks, d.obs_norm)
         groups = {t.group: [t.obs_dim, t.action_dim] for t in self.dataset.all_tasks}
         if cfg.model.groups and cfg.model.groups != groups:

@@ -22,7 +22,12 @@ suites:
 collect: {workers: 2}
 train:
   model: {n_layers: 4, n_heads: 4, d_model: 128, d_ff: 512, obs_emb: 63, act_emb: 63, rew_emb: 2, context_len: 128}
-  data: {weights: domain, obs_norm: group}
+  # Equal domain shares, tilted towards the domains the first run left furthest from their demonstrators;
+  # half the queries drawn anywhere in the task's history so that a fixed offline prompt is not out of
+  # distribution (docs/REPRODUCE.md, "levers").
+  data: {weights: domain, obs_norm: group, independent_query: 0.5,
+         domain_share: {controlgym: 0.5, sinergym: 0.5, industrial_benchmark: 0.75, metadrive: 1.25,
+                        citylearn: 1.25, metaworld: 1.5, mujoco: 1.5}}
   optim: {lr: 1.5e-3, weight_decay: 0.01, warmup_ratio: 0.05, min_lr_ratio: 0.05}
   batch_size: 32
   steps: 7000

@@ -11,9 +11,10 @@ import time
 from contextlib import nullcontext
 from typing import Any
 
+import numpy as np
 import torch
 
-from .model import FlowDPT, preset
+from .model import FlowDPT, build_model, preset
 
 
 def matmul_flops(device: torch.device, dtype: torch.dtype, n: int = 2048, reps: int = 10) -> float:
@@ -32,6 +33,18 @@ def matmul_flops(device: torch.device, dtype: torch.dtype, n: int = 2048, reps: 
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
+
+
+def _timed(fn, reps: int, device: torch.device, warmup: int = 1) -> float:
+    """Seconds per call of ``fn`` over ``reps`` calls after ``warmup`` untimed ones."""
+    for _ in range(warmup):
+        fn()
+    _sync(device)
+    t = time.perf_counter()
+    for _ in range(reps):
+        fn()
+    _sync(device)
+    return (time.perf_counter() - t) / reps
 
 
 class _Rows:
@@ -61,14 +74,7 @@ def train_throughput(name: str, device: torch.device, batch: int, steps: int, ob
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-    for _ in range(2):
-        step()
-    _sync(device)
-    t = time.perf_counter()
-    for _ in range(steps):
-        step()
-    _sync(device)
-    dt = (time.perf_counter() - t) / steps
+    dt = _timed(step, steps, device, warmup=2)
     T = L + 2
     tokens = batch * T
     n = model.num_params()
@@ -86,21 +92,109 @@ def inference_throughput(device: torch.device, ctx: int, envs: int, reps: int, r
     amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else nullcontext()
     fn = model.act_all_positions if reference else model.act
     with torch.no_grad(), amp:
-        fn(*args)
-        _sync(device)
-        t = time.perf_counter()
-        for _ in range(reps):
-            fn(*args)
-        _sync(device)
-    return envs * reps / (time.perf_counter() - t)
+        return envs / _timed(lambda: fn(*args), reps, device)
 
 
-def run_bench(quick: bool = False, device: str = "auto", json_path: str | None = None) -> int:
+def action_latency(name: str, ctx: int, layout: str, device: torch.device, reps: int = 3, obs_dim: int = 17,
+                   act_dim: int = 6) -> dict[str, float]:
+    """Seconds per action for one env with a full context of ``ctx`` transitions (random weights: the cost does
+    not depend on them). Paper layout: the last-position decode. Cached layout: ``offline`` is an action over
+    the kept context; ``online`` adds the new transition to the cache as well (FIFO overwrite)."""
+    cfg = preset(name, groups={"g": [obs_dim, act_dim]}, context_len=ctx, layout=layout)
+    torch.manual_seed(0)
+    model = build_model(cfg).to(device).eval()
+    r = _Rows(1, ctx, obs_dim, act_dim, device)
+    rows = torch.zeros(1, dtype=torch.long, device=device)
+    amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else nullcontext()
+
+    timed = lambda fn: _timed(fn, reps, device)  # noqa: E731
+    with torch.no_grad(), amp:
+        if layout == "paper":
+            return {"offline": timed(lambda: model.act("g", r.query_observation, r.context_observations,
+                                                       r.context_actions, r.context_rewards))}
+        cache = model.new_cache(1, device, torch.bfloat16 if device.type == "cuda" else torch.float32)
+        model.append(cache, "g", rows, r.context_observations, r.context_actions, r.context_rewards)
+        act = lambda: model.act_cached("g", cache, None, r.query_observation)  # noqa: E731
+
+        def step():
+            a = act()
+            model.append(cache, "g", rows, r.query_observation[:, None], a[:, None].float(),
+                         r.context_rewards[:, :1])
+        return {"offline": timed(act), "online": timed(step)}
+
+
+def action_flops(name: str = "paper", ctx: int = 4096, obs_dim: int = 17, act_dim: int = 6) -> dict[str, float]:
+    """FLOPs of one action with a full context, per layout, counted by torch's FlopCounterMode on the meta
+    device (shapes only: nothing is allocated or computed)."""
+    from torch.utils.flop_counter import FlopCounterMode
+    out = {}
+    for layout in ("paper", "cached"):
+        with torch.device("meta"):
+            model = build_model(preset(name, groups={"g": [obs_dim, act_dim]}, context_len=ctx, layout=layout))
+            r = _Rows(1, ctx, obs_dim, act_dim, torch.device("meta"))
+            noise = torch.zeros(1, act_dim)
+            cache = model.new_cache(1, "meta") if layout == "cached" else None  # set-up, not the action
+            with FlopCounterMode(display=False) as fc:  # act and act_cached run under no_grad themselves
+                if layout == "paper":
+                    model.act("g", r.query_observation, r.context_observations, r.context_actions,
+                              r.context_rewards, noise=noise)
+                else:
+                    model.act_cached("g", cache, None, r.query_observation, noise=noise)
+        out[layout] = float(fc.get_total_flops())
+    return out
+
+
+def eval_throughput(checkpoint: str, tasks: str = "all", max_tasks: int = 16, seeds: int = 3, episodes: int = 1,
+                    device: str = "cpu") -> dict[str, Any]:
+    """Evaluation actions/s on up to ``max_tasks`` tasks of the checkpoint's largest selected group: one task
+    at a time (``run_episodes``) against all of them through one forward per step (``run_batch``)."""
+    from .evaluation.evaluate import select_checkpoint_tasks
+    from .evaluation.rollout import run_batch, run_episodes
+    from .inference import Agent
+    from .tasks import get_task
+    agent = Agent.load(checkpoint, device=device)
+    by: dict[str, list[str]] = {}
+    for n in select_checkpoint_tasks(agent.metadata, tasks):
+        if not get_task(n).params.get("env_per_process"):
+            by.setdefault(agent.metadata[n]["group_name"], []).append(n)
+    group = max(sorted(by), key=lambda g: len(by[g]))
+    chosen = [get_task(n) for n in by[group][:max_tasks]]
+    out: dict[str, Any] = {"group": group, "tasks": len(chosen), "seeds": seeds, "episodes": episodes}
+    for label, fn in (("one_task_at_a_time", lambda: [run_episodes(agent, t, episodes, seeds) for t in chosen]),
+                      ("batched", lambda: run_batch(agent, chosen, episodes, seeds))):
+        n0, t0 = agent.actions_taken, time.perf_counter()
+        returns = fn()
+        dt = time.perf_counter() - t0
+        out[label] = {"seconds": dt, "actions": agent.actions_taken - n0,
+                      "actions_per_s": (agent.actions_taken - n0) / dt}
+        out[f"{label}_returns"] = [r.tolist() for r in returns]
+    out["speedup"] = out["batched"]["actions_per_s"] / out["one_task_at_a_time"]["actions_per_s"]
+    out["max_abs_return_diff"] = float(max(np.abs(np.subtract(a, b)).max() for a, b in
+                                           zip(out["one_task_at_a_time_returns"], out["batched_returns"])))
+    return out
+
+
+def run_bench(quick: bool = False, device: str = "auto", json_path: str | None = None,
+              eval_checkpoint: str | None = None, eval_tasks: str = "all", layouts: bool = False) -> int:
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else torch.device(device)
+    if eval_checkpoint:  # only the evaluation figure: it needs a trained checkpoint and real environments
+        r = eval_throughput(eval_checkpoint, eval_tasks, device=str(dev))
+        print(f"evaluation in real environments on {dev}, group {r['group']}: {r['tasks']} tasks x {r['seeds']} "
+              f"seeds x {r['episodes']} episode(s)")
+        for k in ("one_task_at_a_time", "batched"):
+            print(f"  {k:20s} {r[k]['actions']:>8d} actions in {r[k]['seconds']:7.1f} s = "
+                  f"{r[k]['actions_per_s']:8.1f} actions/s")
+        print(f"  speed-up {r['speedup']:.1f}x; largest return difference {r['max_abs_return_diff']:.2g}")
+        if json_path:
+            with open(json_path, "w") as f:
+                json.dump({"device": str(dev), "eval": r}, f, indent=1)
+        return 0
+    if layouts:  # only the two layouts' per-action cost
+        return _bench_layouts(dev, quick, json_path)
     peak_dtype = torch.bfloat16 if dev.type == "cuda" else torch.float32
     peak = matmul_flops(dev, peak_dtype)
     print(f"device {dev}; measured {str(peak_dtype).split('.')[-1]} matmul: {peak / 1e9:.1f} GFLOP/s")
-    out: dict[str, Any] = {"device": str(dev), "matmul_flops": peak, "train": [], "inference": []}
+    out = {"device": str(dev), "matmul_flops": peak, "train": [], "inference": []}
     cpu = dev.type == "cpu"
     train_cases = [("tiny", 16, None), ("small", 2 if cpu else 16, 512 if cpu else None)]
     if quick:
@@ -128,4 +222,28 @@ def run_bench(quick: bool = False, device: str = "auto", json_path: str | None =
     if json_path:
         with open(json_path, "w") as f:
             json.dump(out, f, indent=1)
+    return 0
+
+
+def _bench_layouts(dev: torch.device, quick: bool, json_path: str | None) -> int:
+    out: dict[str, Any] = {"device": str(dev), "latency": []}
+    print(f"per-action latency, one env, full context, Heun M=32, on {dev} (ms):")
+    print(f"{'preset':7s} {'context':>7s} {'paper':>10s} {'cached offline':>15s} {'cached online':>14s} {'speed-up':>9s}")
+    cases = [("tiny", 256)] if quick else [(n, c) for n in ("tiny", "small") for c in (256, 1024, 4096)]
+    for name, ctx in cases:
+        reps = 1 if ctx >= 4096 or quick else 3
+        p = action_latency(name, ctx, "paper", dev, reps)
+        c = action_latency(name, ctx, "cached", dev, 3 if quick else 10)
+        row = {"preset": name, "context": ctx, "paper_s": p["offline"], "cached_offline_s": c["offline"],
+               "cached_online_s": c["online"], "speedup": p["offline"] / c["offline"]}
+        out["latency"].append(row)
+        print(f"{name:7s} {ctx:>7d} {1e3 * row['paper_s']:>10.2f} {1e3 * row['cached_offline_s']:>15.2f} "
+              f"{1e3 * row['cached_online_s']:>14.2f} {row['speedup']:>8.1f}x")
+    f = action_flops("paper", 4096)
+    out["flops_paper_preset_4096"] = f
+    print(f"\nFLOPs per action, paper preset, context 4096 (counted): paper layout {f['paper'] / 1e12:.3f} TFLOP, "
+          f"cached layout {f['cached'] / 1e9:.2f} GFLOP ({f['paper'] / f['cached']:.0f}x fewer)")
+    if json_path:
+        with open(json_path, "w") as fh:
+            json.dump(out, fh, indent=1)
     return 0

@@ -5,7 +5,7 @@ import argparse
 import json
 import sys
 import warnings
-from typing import Any, Sequence
+from typing import Sequence
 
 from .console import print_table
 from .errors import FlowDPTError
@@ -166,7 +166,12 @@ def _add_model_commands(sub) -> None:
     e.add_argument("--other-prompt", action="store_true",
                    help="offline: also run each task with another task's prompt (same group) and report the "
                         "context gain, own - other")
-    e.add_argument("--workers", type=int, default=1, help="tasks evaluated in parallel processes")
+    e.add_argument("--empty-context", action="store_true",
+                   help="offline: also run each task with an empty context (the query alone) and report the "
+                        "context gain, own - empty")
+    e.add_argument("--workers", type=int, default=1, help="batches of tasks evaluated in parallel processes")
+    e.add_argument("--batch-tasks", type=int, default=16,
+                   help="tasks of one group stepped together through one forward per step (1: one at a time)")
     e.add_argument("--shard", help="K/N: run only the K-th of N disjoint slices of the jobs (then `eval merge`)")
     e.set_defaults(fn=cmd_eval)
 
@@ -186,6 +191,8 @@ def _add_model_commands(sub) -> None:
     d.add_argument("--quick", action="store_true", help="a 2-minute smoke version (thresholds not enforced)")
     d.add_argument("--steps", type=int, help="training steps (default: the demo's budget)")
     d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--layout", choices=["paper", "cached"], default="paper",
+                   help="the model layout (cached: the context's keys and values are kept between actions)")
     d.set_defaults(fn=cmd_demo)
 
     dm = sub.add_parser("demonstrators", help="trained demonstrators").add_subparsers(dest="sub", required=True)
@@ -204,6 +211,11 @@ def _add_model_commands(sub) -> None:
     bn.add_argument("--quick", action="store_true")
     bn.add_argument("--device", default="auto")
     bn.add_argument("--json", help="also write the numbers to this file")
+    bn.add_argument("--eval", metavar="CKPT", help="instead: evaluation actions/s in real environments with this "
+                                                   "checkpoint, one task at a time against batched across tasks")
+    bn.add_argument("--eval-tasks", default="all", help="with --eval: task globs, or train / test / all")
+    bn.add_argument("--layouts", action="store_true", help="instead: per-action latency and FLOPs of the paper "
+                                                         "and the cached-context layouts")
     bn.set_defaults(fn=cmd_bench)
 
 
@@ -268,7 +280,6 @@ def cmd_eval(a) -> int:
     from pathlib import Path
     from .evaluation.evaluate import select_checkpoint_tasks, write_results
     from .evaluation.jobs import EvalJob, load_records, run_jobs
-    from .shards import take_shard
     from .training.checkpoint import read_checkpoint_info
     if a.checkpoint == "merge" and not Path("merge").exists():
         return cmd_eval_merge(a)
@@ -286,30 +297,35 @@ def cmd_eval(a) -> int:
                 o = other_task(get_task(t), pool)
                 jobs += [EvalJob(t, "offline", a.episodes, a.seeds, int(k), a.prompt_source, o.name, "other")
                          for k in sizes] if o is not None else []
+        if a.empty_context:  # the context-free baseline: the query alone
+            jobs += [EvalJob(t, "offline", a.episodes, a.seeds, 0, label="empty") for t in tasks]
     else:
         jobs = [EvalJob(t, "online", a.episodes, a.seeds, label="online") for t in tasks]
     out = Path(a.out) if a.out else ck / f"eval-{a.mode}"
-    mine = take_shard(jobs, a.shard, key=lambda j: j.key)
-    done = run_jobs(ck, mine, out, workers=a.workers, data=a.data, device=a.device, seed0=a.seed,
-                    plugins=tuple(a.plugin or ()), steps=a.steps)
+    done = run_jobs(ck, jobs, out, workers=a.workers, data=a.data, device=a.device, seed0=a.seed,
+                    plugins=tuple(a.plugin or ()), steps=a.steps, batch_tasks=a.batch_tasks, shard=a.shard)
     print(f"{done['done']} job(s) run, {done['skipped']} already done -> {out / 'jobs'}")
     if a.shard:
         print(f"shard {a.shard} done; once every shard has run: flowdpt eval merge --mode {a.mode} --out OUT "
               f"DIR [DIR ...]")
         return 0
     records = load_records(out, jobs)
-    own = [r for r in records if r.get("condition") != "other"]
+    controls = ("other", "empty")
+    own = [r for r in records if r.get("condition") not in controls]
     res = write_results(out, own, a.mode, {k: v for k, v in vars(a).items() if k != "fn"})
     _print_eval(res, a.mode, out)
-    other = [r for r in records if r.get("condition") == "other"]
-    if other:
+    if any(r.get("condition") in controls for r in records):
         from .data.format import write_json_atomic
-        from .evaluation.report import context_gains
-        res["context_gain"] = context_gains(own, other)
-        res["records_other_prompt"] = other
+        from .evaluation.report import context_gain_table
+        res["context_gain"] = context_gain_table(own, records)
+        for c in controls:
+            res[f"records_{c}"] = [r for r in records if r.get("condition") == c]
         write_json_atomic(out / "results.json", res)
-        print("context gain (own prompt - another task's prompt, mean normalised score):")
-        print_table([{"task": t, **g} for t, g in res["context_gain"].items()], ["task", "own", "other", "gain"])
+        print("context gain (mean normalised score with the task's own prompt minus with another task's prompt, "
+              "and minus with an empty context):")
+        cols = ["task", "own"] + [k for k in ("other", "empty", "gain_other", "gain_empty")
+                                  if any(k in g for g in res["context_gain"].values())]
+        print_table([{"task": t, **g} for t, g in res["context_gain"].items()], cols)
     return 0
 
 
@@ -356,12 +372,13 @@ def cmd_reproduce(a) -> int:
 
 def cmd_demo(a) -> int:
     from .demo import run_demo
-    return run_demo(a.out, quick=a.quick, steps=a.steps, seed=a.seed)
+    return run_demo(a.out, quick=a.quick, steps=a.steps, seed=a.seed, layout=a.layout)
 
 
 def cmd_bench(a) -> int:
     from .bench import run_bench
-    return run_bench(quick=a.quick, device=a.device, json_path=a.json)
+    return run_bench(quick=a.quick, device=a.device, json_path=a.json, eval_checkpoint=a.eval,
+                     eval_tasks=a.eval_tasks, layouts=a.layouts)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -3,7 +3,8 @@
 1. Collect CND histories for every ``point-goal`` and ``linear-lqr`` task (train and held-out).
 2. Train the ``tiny`` FlowDPT on the training tasks only.
 3. Evaluate on the held-out tasks: online from an empty context over 10 episodes, offline with a
-   demonstrator prompt, and offline with a prompt from a *different* task (the model must read its context).
+   demonstrator prompt, offline with a prompt from a *different* task, and offline with no context at all (the
+   model must read its context: both controls should score far below the right prompt).
 4. Print the table, write results.json and plots, and exit non-zero if a threshold is missed.
 """
 from __future__ import annotations
@@ -17,17 +18,24 @@ import numpy as np
 from .collection import CollectConfig, collect
 from .console import print_table
 from .evaluation.evaluate import evaluate, summarize
-from .evaluation.scores import aggregate, group_records, iqm_ci, iqm_episode_range, run_matrix
+from .evaluation.scores import aggregate, group_records, iqm_ci, iqm_episode_range, run_matrix, task_means
 from .tasks import select_tasks
 from .training import TrainConfig, train
 
 FAMILIES = ("point-goal", "linear-lqr")
-THRESHOLDS = {"online_late": 0.8, "online_gain": 0.2, "offline": 0.7, "wrong_prompt_drop": 0.5}
+THRESHOLDS = {"online_late": 0.8, "online_gain": 0.2, "offline": 0.7, "wrong_prompt_drop": 0.5,
+              "context_gain_where_context_free_fails": 0.5}
+# linear-lqr needs its context to act at all: a policy of the query alone is at or below random on at least
+# half of its held-out systems (B's direction decides the sign and axis of control). The demo checks that this
+# still holds, so that the context-gain check measures reading the context rather than a strong prior.
+NEEDS_CONTEXT = "linear-lqr"
 
 
-def demo_config(out: Path, quick: bool, steps: int | None, seed: int) -> tuple[CollectConfig, TrainConfig]:
+def demo_config(out: Path, quick: bool, steps: int | None, seed: int,
+                layout: str = "paper") -> tuple[CollectConfig, TrainConfig]:
     collect_cfg = CollectConfig(episodes=60 if quick else 200, seed=seed)
     train_cfg = TrainConfig.from_yaml("tiny")
+    train_cfg.model.layout = layout
     train_cfg.steps = steps or (150 if quick else train_cfg.steps)
     train_cfg.data.root, train_cfg.out_dir, train_cfg.seed = str(out / "data"), str(out / "run"), seed
     train_cfg.save_every, train_cfg.log_every = max(train_cfg.steps // 5, 1), 50
@@ -40,12 +48,13 @@ def _wrong_task(name: str, held_out: list[str]) -> str:
     return held_out[(i + len(held_out) // 2) % len(held_out)]
 
 
-def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | None = None, seed: int = 0) -> int:
+def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | None = None, seed: int = 0,
+             layout: str = "paper") -> int:
     from .inference import Agent
     out = Path(out)
     t_start = time.perf_counter()
     timings = {}
-    collect_cfg, train_cfg = demo_config(out, quick, steps, seed)
+    collect_cfg, train_cfg = demo_config(out, quick, steps, seed, layout)
 
     print(f"[1/3] collecting {', '.join(FAMILIES)} ({collect_cfg.episodes} episodes per history) -> {out / 'data'}")
     t = time.perf_counter()
@@ -76,6 +85,7 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | No
     wrong_map = {n: _wrong_task(n, held[f]) for f in FAMILIES for n in held[f]}
     wrong = evaluate(agent, held["point-goal"] + held["linear-lqr"], "offline", 3, seeds, [L],
                      prompt_source="demonstrator", prompt_task=wrong_map, progress=False)
+    empty = evaluate(agent, held["point-goal"] + held["linear-lqr"], "offline", 3, seeds, [0], progress=False)
     timings["eval_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t_start
 
@@ -89,12 +99,23 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | No
         curve = aggregate(on).curve
         off = _per_run(offline, fam)
         wr = _per_run(wrong, fam)
+        own_t, free_t = _task_means(offline, fam), _task_means(empty, fam)
+        fails = [t for t in free_t if free_t[t] <= 0.0]  # the query alone does no better than random
+        gain = float(np.mean([own_t[t] - free_t[t] for t in fails])) if fails else float("nan")
         table.append({"family": fam, "tasks": len(held[fam]), "online_ep1": curve[1].iqm,
                       f"online_ep{episodes - 2}-{episodes}": iqm_episode_range(on, episodes - 2, episodes).iqm,
-                      "offline_prompted": off.iqm, "offline_wrong_prompt": wr.iqm, "drop": off.iqm - wr.iqm})
+                      "offline_prompted": off.iqm, "offline_wrong_prompt": wr.iqm, "drop": off.iqm - wr.iqm,
+                      "offline_no_context": _per_run(empty, fam).iqm, "context_free_fails": len(fails),
+                      "gain_where_it_fails": gain})
         checks[f"{fam}: offline prompted IQM >= {THRESHOLDS['offline']}"] = off.iqm >= THRESHOLDS["offline"]
         checks[f"{fam}: wrong-task prompt drops the score by >= {THRESHOLDS['wrong_prompt_drop']}"] = \
             off.iqm - wr.iqm >= THRESHOLDS["wrong_prompt_drop"]
+        if fam == NEEDS_CONTEXT:
+            checks[f"{fam}: the query alone scores at or below random on >= half the held-out tasks"] = \
+                2 * len(fails) >= len(free_t)
+            key = "context_gain_where_context_free_fails"
+            checks[f"{fam}: own prompt - empty context >= {THRESHOLDS[key]} where the query alone fails"] = \
+                bool(fails) and gain >= THRESHOLDS[key]
     checks[f"point-goal online: IQM of episodes {episodes - 2}-{episodes} >= {THRESHOLDS['online_late']}"] = \
         late.iqm >= THRESHOLDS["online_late"]
     checks[f"point-goal online: episodes {episodes - 2}-{episodes} >= episode 1 + {THRESHOLDS['online_gain']}"] = \
@@ -114,10 +135,13 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | No
     for k, v in checks.items():
         print(f"  [{'pass' if v else 'FAIL'}] {k}")
 
-    res = {"thresholds": THRESHOLDS, "checks": checks, "table": table, "timings": timings, "quick": quick,
+    res = {"thresholds": THRESHOLDS, "checks": checks, "table": table, "timings": timings, "quick": quick, "layout": layout,
            "online": summarize(online, "online"), "offline": summarize(offline, "offline"),
-           "offline_wrong_prompt": summarize(wrong, "offline"),
-           "records": {"online": online, "offline": offline, "offline_wrong_prompt": wrong}}
+           "offline_wrong_prompt": summarize(wrong, "offline"), "offline_no_context": summarize(empty, "offline"),
+           "per_task": {t: {"own": v, "no_context": _task_means(empty, f).get(t)}
+                        for f in FAMILIES for t, v in _task_means(offline, f).items()},
+           "records": {"online": online, "offline": offline, "offline_wrong_prompt": wrong,
+                       "offline_no_context": empty}}
     (out / "results.json").write_text(json.dumps(res, indent=1, default=float))
     _plots(out, online, offline, wrong)
     print(f"results: {out / 'results.json'}; plots: {out / 'online.png'}, {out / 'offline.png'}")
@@ -125,6 +149,10 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | No
         print("--quick: a smoke run; thresholds are reported, not enforced")
         return 0
     return 0 if ok else 1
+
+
+def _task_means(records, fam) -> dict[str, float]:
+    return task_means(r for r in records if r["family"] == fam)
 
 
 def _per_run(records, fam):

@@ -69,6 +69,48 @@ def test_batched_equals_unbatched_with_different_context_lengths(ckpt):
         np.testing.assert_allclose(b["actions"], a["actions"], atol=1e-5, rtol=0)  # the actions just compared
 
 
+def test_tasks_batched_in_one_reset_act_as_they_would_alone(ckpt):
+    """Two tasks of one group in one reset (rows task-major), each with its own statistics, prompt and noise
+    seeds, act as each task does alone, online and offline."""
+    names = [n for n in Agent.load(ckpt, device="cpu").tasks if n.startswith("point-goal/")][:2]
+    rng = np.random.default_rng(3)
+    prompts = [{"observations": rng.normal(size=(7, 2)), "actions": rng.uniform(-1, 1, size=(7, 2)),
+                "rewards": rng.normal(size=7)} for _ in names]
+    for offline in (False, True):
+        batched = Agent.load(ckpt, device="cpu")
+        batched.reset(names, prompt=prompts if offline else None, num_envs=2, seeds=[1, 2, 3, 4])
+        assert batched.row_tasks == [names[0]] * 2 + [names[1]] * 2
+        assert not np.allclose(batched.obs_mean[0], batched.obs_mean[2])  # per-task statistics, per row
+        alone = [Agent.load(ckpt, device="cpu") for _ in names]
+        for k, (a, n) in enumerate(zip(alone, names)):
+            a.reset(n, prompt=prompts[k] if offline else None, num_envs=2, seeds=[1 + 2 * k, 2 + 2 * k])
+        for t in range(40):
+            obs, rew = rng.normal(size=(4, 2)).astype(np.float32), rng.normal(size=4)
+            acts = batched.act(obs)
+            batched.observe(rew)
+            for k, a in enumerate(alone):
+                rows = slice(2 * k, 2 * k + 2)
+                np.testing.assert_allclose(acts[rows], a.act(obs[rows]), atol=1e-5, rtol=0, err_msg=f"step {t}")
+                a.observe(rew[rows])
+        for k, a in enumerate(alone):
+            for j in range(2):
+                b, c = batched.context(2 * k + j), a.context(j)
+                assert len(b["rewards"]) == (7 if offline else 32)
+                np.testing.assert_allclose(b["observations"], c["observations"], atol=1e-6, rtol=0)
+                np.testing.assert_array_equal(b["rewards"], c["rewards"])
+
+
+def test_batched_reset_errors(ckpt):
+    agent = Agent.load(ckpt, device="cpu")
+    with pytest.raises(ValueError, match="share a group.*linear-lqr"):
+        agent.reset([TASK, LQR])
+    with pytest.raises(ValueError, match="1 prompts for 2 tasks"):
+        agent.reset([TASK, "point-goal/angle-000.0"], prompt=[{"observations": np.zeros((1, 2)),
+                                                                "actions": np.zeros((1, 2)), "rewards": [0.0]}])
+    with pytest.raises(UnknownTaskError, match="nope"):
+        agent.reset([TASK, "point-goal/nope"])
+
+
 def test_seeds_matter_and_default_seeds_are_distinct(ckpt):
     agent = Agent.load(ckpt, device="cpu")
     agent.reset(TASK, num_envs=2)
@@ -132,7 +174,7 @@ def test_fifo_keeps_the_last_context_len_transitions(ckpt):
         agent.observe([r])
         hist_o.append((o - mean) / std)
         hist_a.append(a)
-        hist_r.append(r * agent.reward_scale)
+        hist_r.append(r * agent.reward_scale[0])  # per row: batched tasks may differ
     ctx = agent.context(0)
     assert len(ctx["rewards"]) == L
     np.testing.assert_allclose(ctx["rewards"], np.float32(hist_r[-L:]), rtol=1e-6)
@@ -152,7 +194,7 @@ def test_offline_prompt_never_changes_the_context(ckpt):
     m = agent.metadata[TASK]
     want_obs = (np.float32(prompt["observations"]) - np.float32(m["obs_mean"])) / (np.float32(m["obs_std"]) + 1e-6)
     np.testing.assert_allclose(before[0]["observations"], want_obs, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(before[1]["rewards"], np.float32(prompt["rewards"]) * agent.reward_scale, rtol=1e-6)
+    np.testing.assert_allclose(before[1]["rewards"], np.float32(prompt["rewards"]) * agent.reward_scale[1], rtol=1e-6)
     for _ in range(6):
         agent.act(rng.normal(size=(2, 2)).astype(np.float32))
         agent.observe([1.0, 2.0], [False, True])
@@ -162,7 +204,7 @@ def test_offline_prompt_never_changes_the_context(ckpt):
     # a prompt longer than the context keeps its last context_len transitions
     big = {k: np.concatenate([v] * 5) for k, v in prompt.items()}
     agent.reset(TASK, prompt=big)
-    np.testing.assert_allclose(agent.context(0)["rewards"], np.float32(big["rewards"][-32:]) * agent.reward_scale, rtol=1e-6)
+    np.testing.assert_allclose(agent.context(0)["rewards"], np.float32(big["rewards"][-32:]) * agent.reward_scale[0], rtol=1e-6)
 
 
 def test_offline_prompt_from_dataset(ckpt, collected):
@@ -174,7 +216,7 @@ def test_offline_prompt_from_dataset(ckpt, collected):
     td = [t for t in scan(collected.root) if t.name == TASK][0]
     h = read_history(td.files[0].path)
     assert len(ctx["rewards"]) == 8
-    np.testing.assert_allclose(ctx["rewards"], h["reward"][-8:] * agent.reward_scale, rtol=1e-6)
+    np.testing.assert_allclose(ctx["rewards"], h["reward"][-8:] * agent.reward_scale[0], rtol=1e-6)
     np.testing.assert_allclose(ctx["actions"], h["action"][-8:], rtol=1e-6)
 
 

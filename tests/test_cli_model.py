@@ -111,6 +111,16 @@ def test_eval_unknown_task_pattern_fails_clearly(run_cli, tiny_run, tmp_path):
     assert p.returncode != 0 and "matches no task" in p.stderr and "Traceback" not in p.stderr
 
 
+def test_bench_eval_compares_batched_with_one_task_at_a_time(run_cli, tiny_run, tmp_path):
+    out = tmp_path / "bench.json"
+    p = run_cli(["bench", "--eval", tiny_run.ckpt, "--eval-tasks", "point-goal/*", "--json", out], timeout=300)
+    assert "actions/s" in p.stdout and "speed-up" in p.stdout
+    r = json.loads(out.read_text())["eval"]
+    assert r["group"] == "point-goal" and r["tasks"] >= 2
+    assert r["batched"]["actions"] == r["one_task_at_a_time"]["actions"] == r["tasks"] * 3 * 20
+    assert r["max_abs_return_diff"] < 1e-4  # the same episodes, up to float rounding
+
+
 # --------------------------------------------------------------------------------------------------- demo
 def test_demo_quick_end_to_end(run_cli, tmp_path):
     """The whole pipeline in its smoke size (collect every built-in task, train, evaluate held-out tasks).
@@ -120,7 +130,9 @@ def test_demo_quick_end_to_end(run_cli, tmp_path):
     res = json.loads((out / "results.json").read_text())
     assert res["quick"] is True
     assert {t["family"] for t in res["table"]} == {"point-goal", "linear-lqr"}
-    assert len(res["checks"]) == 6 and all(isinstance(v, bool) for v in res["checks"].values())
+    assert len(res["checks"]) == 8 and all(isinstance(v, bool) for v in res["checks"].values())
+    assert {r["prompt_size"] for r in res["records"]["offline_no_context"]} == {0}
+    assert all("context_free_fails" in row for row in res["table"])
     assert _is_png(out / "online.png") and _is_png(out / "offline.png")
     assert (out / "run" / "checkpoints" / "latest").exists()
     assert "offline_prompted" in p.stdout and "[1/3]" in p.stdout and "[3/3]" in p.stdout

@@ -217,7 +217,7 @@ def test_act_uses_flow_steps_from_config_and_steps_override():
     gb = group_batch("ga", 2, 3, 11)
     args = (gb.query_observation, gb.context_observations, gb.context_actions, gb.context_rewards)
     calls = []
-    hk = model.head["ga"].layers.register_forward_hook(lambda m, i, o: calls.append(1))
+    hk = model.head["ga"].layers[-1].register_forward_hook(lambda m, i, o: calls.append(1))
     noise = torch.zeros(2, 2)
     with torch.no_grad():
         model.act("ga", *args, noise=noise)
@@ -239,7 +239,7 @@ def _count_calls(model):
         mods[f"rew:{g}"] = model.encoder.rews_encoders[k]
         head = model.head[g]
         mods[f"head:{g}"] = head.trans_emb if isinstance(head, FlowHead) else head.layers
-        mods[f"vel:{g}"] = head.layers
+        mods[f"vel:{g}"] = head.layers[-1] if isinstance(head, FlowHead) else head.layers  # once per evaluation
     for name, m in mods.items():
         def hook(mod, inp, out, name=name):
             counts[name] = counts.get(name, 0) + 1

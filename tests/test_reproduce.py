@@ -19,6 +19,7 @@ from flowdpt.evaluation.jobs import EvalJob, load_records
 from flowdpt.reproduce import Recipe, shipped_recipes
 from flowdpt.reproduce.pipeline import Reproduction, run
 from flowdpt.shards import parse_shard, take_shard
+from flowdpt.tasks import get_task
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -78,8 +79,47 @@ def test_eval_jobs_have_distinct_keys_and_the_other_prompt_is_another_task():
     assert len(keys) == len(set(keys))
     other = [j for j in jobs if j.label == "other"]
     assert other and all(j.prompt_task and j.prompt_task != j.task for j in other)
-    with pytest.raises(FlowDPTError, match="prompt_size"):
-        EvalJob("point-goal/angle-000.0", "offline", 1, 1)
+    empty = [j for j in jobs if j.label == "empty"]
+    held_out = {j.task for j in jobs if j.label == "own" and get_task(j.task).split == "test"}
+    assert {j.task for j in empty} == held_out and all(j.prompt_size == 0 for j in empty)
+    with pytest.raises(FlowDPTError, match="prompt_size >= 0"):
+        EvalJob("point-goal/angle-000.0", "offline", 1, 1, -1)
+
+
+def test_batches_share_group_and_condition_and_do_not_depend_on_job_order():
+    from flowdpt.evaluation.jobs import batch_jobs
+    jobs = Reproduction(Recipe.load("smoke"), "unused").jobs()
+    batches = batch_jobs(jobs, max_tasks=3)
+    assert sorted(j.key for b in batches for j in b) == sorted(j.key for j in jobs)  # each job once
+    for b in batches:
+        assert 1 <= len(b) <= 3
+        assert len({get_task(j.task).group for j in b}) == 1
+        assert len({(j.mode, j.label, j.prompt_size, j.episodes, j.seeds) for j in b}) == 1
+    assert any(len(b) == 3 for b in batches)
+    assert batch_jobs(list(reversed(jobs)), max_tasks=3) == batches
+    with pytest.raises(FlowDPTError, match="batch size"):
+        batch_jobs(jobs, max_tasks=0)
+
+
+def test_tasks_run_in_one_batch_score_as_they_do_alone(trained):
+    """run_batch (every env of several tasks through one forward per step) == run_episodes task by task."""
+    from flowdpt.evaluation.rollout import run_batch, run_episodes
+    from flowdpt.inference import Agent
+    agent = Agent.load(trained / "train", device="cpu")
+    tasks = [get_task(n) for n in ("point-goal/angle-000.0", "point-goal/angle-004.5", "point-goal/angle-009.0")]
+    together = run_batch(agent, tasks, episodes=2, seeds=2, seed0=5)
+    for t, ret in zip(tasks, together):
+        np.testing.assert_allclose(ret, run_episodes(agent, t, episodes=2, seeds=2, seed0=5), rtol=1e-5, atol=1e-5)
+
+
+def test_an_empty_context_job_keeps_the_context_empty(trained):
+    from flowdpt.evaluation.jobs import run_job
+    from flowdpt.inference import Agent
+    agent = Agent.load(trained / "train", device="cpu")
+    job = EvalJob("point-goal/angle-004.5", "offline", 1, 2, 0, label="empty")
+    recs = run_job(agent, job, str(trained / "data"))
+    assert len(recs) == 2 and all(r["condition"] == "empty" and r["prompt_size"] == 0 for r in recs)
+    assert agent.context(0)["observations"].shape == (0, 2) and agent.context(1)["rewards"].shape == (0,)
 
 
 # ------------------------------------------------------------------------------ the smoke recipe, for real
@@ -148,7 +188,7 @@ def test_report_is_rebuilt_from_results_alone(trained, tmp_path):
     assert p.wait(timeout=600) == 0
     assert run(Recipe.load("smoke"), out, ["report"], progress=False) == 0
     text = (out / "report.md").read_text()
-    for needle in ("| point-goal | test |", "| linear-lqr | train |", "context gain", "online_test.png",
+    for needle in ("| point-goal | test |", "| linear-lqr | train |", "context gain", "own − empty", "online_test.png",
                    "domains_test.png"):
         assert needle in text
     assert "Training loss by context size" in text  # from the training log's per-group context curve
@@ -162,7 +202,6 @@ def test_process_envs_match_in_process_envs(trained):
     """The worker-process path (MetaDrive's) gives the same returns as stepping envs here."""
     from flowdpt.evaluation.rollout import run_episodes
     from flowdpt.inference import Agent
-    from flowdpt.tasks import get_task
     agent = Agent.load(trained / "train", device="cpu")
     task = get_task("point-goal/angle-004.5")
     here = run_episodes(agent, task, episodes=2, seeds=2, seed0=3, processes=False)
@@ -170,17 +209,19 @@ def test_process_envs_match_in_process_envs(trained):
     np.testing.assert_allclose(here, there, rtol=1e-6)
 
 
-def test_eval_other_prompt_reports_the_context_gain(trained, tmp_path, capsys):
+def test_eval_reports_the_context_gain_against_both_controls(trained, tmp_path, capsys):
     out = tmp_path / "ev"
     assert main(["eval", str(trained / "train"), "--mode", "offline", "--tasks", "test", "--episodes", "1",
                  "--seeds", "1", "--prompt-source", "dataset", "--data", str(trained / "data"), "--other-prompt",
-                 "--out", str(out)]) == 0
+                 "--empty-context", "--out", str(out)]) == 0
     assert "context gain" in capsys.readouterr().out
     res = json.loads((out / "results.json").read_text())
     assert set(res["context_gain"]) == {r["task"] for r in res["records"]}
     for t, g in res["context_gain"].items():
-        assert g["gain"] == pytest.approx(g["own"] - g["other"])
-    assert all(r["prompt_task"] != r["task"] for r in res["records_other_prompt"])
+        assert g["gain_other"] == pytest.approx(g["own"] - g["other"])
+        assert g["gain_empty"] == pytest.approx(g["own"] - g["empty"])
+    assert all(r["prompt_task"] != r["task"] for r in res["records_other"])
+    assert all(r["prompt_size"] == 0 and r["condition"] == "empty" for r in res["records_empty"])
     assert all(r["prompt_task"] == r["task"] for r in res["records"])
 
 

@@ -17,7 +17,7 @@ from tqdm.auto import tqdm
 
 from ..errors import FlowDPTError
 from ..tasks import get_task
-from .jobs import EvalJob, run_job
+from .jobs import EvalJob, batch_jobs, run_batch_jobs
 from .scores import aggregate, group_records
 
 
@@ -56,9 +56,11 @@ def make_prompt(source: str, task_name: str, size: int, data: str | None, seed: 
 
 def evaluate(agent, tasks: Sequence[str], mode: str = "online", episodes: int = 10, seeds: int = 5,
              prompt_sizes: Sequence[int] = (), prompt_source: str = "dataset", data: str | None = None,
-             prompt_task: dict[str, str] | None = None, progress: bool = True, seed0: int = 0) -> list[dict]:
-    """Per-episode records. ``prompt_task`` maps a task to the task whose data builds its prompt (to test
-    that the model reads its context: a prompt from another task should hurt)."""
+             prompt_task: dict[str, str] | None = None, progress: bool = True, seed0: int = 0,
+             batch_tasks: int = 16) -> list[dict]:
+    """Per-episode records, in the order of ``tasks`` x ``prompt_sizes``. ``prompt_task`` maps a task to the
+    task whose data builds its prompt (to test that the model reads its context: a prompt from another task
+    should hurt). Tasks of one group run ``batch_tasks`` at a time through one forward per step."""
     if mode not in ("online", "offline"):
         raise FlowDPTError(f"--mode must be 'online' or 'offline', got {mode!r}")
     if mode == "offline" and not prompt_sizes:
@@ -68,10 +70,14 @@ def evaluate(agent, tasks: Sequence[str], mode: str = "online", episodes: int = 
     else:
         jobs = [EvalJob(t, "offline", episodes, seeds, int(k), prompt_source, (prompt_task or {}).get(t, ""))
                 for t in tasks for k in prompt_sizes]
-    records: list[dict] = []
-    for job in tqdm(jobs, desc=f"eval {mode}", unit="task", disable=not progress):
-        records += run_job(agent, job, data, seed0)
-    return records
+    by_key: dict[str, list[dict]] = {}
+    bar = tqdm(total=len(jobs), desc=f"eval {mode}", unit="task", disable=not progress)
+    for batch in batch_jobs(jobs, batch_tasks):
+        for job, recs in zip(batch, run_batch_jobs(agent, batch, data, seed0)):
+            by_key[job.key] = recs
+        bar.update(len(batch))
+    bar.close()
+    return [r for job in jobs for r in by_key[job.key]]
 
 
 def _offline_runs(records: list[dict]) -> list[dict]:

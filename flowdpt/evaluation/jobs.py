@@ -1,9 +1,12 @@
 """Evaluation as resumable jobs: one (task, mode, prompt) per job, run in parallel processes, each job's
-records written to its own JSON file the moment it finishes.
+records written to its own JSON file the moment its batch finishes.
 
-A killed evaluation loses only the jobs that were running; rerunning the same command skips every job whose
-file exists. Every job is seeded from its own fields alone, so the records do not depend on which worker
-ran it or in which order, and ``load_records`` builds the same results from the same files.
+Jobs of one group and one condition are batched (``batch_jobs``): their envs step together and the model runs
+one forward per step for all of them, which on a CPU costs little more than one task alone. Batches are cut
+from the whole job list in key order, so they are the same on every run, shard and resume: a job's records
+depend on its fields and the job list only, never on which worker ran it, in which order, or what was done
+before a kill. A killed evaluation loses only the batches that were running; rerunning the same command skips
+every batch whose jobs all have a file, and ``load_records`` builds the same results from the same files.
 """
 from __future__ import annotations
 
@@ -13,8 +16,9 @@ import re
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Iterable, Sequence
 
+import numpy as np
 from tqdm.auto import tqdm
 
 from ..data.format import write_json_atomic
@@ -25,13 +29,14 @@ from ..tasks import Task
 @dataclass(frozen=True)
 class EvalJob:
     """``prompt_task`` is the task whose data builds an offline prompt (itself by default; another task of the
-    same group measures how much the model reads its context)."""
+    same group measures how much the model reads its context). An offline job with ``prompt_size=0`` keeps the
+    context empty: the model acts from the query alone, the context-free baseline of the context gain."""
 
     task: str
     mode: str                       # online | offline
     episodes: int
     seeds: int
-    prompt_size: int = 0            # offline only
+    prompt_size: int = 0            # offline only; 0: the context stays empty (context-free)
     prompt_source: str = "dataset"  # dataset (the history's last, demonstrator, transitions) | demonstrator
     prompt_task: str = ""           # "" : the task itself
     label: str = ""                 # a name for the condition, e.g. "own" / "other" / "empty"
@@ -39,14 +44,17 @@ class EvalJob:
     def __post_init__(self):
         if self.mode not in ("online", "offline"):
             raise FlowDPTError(f"job for {self.task!r}: mode must be 'online' or 'offline', got {self.mode!r}")
-        if self.mode == "offline" and self.prompt_size < 1:
-            raise FlowDPTError(f"offline job for {self.task!r} needs prompt_size >= 1, got {self.prompt_size}")
+        if self.mode == "offline" and self.prompt_size < 0:
+            raise FlowDPTError(f"offline job for {self.task!r} needs prompt_size >= 0 (0: empty context), "
+                               f"got {self.prompt_size}")
 
     @property
     def key(self) -> str:
         """A file-name-safe, unique name for the job."""
         parts = [self.mode, self.label or "-", self.task]
-        if self.mode == "offline":
+        if self.mode == "offline" and self.prompt_size == 0:
+            parts += ["p0"]
+        elif self.mode == "offline":
             parts += [f"p{self.prompt_size}", self.prompt_source, self.prompt_task or "self"]
         parts += [f"e{self.episodes}", f"s{self.seeds}"]
         return re.sub(r"[^A-Za-z0-9._=-]+", "_", "__".join(parts))
@@ -67,20 +75,55 @@ def job_path(out_dir: str | Path, job: EvalJob) -> Path:
     return Path(out_dir) / "jobs" / f"{job.key}.json"
 
 
-def run_job(agent, job: EvalJob, data: str | None, seed0: int = 0, plugins: tuple[str, ...] = ()) -> list[dict]:
-    """The per-episode records of one job (see ``evaluate.records_from_returns``)."""
+def _batch_key(job: EvalJob) -> tuple:
+    from ..tasks import get_task
+    t = get_task(job.task)
+    alone = job.key if t.params.get("env_per_process") else ""  # one simulator per process: no batching
+    return (t.group, t.obs_dim, t.action_dim, job.mode, job.episodes, job.seeds, job.prompt_size,
+            job.prompt_source, job.label, alone)
+
+
+def batch_jobs(jobs: Sequence[EvalJob], max_tasks: int = 16) -> list[list[EvalJob]]:
+    """Jobs that can share one forward per step (same group and condition; suites whose simulators need a
+    process each stay alone), in chunks of at most ``max_tasks``, in key order: deterministic in ``jobs``."""
+    if max_tasks < 1:
+        raise FlowDPTError(f"batch size must be >= 1 task, got {max_tasks}")
+    by: dict[tuple, list[EvalJob]] = {}
+    for j in sorted(jobs, key=lambda j: j.key):
+        by.setdefault(_batch_key(j), []).append(j)
+    return [js[i:i + max_tasks] for js in by.values() for i in range(0, len(js), max_tasks)]
+
+
+def run_batch_jobs(agent, jobs: Sequence[EvalJob], data: str | None, seed0: int = 0,
+                   plugins: tuple[str, ...] = ()) -> list[list[dict]]:
+    """The per-episode records of each job of one batch (see ``batch_jobs``), in order."""
     from ..tasks import get_task
     from .evaluate import anchors, make_prompt
-    from .rollout import records_from_returns, run_episodes
-    task = get_task(job.task)
-    r, d = anchors(agent.metadata[job.task], job.task)
-    prompt, extra = None, {"mode": job.mode, "condition": job.label or job.mode}
-    if job.mode == "offline":
-        src = job.prompt_task or job.task
-        prompt = make_prompt(job.prompt_source, src, job.prompt_size, data, seed0)
-        extra.update(prompt_size=job.prompt_size, prompt_task=src)
-    returns = run_episodes(agent, task, job.episodes, job.seeds, prompt=prompt, seed0=seed0, plugins=plugins)
-    return records_from_returns(task, returns, r, d, **extra)
+    from .rollout import records_from_returns, run_batch
+    j0 = jobs[0]
+    tasks = [get_task(j.task) for j in jobs]
+    prompts, extras = [], []
+    for job, task in zip(jobs, tasks):
+        extra = {"mode": job.mode, "condition": job.label or job.mode}
+        if job.mode == "offline" and job.prompt_size == 0:
+            prompts.append({"observations": np.zeros((0, task.obs_dim), np.float32),
+                            "actions": np.zeros((0, task.action_dim), np.float32),
+                            "rewards": np.zeros(0, np.float32)})
+            extra.update(prompt_size=0, prompt_task="")
+        elif job.mode == "offline":
+            src = job.prompt_task or job.task
+            prompts.append(make_prompt(job.prompt_source, src, job.prompt_size, data, seed0))
+            extra.update(prompt_size=job.prompt_size, prompt_task=src)
+        extras.append(extra)
+    returns = run_batch(agent, tasks, j0.episodes, j0.seeds, prompts if j0.mode == "offline" else None,
+                        seed0=seed0, plugins=plugins)
+    return [records_from_returns(task, ret, *anchors(agent.metadata[task.name], task.name), **extra)
+            for task, ret, extra in zip(tasks, returns, extras)]
+
+
+def run_job(agent, job: EvalJob, data: str | None, seed0: int = 0, plugins: tuple[str, ...] = ()) -> list[dict]:
+    """The per-episode records of one job alone (see ``evaluate.records_from_returns``)."""
+    return run_batch_jobs(agent, [job], data, seed0, plugins)[0]
 
 
 # ---------------------------------------------------------------------------------------- worker side
@@ -99,86 +142,97 @@ def _init_worker(checkpoint: str, device: str, seed: int, plugins: tuple[str, ..
     _AGENT = Agent.load(checkpoint, device=device, seed=seed, steps=steps)
 
 
-def _work(job: EvalJob, out_dir: str, data: str | None, seed0: int, plugins: tuple[str, ...]) -> str:
-    recs = run_job(_AGENT, job, data, seed0, plugins)
-    write_json_atomic(job_path(out_dir, job), {"job": asdict(job), "records": recs})
-    return job.key
+def _work(batch: list[EvalJob], out_dir: str, data: str | None, seed0: int, plugins: tuple[str, ...]) -> str:
+    for job, recs in zip(batch, run_batch_jobs(_AGENT, batch, data, seed0, plugins)):
+        write_json_atomic(job_path(out_dir, job), {"job": asdict(job), "records": recs})
+    return batch[0].key
 
 
-def _cost(job: EvalJob) -> float:
+def _cost(batch: list[EvalJob]) -> float:
+    """Agent steps of the batch's longest task (the batch runs as long as it) plus a share per extra task."""
     from ..tasks import get_task
-    t = get_task(job.task)
-    return job.episodes * job.seeds * float(t.episode_length or 1000)
+    steps = [j.episodes * float(get_task(j.task).episode_length or 1000) for j in batch]
+    return max(steps) * (1.0 + 0.1 * (len(batch) - 1)) * batch[0].seeds
 
 
 def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Path, *, workers: int = 1,
              data: str | Path | None = None, device: str = "auto", seed0: int = 0,
-             plugins: tuple[str, ...] = (), progress: bool = True, steps: int | None = None) -> dict[str, int]:
-    """Run every job whose result file is missing. Returns {"done": n, "skipped": n}. ``steps``: Heun steps
-    (None: the checkpoint's)."""
+             plugins: tuple[str, ...] = (), progress: bool = True, steps: int | None = None,
+             batch_tasks: int = 16, shard: str | None = None) -> dict[str, int]:
+    """Run every batch of ``jobs`` (see ``batch_jobs``) that has a job without a result file. ``shard``: K/N,
+    only the K-th of N slices of the batches. Returns {"done": jobs run, "skipped": jobs already done,
+    "batches": batches run}. ``steps``: Heun steps (None: the checkpoint's)."""
+    from ..shards import take_shard
     out_dir = Path(out_dir)
     (out_dir / "jobs").mkdir(parents=True, exist_ok=True)
     keys = [j.key for j in jobs]
     if len(set(keys)) != len(keys):
         raise FlowDPTError("evaluation jobs must be distinct; got duplicates: "
                            f"{sorted({k for k in keys if keys.count(k) > 1})[:3]}")
-    todo = [j for j in jobs if not _valid(job_path(out_dir, j))]
-    todo.sort(key=_cost, reverse=True)  # longest first, so the last job to finish is a short one
+    mine = take_shard(batch_jobs(jobs, batch_tasks), shard, key=lambda b: b[0].key)
+    todo = [b for b in mine if not all(_valid(job_path(out_dir, j)) for j in b)]
+    todo.sort(key=_cost, reverse=True)  # longest first, so the last batch to finish is a short one
     data = str(data) if data else None
-    bar = tqdm(total=len(todo), desc="eval", unit="job", disable=not progress)
+    n_todo = sum(len(b) for b in todo)
+    bar = tqdm(total=n_todo, desc="eval", unit="job", disable=not progress)
     if workers <= 1 or len(todo) <= 1:
         _init_worker(str(checkpoint), device, seed0, plugins, threads=0, steps=steps)
-        for j in todo:
-            _work(j, str(out_dir), data, seed0, plugins)
-            bar.update()
+        for b in todo:
+            _work(b, str(out_dir), data, seed0, plugins)
+            bar.update(len(b))
     else:
         failed = _run_pool(todo, str(checkpoint), str(out_dir), data, device, seed0, plugins, workers, bar, steps)
         if failed:
             bar.close()
             lines = "; ".join(f"{k}: {e}" for k, e in sorted(failed.items())[:3])
-            raise FlowDPTError(f"{len(failed)} of {len(todo)} evaluation job(s) failed ({lines}{'; ...' if len(failed) > 3 else ''}); "
+            raise FlowDPTError(f"{len(failed)} of {n_todo} evaluation job(s) failed ({lines}{'; ...' if len(failed) > 3 else ''}); "
                                f"the other jobs' results are kept, rerun the same command to retry the failed ones")
     bar.close()
-    return {"done": len(todo), "skipped": len(jobs) - len(todo)}
+    return {"done": n_todo, "skipped": sum(len(b) for b in mine) - n_todo, "batches": len(todo)}
 
 
-def _run_pool(todo: list[EvalJob], checkpoint: str, out_dir: str, data: str | None, device: str, seed0: int,
+def _run_pool(todo: list[list[EvalJob]], checkpoint: str, out_dir: str, data: str | None, device: str, seed0: int,
               plugins: tuple[str, ...], workers: int, bar, steps: int | None = None,
               restarts: int = 3) -> dict[str, str]:
-    """Run the jobs in spawned workers; returns {job key: error} for the jobs that failed. A job that raises is
-    reported and the others go on. A worker that dies (a simulator's segfault) breaks the pool: a new pool
-    takes the jobs that have no result yet, up to ``restarts`` times."""
+    """Run the batches in spawned workers; returns {job key: error} for the jobs that failed. A batch that
+    raises is reported and the others go on. A worker that dies (a simulator's segfault) breaks the pool: a
+    new pool takes the batches that have a job without a result, up to ``restarts`` times."""
     from concurrent.futures.process import BrokenProcessPool
     failed: dict[str, str] = {}
+    done = lambda b: all(_valid(job_path(out_dir, j)) for j in b)  # noqa: E731
     # spawn, never fork: the parent may have run torch (training) and OpenMP does not survive a fork
     ctx = mp.get_context("spawn")
     for attempt in range(restarts + 1):
-        left = [j for j in todo if j.key not in failed and not _valid(job_path(out_dir, j))]
+        left = [b for b in todo if b[0].key not in failed and not done(b)]
         if not left:
             break
         broken = False
         with ProcessPoolExecutor(min(workers, len(left)), mp_context=ctx, initializer=_init_worker,
                                  initargs=(checkpoint, device, seed0, plugins, 1, steps)) as pool:
-            futs = {pool.submit(_work, j, out_dir, data, seed0, plugins): j for j in left}
+            futs = {pool.submit(_work, b, out_dir, data, seed0, plugins): b for b in left}
             for fut in as_completed(futs):
-                job = futs[fut]
+                batch = futs[fut]
                 try:
                     fut.result()
                 except BrokenProcessPool:
                     broken = True
                     continue
-                except Exception as e:  # the job's own error: report it, keep the rest going
-                    failed[job.key] = f"{type(e).__name__}: {e}"
-                    print(f"eval: job {job.key} failed: {type(e).__name__}: {e}", flush=True)
-                bar.set_postfix_str(job.task[-28:])
-                bar.update()
+                except Exception as e:  # the batch's own error: report it, keep the rest going
+                    for j in batch:
+                        failed[j.key] = f"{type(e).__name__}: {e}"
+                    names = ", ".join(j.task for j in batch[:3]) + (", ..." if len(batch) > 3 else "")
+                    print(f"eval: batch of {len(batch)} job(s) ({names}) failed: {type(e).__name__}: {e}",
+                          flush=True)
+                bar.set_postfix_str(batch[0].task[-28:])
+                bar.update(len(batch))
         if not broken:
             break
         print(f"eval: a worker died (attempt {attempt + 1}); restarting the pool for the jobs without a result",
               flush=True)
-    for j in todo:
-        if j.key not in failed and not _valid(job_path(out_dir, j)):
-            failed[j.key] = "its worker process died (see the log above)"
+    for b in todo:
+        for j in b:
+            if j.key not in failed and not _valid(job_path(out_dir, j)):
+                failed[j.key] = "its worker process died (see the log above)"
     return failed
 
 

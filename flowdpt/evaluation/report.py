@@ -10,7 +10,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .scores import IQMResult, aggregate, iqm_ci, run_matrix
+from .scores import IQMResult, aggregate, iqm_ci, run_matrix, task_means
 
 # Vintix II on held-out tasks (the paper's appendix table "Vintix vs Vintix II", online / offline IQM)
 PAPER_TEST = {"citylearn": (0.78, 0.78), "controlgym": (0.99, 1.00), "industrial_benchmark": (0.98, 0.96),
@@ -26,17 +26,17 @@ def _iqm(records: Sequence[Mapping[str, Any]], seed: int = 0) -> IQMResult | Non
     return iqm_ci(run_matrix(records), seed=seed) if records else None
 
 
-def _task_means(records: Sequence[Mapping[str, Any]]) -> dict[str, float]:
-    acc: dict[str, list[float]] = {}
-    for r in records:
-        acc.setdefault(r["task"], []).append(float(r["normalized"]))
-    return {t: float(np.mean(v)) for t, v in acc.items()}
-
-
-def context_gains(own: Sequence[Mapping[str, Any]], other: Sequence[Mapping[str, Any]]) -> dict[str, dict]:
-    """Per task: mean normalised score with its own prompt, with another task's, and the difference."""
-    mo, mt = _task_means(own), _task_means(other)
-    return {t: {"own": mo[t], "other": mt[t], "gain": mo[t] - mt[t]} for t in sorted(mt) if t in mo}
+def context_gain_table(own: Sequence[Mapping[str, Any]],
+                       records: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, float]]:
+    """Per task: own-prompt score, and for each control present (``other``: another task's prompt; ``empty``:
+    no context) its score and the gain own - control."""
+    mo = task_means(own)
+    out: dict[str, dict[str, float]] = {t: {"own": v} for t, v in sorted(mo.items())}
+    for c in ("other", "empty"):
+        for t, v in task_means([r for r in records if r.get("condition") == c]).items():
+            if t in out:
+                out[t][c], out[t][f"gain_{c}"] = v, mo[t] - v
+    return out
 
 
 def _view(suite: str, domain: str, split: str) -> str:
@@ -60,6 +60,8 @@ def summarize_reproduction(res: Mapping[str, Any], seed: int = 0) -> dict[str, A
         online = [r for r in rs if r["mode"] == "online"]
         own = [r for r in rs if r.get("condition") == "own"]
         other = [r for r in rs if r.get("condition") == "other"]
+        empty = [r for r in rs if r.get("condition") == "empty"]
+        gains = context_gain_table(own, rs)
         row: dict[str, Any] = {"suite": suite, "split": split, "tasks": len({r["task"] for r in rs})}
         if online:
             last = max(r["episode"] for r in online)
@@ -67,21 +69,18 @@ def summarize_reproduction(res: Mapping[str, Any], seed: int = 0) -> dict[str, A
             row["online_first"] = _iqm([r for r in online if r["episode"] == 1], seed)
             row["online_last"] = _iqm([r for r in online if r["episode"] == last], seed)
         row["offline"] = _iqm(own, seed)
-        if other:
-            row["offline_other"] = _iqm(other, seed)
-            gains = {t: g["gain"] for t, g in context_gains(own, other).items()}
-            row["context_gain"] = float(np.mean(list(gains.values())))
-            row["context_gain_per_task"] = gains
-        if online and own:
-            first = _task_means([r for r in online if r["episode"] == 1])
-            mo = _task_means(own)
-            row["gain_over_empty"] = float(np.mean([mo[t] - first[t] for t in mo if t in first]))
+        for key, recs in (("other", other), ("empty", empty)):
+            if recs:
+                per = {t: g[f"gain_{key}"] for t, g in gains.items() if f"gain_{key}" in g}
+                row[f"offline_{key}"] = _iqm(recs, seed)
+                row[f"gain_{key}"] = float(np.mean(list(per.values())))
+                row[f"gain_{key}_per_task"] = per
         paper = PAPER_TEST.get(suite) if split.startswith("test") else PAPER_TRAIN.get(suite)
         if split == "test (ML1 goals)":
             paper = (PAPER_ML1_ONLINE, None)
         row["paper_online"], row["paper_offline"] = paper if paper else (None, None)
         rows.append(row)
-    return {"rows": rows, "per_task": {t: v for t, v in _task_means(
+    return {"rows": rows, "per_task": {t: v for t, v in task_means(
         [r for r in recs if r.get("condition") == "own"]).items()}}
 
 
@@ -95,13 +94,14 @@ def _num(x: float | None) -> str:
 
 def _table(rows: list[dict[str, Any]]) -> str:
     head = ("| suite | split | tasks | online ep. 1 | online last ep. | offline (own prompt) | offline (other task's "
-            "prompt) | context gain | paper online | paper offline |")
-    lines = [head, "|" + "---|" * 10]
+            "prompt) | offline (empty context) | gain vs other | gain vs empty | paper online | paper offline |")
+    lines = [head, "|" + "---|" * 12]
     for r in rows:
         last = f" (ep. {r['online_episodes']})" if "online_episodes" in r else ""
         lines.append(f"| {r['suite']} | {r['split']} | {r['tasks']} | {_cell(r.get('online_first'))} | "
                      f"{_cell(r.get('online_last'))}{last} | {_cell(r.get('offline'))} | "
-                     f"{_cell(r.get('offline_other'))} | {_num(r.get('context_gain'))} | "
+                     f"{_cell(r.get('offline_other'))} | {_cell(r.get('offline_empty'))} | "
+                     f"{_num(r.get('gain_other'))} | {_num(r.get('gain_empty'))} | "
                      f"{_num(r.get('paper_online'))} | {_num(r.get('paper_offline'))} |")
     return "\n".join(lines)
 
@@ -188,7 +188,8 @@ def write_report(res: Mapping[str, Any], out: str | Path, timings: Mapping[str, 
              "anchors measured at collection; IQM over (task, seed) runs with 95 % stratified-bootstrap CIs "
              f"(tasks are the strata). Offline: a fixed prompt of {res['prompt_size']} transitions, the end of the "
              "task's collected history (the demonstrator's last episode); *other task's prompt*: the same from "
-             "another task of the group. Context gain: own − other prompt, mean over tasks. Online: the context "
+             "another task of the group; *empty context*: no context at all, the query alone. Context gain: own "
+             "prompt − other task's prompt, and own prompt − empty context, mean over tasks. Online: the context "
              "starts empty and grows FIFO.", "", _table(rows), ""]
     if timings and timings.get("stages"):
         st = timings["stages"]
@@ -214,11 +215,14 @@ def write_report(res: Mapping[str, Any], out: str | Path, timings: Mapping[str, 
         lines += [f"| {s} | " + " | ".join(f"{c.get(k, float('nan')):.2f}" for k in keys) + " |"
                   for s, c in context_curves.items()]
         lines.append("")
-    gains = [(r["suite"], r["split"], r["context_gain_per_task"]) for r in rows if "context_gain_per_task" in r]
+    gains = [r for r in rows if "gain_other_per_task" in r or "gain_empty_per_task" in r]
     if gains:
-        lines += ["## Context gain per held-out task", "", "| suite | split | task | own − other |", "|---|---|---|---|"]
-        for s, sp, g in gains:
-            lines += [f"| {s} | {sp} | {t} | {v:.2f} |" for t, v in sorted(g.items())]
+        lines += ["## Context gain per held-out task", "", "| suite | split | task | own − other | own − empty |",
+                  "|---|---|---|---|---|"]
+        for r in gains:
+            go, ge = r.get("gain_other_per_task", {}), r.get("gain_empty_per_task", {})
+            lines += [f"| {r['suite']} | {r['split']} | {t} | {_num(go.get(t))} | {_num(ge.get(t))} |"
+                      for t in sorted(set(go) | set(ge))]
         lines.append("")
     path = out / "report.md"
     path.write_text("\n".join(lines))

@@ -1,11 +1,12 @@
 """Running an Agent in real environments: online (empty context that grows) and offline (fixed prompt).
 
-Each task runs ``seeds`` environments side by side through one batched Agent; an env that finishes its
-episodes drops out (its context stops growing), so contexts in a batch can differ in length.
+Each task runs ``seeds`` environments side by side through one batched Agent, and several tasks of one group
+can share that batch (one forward per step for all of them); an env that finishes its episodes drops out (its
+context stops growing), so contexts in a batch can differ in length.
 """
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -21,14 +22,15 @@ def _make_task_env(task_name: str, seed: int, plugins: tuple[str, ...] = ()):
 
 
 class _ProcessEnvs:
-    """Each seed's environment in its own process (gymnasium's AsyncVectorEnv, same-step autoreset), for
+    """Each (task, seed) environment in its own process (gymnasium's AsyncVectorEnv, same-step autoreset), for
     suites that allow one simulator per process (MetaDrive). Finished envs are stepped with a mid-box
     action and ignored, since a vector env steps all of its members together."""
 
-    def __init__(self, task: Task, seeds: list[int], plugins: tuple[str, ...]):
+    def __init__(self, pairs: Sequence[tuple[Task, int]], plugins: tuple[str, ...]):
         import gymnasium as gym
         from functools import partial
-        fns = [partial(_make_task_env, task.name, s, plugins) for s in seeds]
+        seeds = [s for _, s in pairs]
+        fns = [partial(_make_task_env, t.name, s, plugins) for t, s in pairs]
         self.vec = gym.vector.AsyncVectorEnv(fns, context="spawn", shared_memory=False,
                                              autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
         space = self.vec.single_action_space
@@ -48,10 +50,10 @@ class _ProcessEnvs:
 
 
 class _LocalEnvs:
-    """The seeds' environments in this process, stepped one after another (no IPC cost)."""
+    """The (task, seed) environments in this process, stepped one after another (no IPC cost)."""
 
-    def __init__(self, task: Task, seeds: list[int]):
-        self.envs, self.seeds = [task.make_env(s) for s in seeds], seeds
+    def __init__(self, pairs: Sequence[tuple[Task, int]]):
+        self.envs, self.seeds = [t.make_env(s) for t, s in pairs], [s for _, s in pairs]
 
     def reset(self) -> np.ndarray:
         return np.stack([np.asarray(e.reset(seed=s)[0], np.float32) for e, s in zip(self.envs, self.seeds)])
@@ -78,15 +80,30 @@ def run_episodes(agent, task: Task, episodes: int, seeds: int, prompt=None, seed
                  plugins: tuple[str, ...] = ()) -> np.ndarray:
     """Returns raw returns of shape (seeds, episodes). Env i is seeded with seed0 + i. ``processes``: run each
     env in a worker process (None: where the task's suite allows one simulator per process only)."""
+    return run_batch(agent, [task], episodes, seeds, None if prompt is None else [prompt], seed0, on_step,
+                     processes, plugins)[0]
+
+
+def run_batch(agent, tasks: Sequence[Task], episodes: int, seeds: int, prompts: Sequence | None = None,
+              seed0: int = 0, on_step: Callable[[], None] | None = None, processes: bool | None = None,
+              plugins: tuple[str, ...] = ()) -> list[np.ndarray]:
+    """``run_episodes`` for several tasks of one group at once: all their envs step together and the agent
+    runs one forward per step for all of them. Each task's envs, noise and returns are those it gets alone
+    (up to float rounding in the batched forward). Returns one (seeds, episodes) array per task."""
     if processes is None:
-        processes = bool(task.params.get("env_per_process"))
-    env_seeds = [seed0 + i for i in range(seeds)]
-    envs = _ProcessEnvs(task, env_seeds, plugins) if processes else _LocalEnvs(task, env_seeds)
+        processes = any(t.params.get("env_per_process") for t in tasks)
+    pairs = [(t, seed0 + i) for t in tasks for i in range(seeds)]
+    envs = _ProcessEnvs(pairs, plugins) if processes else _LocalEnvs(pairs)
+    n = len(pairs)
     try:
-        agent.reset(task.name, prompt=prompt, num_envs=seeds, seeds=[seed0 * 7919 + i for i in range(seeds)])
+        noise_seeds = [seed0 * 7919 + i for _ in tasks for i in range(seeds)]
+        if len(tasks) == 1:
+            agent.reset(tasks[0].name, prompt=prompts[0] if prompts else None, num_envs=seeds, seeds=noise_seeds)
+        else:
+            agent.reset([t.name for t in tasks], prompt=prompts, num_envs=seeds, seeds=noise_seeds)
         obs = envs.reset()
-        returns = np.zeros((seeds, episodes))
-        ep = np.zeros(seeds, int)
+        returns = np.zeros((n, episodes))
+        ep = np.zeros(n, int)
         while (ep < episodes).any():
             active = ep < episodes
             acts = agent.act(obs, active=active)
@@ -100,7 +117,7 @@ def run_episodes(agent, task: Task, episodes: int, seeds: int, prompt=None, seed
                 on_step()
     finally:
         envs.close()
-    return returns
+    return [returns[k * seeds:(k + 1) * seeds] for k in range(len(tasks))]
 
 
 def records_from_returns(task: Task, returns: np.ndarray, random_score: float, demonstrator_score: float,

@@ -419,6 +419,14 @@ def group_records(records: Iterable[Mapping[str, Any]], by: str) -> dict[Any, li
     return out
 
 
+def task_means(records: Iterable[Mapping[str, Any]], key: str = "normalized") -> dict[str, float]:
+    """Mean score per task over all of its records (seeds and episodes)."""
+    acc: dict[str, list[float]] = {}
+    for r in records:
+        acc.setdefault(r["task"], []).append(float(r[key]))
+    return {t: float(np.mean(v)) for t, v in acc.items()}
+
+
 def run_matrix(records: Iterable[Mapping[str, Any]], key: str = "normalized") -> np.ndarray:
     """(seeds, tasks) matrix of each (task, seed) run's mean score over its episodes; NaN where a run is missing.
     An offline run's episodes are one run, not several: this is what ``iqm_ci`` should see for them."""

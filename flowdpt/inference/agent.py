@@ -24,6 +24,10 @@ class Agent:
         self.steps = steps or model.cfg.flow_steps
         self.seed = seed
         self.task: str | None = None
+        self.actions_taken = 0  # rows decoded over the agent's life (for throughput figures)
+        # layout "cached": the context's keys and values are kept between actions (model/cached.py)
+        self.cached = getattr(model.cfg, "layout", "paper") == "cached"
+        self._cache = None
         self.autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if device.type == "cuda" \
             else nullcontext
 
@@ -38,38 +42,75 @@ class Agent:
         return sorted(self.metadata)
 
     # ------------------------------------------------------------------------------------------ reset
-    def reset(self, task_name: str, prompt: Mapping[str, np.ndarray] | tuple | None = None, num_envs: int = 1,
-              seeds: Sequence[int] | None = None) -> None:
+    def reset(self, task_name: str | Sequence[str], prompt: Mapping[str, np.ndarray] | tuple | Sequence | None = None,
+              num_envs: int = 1, seeds: Sequence[int] | None = None) -> None:
         """Start ``num_envs`` fresh contexts for ``task_name``. ``prompt``: None (online), a mapping with
         raw ``observations``, ``actions``, ``rewards`` arrays, or ``(dataset_dir, count)`` for the last
-        ``count`` transitions of the task's history there (offline: the context never changes)."""
-        if task_name not in self.metadata:
-            close = difflib.get_close_matches(task_name, self.tasks, n=3, cutoff=0.4)
-            raise UnknownTaskError(f"task {task_name!r} is not in this checkpoint"
-                                   + (f"; did you mean {', '.join(map(repr, close))}?" if close else
-                                      f" (it knows {len(self.tasks)} tasks, e.g. {', '.join(self.tasks[:3])})"))
-        m = self.metadata[task_name]
-        self.task, self.group, self.num_envs = task_name, m["group_name"], int(num_envs)
+        ``count`` transitions of the task's history there (offline: the context never changes).
+
+        ``task_name`` may be a list of tasks of one group: then ``num_envs`` contexts per task run through one
+        forward per step (rows task-major: task k's env j is row k * num_envs + j), ``prompt`` is None or one
+        prompt per task, and ``seeds`` has one entry per row. Each row is normalised with its own task's
+        statistics and draws its own noise, so a row acts as it would alone."""
+        names = [task_name] if isinstance(task_name, str) else list(task_name)
+        if not names:
+            raise ValueError("reset needs at least one task")
+        for name in names:
+            if name not in self.metadata:
+                close = difflib.get_close_matches(name, self.tasks, n=3, cutoff=0.4)
+                raise UnknownTaskError(f"task {name!r} is not in this checkpoint"
+                                       + (f"; did you mean {', '.join(map(repr, close))}?" if close else
+                                          f" (it knows {len(self.tasks)} tasks, e.g. {', '.join(self.tasks[:3])})"))
+        metas = [self.metadata[n] for n in names]
+        groups = sorted({m["group_name"] for m in metas})
+        if len(groups) > 1:
+            raise ValueError(f"tasks batched in one reset must share a group; got groups {groups}")
+        if isinstance(task_name, str):
+            prompts = [prompt]
+        elif prompt is None:
+            prompts = [None] * len(names)
+        else:
+            prompts = list(prompt)
+            if len(prompts) != len(names):
+                raise ValueError(f"{len(prompts)} prompts for {len(names)} tasks; give one per task or None")
+        if any(p is None for p in prompts) and any(p is not None for p in prompts):
+            raise ValueError("batched tasks must all be online (prompt None) or all offline")
+        per = int(num_envs)
+        m = metas[0]
+        self.task, self.group, self.row_tasks = names[0], m["group_name"], [n for n in names for _ in range(per)]
+        self.num_envs = len(self.row_tasks)
         self.obs_dim, self.act_dim = int(m["observation_shape"]["proprio"][0]), int(m["action_dim"])
-        self.obs_mean = np.asarray(m["obs_mean"], np.float32)
-        self.obs_std = np.asarray(m["obs_std"], np.float32) + np.float32(1e-6)
-        self.reward_scale = float(m.get("reward_scale", 1.0))
+        rows = lambda key: np.repeat(np.stack([np.asarray(x[key], np.float32) for x in metas]), per, 0)  # noqa: E731
+        self.obs_mean = rows("obs_mean")
+        self.obs_std = rows("obs_std") + np.float32(1e-6)
+        self.reward_scale = np.repeat(np.array([float(x.get("reward_scale", 1.0)) for x in metas], np.float32), per)
         E, L = self.num_envs, self.context_len
         self.ctx_obs = np.zeros((E, L, self.obs_dim), np.float32)
         self.ctx_act = np.zeros((E, L, self.act_dim), np.float32)
         self.ctx_rew = np.zeros((E, L), np.float32)
         self.ctx_len = np.zeros(E, np.int64)
-        self.offline = prompt is not None
-        if prompt is not None:
-            p = self._prompt(prompt)
+        self.offline = prompts[0] is not None
+        for k, (name, pr) in enumerate(zip(names, prompts)):
+            if pr is None:
+                continue
+            self.task = name  # _prompt reads the task's history and names it in its errors
+            p = self._prompt(pr)
             n = min(len(p["rewards"]), L)
-            self.ctx_obs[:, :n] = self._norm(p["observations"][-n:])
-            self.ctx_act[:, :n] = p["actions"][-n:]
-            self.ctx_rew[:, :n] = p["rewards"][-n:] * self.reward_scale
-            self.ctx_len[:] = n
+            r = slice(k * per, (k + 1) * per)
+            self.ctx_obs[r, :n] = (p["observations"][-n:] - self.obs_mean[r][:, None]) / self.obs_std[r][:, None]
+            self.ctx_act[r, :n] = p["actions"][-n:]
+            self.ctx_rew[r, :n] = p["rewards"][-n:] * self.reward_scale[r][:, None]
+            self.ctx_len[r] = n
+        self.task = names[0]
+        if self.cached:
+            with torch.no_grad(), self.autocast():
+                dtype = torch.bfloat16 if self.device.type == "cuda" else torch.float32
+                self._cache = self.model.new_cache(E, self.device, dtype)
+                for n in sorted(set(self.ctx_len.tolist()) - {0}):  # the prompts, encoded once
+                    self._append(np.flatnonzero(self.ctx_len == n), slice(0, n))
         seeds = list(seeds) if seeds is not None else [self.seed * 100_003 + i for i in range(E)]
         if len(seeds) != E:
-            raise ValueError(f"seeds has {len(seeds)} entries for num_envs={E}")
+            raise ValueError(f"seeds has {len(seeds)} entries for {E} env(s)")
         self.generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
         self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
@@ -88,6 +129,17 @@ class Agent:
             if not np.all(np.isfinite(v)):
                 raise ValueError(f"prompt for {self.task!r}: {k} holds NaN or inf")
         return p
+
+    def _t(self, a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a)).to(self.device)
+
+    def _append(self, rows: np.ndarray, cols) -> None:
+        """Encode the context transitions ``cols`` (a slice, or one column per row) of ``rows`` into the
+        cache (layout cached)."""
+        obs, act, rew = self.ctx_obs[rows, cols], self.ctx_act[rows, cols], self.ctx_rew[rows, cols]
+        if obs.ndim == 2:  # one transition per row
+            obs, act, rew = obs[:, None], act[:, None], rew[:, None]
+        self.model.append(self._cache, self.group, self._t(rows), self._t(obs), self._t(act), self._t(rew))
 
     def _norm(self, obs: np.ndarray) -> np.ndarray:
         return ((obs - self.obs_mean) / self.obs_std).astype(np.float32)
@@ -108,20 +160,27 @@ class Agent:
                              f"{np.asarray(observations).shape}")
         if not np.all(np.isfinite(obs)):
             bad = sorted(set(np.argwhere(~np.isfinite(obs))[:, 0].tolist()))
-            raise ValueError(f"observation for env(s) {bad} of task {self.task!r} holds NaN or inf")
+            names = sorted({self.row_tasks[i] for i in bad})
+            raise ValueError(f"observation for env(s) {bad} of task(s) {', '.join(map(repr, names))} holds NaN or inf")
         act_mask = np.ones(self.num_envs, bool) if active is None else np.asarray(active, bool)
         rows = np.flatnonzero(act_mask)
         qn = self._norm(obs)
         out = np.full((self.num_envs, self.act_dim), np.nan, np.float32)
         if len(rows):
             n = int(self.ctx_len[rows].max())
-            t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(self.device)  # noqa: E731
+            t = self._t
             noise = torch.stack([torch.randn(self.act_dim, generator=self.generators[i]) for i in rows]).to(self.device)
             with torch.no_grad(), self.autocast():
-                a = self.model.act(self.group, t(qn[rows]), t(self.ctx_obs[rows, :n]), t(self.ctx_act[rows, :n]),
-                                   t(self.ctx_rew[rows, :n]), ctx_len=t(self.ctx_len[rows]), noise=noise,
-                                   steps=self.steps)
+                if self.cached:  # one query token per block over the kept keys and values
+                    every = len(rows) == self.num_envs
+                    a = self.model.act_cached(self.group, self._cache, None if every else t(rows), t(qn[rows]),
+                                              noise=noise, steps=self.steps)
+                else:
+                    a = self.model.act(self.group, t(qn[rows]), t(self.ctx_obs[rows, :n]),
+                                       t(self.ctx_act[rows, :n]), t(self.ctx_rew[rows, :n]),
+                                       ctx_len=t(self.ctx_len[rows]), noise=noise, steps=self.steps)
             out[rows] = a.float().cpu().numpy()
+            self.actions_taken += len(rows)
         self._pending = (qn, out, act_mask)
         return out[0] if single else out
 
@@ -146,8 +205,12 @@ class Agent:
                 self.ctx_act[i, :-1] = self.ctx_act[i, 1:]
                 self.ctx_rew[i, :-1] = self.ctx_rew[i, 1:]
                 n -= 1
-            self.ctx_obs[i, n], self.ctx_act[i, n], self.ctx_rew[i, n] = qn[i], a[i], r[i] * self.reward_scale
+            self.ctx_obs[i, n], self.ctx_act[i, n], self.ctx_rew[i, n] = qn[i], a[i], r[i] * self.reward_scale[i]
             self.ctx_len[i] = n + 1
+        rows = np.flatnonzero(mask)
+        if self.cached and len(rows):  # the new transition overwrites its row's oldest slot once it is full
+            with torch.no_grad(), self.autocast():
+                self._append(rows, self.ctx_len[rows] - 1)
 
     def context(self, env: int = 0) -> dict[str, np.ndarray]:
         """The current context of one env (normalised observations, raw actions, scaled rewards)."""

@@ -14,7 +14,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import ModelConfig
-from .ode import heun
+from .ode import grid, heun
 
 
 def module_key(group: str) -> str:
@@ -209,11 +209,32 @@ class FlowHead(nn.Module):
 
     def sample(self, h: torch.Tensor, steps: int, noise: torch.Tensor | None = None,
                generator: torch.Generator | None = None) -> torch.Tensor:
-        """Actions for h (N, d): Heun from x0 ~ N(0, I) (or the given ``noise``) over ``steps`` steps."""
+        """Actions for h (N, d): Heun from x0 ~ N(0, I) (or the given ``noise``) over ``steps`` steps, on
+        ``velocity`` with what is fixed during one decode computed once. The first layer acts on
+        LeakyReLU(cat(hc, noise_emb(x), fourier(t))), which is a sum of three slices of its weight: the hc
+        slice is computed once per action, the time slice once for the steps + 1 grid times, and only the x
+        slice at each of the 2 x steps evaluations (what makes a decode a few small matmuls per evaluation,
+        on a CPU where per-op overhead, not FLOPs, is the cost)."""
         hc = self.trans_emb(h)
         x0 = noise if noise is not None else torch.randn(h.shape[0], self.act_dim, device=h.device,
                                                            dtype=h.dtype, generator=generator)
-        return heun(lambda x, t: self.velocity(hc, x, t), x0.to(h.dtype), steps)
+        relu, first, mid, last = self.layers[0], self.layers[1], self.layers[3], self.layers[5]
+        d = hc.shape[-1]
+        w = first.weight
+        ts = torch.tensor(grid(steps), device=h.device, dtype=hc.dtype)[:, None]
+        t_part = F.linear(relu(self.time_emb(ts)), w[:, 2 * d:])  # (steps + 1, d)
+        fixed = (F.linear(relu(hc), w[:, :d], first.bias)[None] + t_part[:, None]).unbind(0)  # per grid time
+        w_xt = w[:, d:2 * d].t()
+        ne, slope = self.noise_emb, relu.negative_slope
+        # functional calls inside the loop: a module call costs more than these small matmuls on a CPU
+        # (the last layer stays a module call, one per evaluation, which tests count)
+
+        def field(x: torch.Tensor, k: int) -> torch.Tensor:
+            u = torch.addmm(fixed[k], F.leaky_relu(F.linear(x, ne.weight, ne.bias), slope), w_xt)
+            u = F.leaky_relu(F.linear(F.leaky_relu(u, slope), mid.weight, mid.bias), slope)
+            return last(u)
+
+        return heun(field, x0.to(hc.dtype), steps, grid_index=True)
 
 
 class GaussianHead(nn.Module):
@@ -259,13 +280,12 @@ class Head(nn.Module):
 
 
 # ------------------------------------------------------------------------------------------------ model
-class FlowDPT(nn.Module):
-    def __init__(self, cfg: ModelConfig):
-        super().__init__()
-        self.cfg = cfg
-        self.encoder = Encoder(cfg)
-        self.transformer = Transformer(cfg)
-        self.head = Head(cfg)
+class GroupedModel(nn.Module):
+    """What every layout shares: per-group encoders and heads around one transformer."""
+
+    encoder: Encoder
+    transformer: Transformer
+    head: Head
 
     def add_group(self, group: str, obs_dim: int, act_dim: int) -> None:
         self.cfg.groups[group] = [obs_dim, act_dim]
@@ -276,6 +296,15 @@ class FlowDPT(nn.Module):
         if exclude_groups:
             return sum(p.numel() for p in self.transformer.parameters()) + self.encoder.bos.numel()
         return sum(p.numel() for p in self.parameters())
+
+
+class FlowDPT(GroupedModel):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = Encoder(cfg)
+        self.transformer = Transformer(cfg)
+        self.head = Head(cfg)
 
     def hidden(self, batch: Sequence, last_idx: torch.Tensor | None = None) -> torch.Tensor:
         """Encode each group's rows with its own encoders, run the transformer once over the whole batch.

@@ -61,8 +61,8 @@ def evenly_spaced(tasks: Sequence[Task], k: int) -> list[Task]:
 
 
 def eval_jobs(recipe: Recipe, suites: Sequence[str], prompt_size: int) -> list[EvalJob]:
-    """The recipe's evaluation: training tasks online + offline, held-out tasks offline (own prompt and another
-    task's prompt, for the context gain) and online."""
+    """The recipe's evaluation: training tasks online + offline, held-out tasks offline (own prompt, another
+    task's prompt and an empty context, for the context gain) and online."""
     jobs: list[EvalJob] = []
     for s in suites:
         b = recipe.suites[s]
@@ -77,6 +77,8 @@ def eval_jobs(recipe: Recipe, suites: Sequence[str], prompt_size: int) -> list[E
                 if other is not None:
                     jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, prompt_size,
                                         prompt_task=other.name, label="other"))
+                if split == "test" and recipe.eval.context_gain:
+                    jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, 0, label="empty"))
     return jobs
 
 
@@ -150,14 +152,13 @@ class Reproduction:
 
     def evaluate(self, workers: int | None = None, shard: str | None = None) -> dict[str, Any] | None:
         from ..evaluation.jobs import load_records, run_jobs
-        from ..shards import take_shard
         from ..training.checkpoint import resolve_checkpoint
         ck = resolve_checkpoint(self.run_dir)
         jobs = self.jobs()
-        mine = take_shard(jobs, shard, key=lambda j: j.key)
         e = self.recipe.eval
-        res = run_jobs(ck, mine, self.eval_dir, workers=workers or e.workers, data=self.data, device=e.device,
-                       seed0=e.seed, plugins=self.plugins, progress=self.progress)
+        res = run_jobs(ck, jobs, self.eval_dir, workers=workers or e.workers, data=self.data, device=e.device,
+                       seed0=e.seed, plugins=self.plugins, progress=self.progress, batch_tasks=e.batch_tasks,
+                       shard=shard)
         print(f"  evaluate: {res['done']} job(s) run, {res['skipped']} already done ({len(jobs)} in the recipe)")
         if shard:
             print(f"  shard {shard}: merge with `flowdpt reproduce --recipe ... --out {self.out} --stage evaluate` "

@@ -53,7 +53,8 @@ class EvalStage:
     prompt_size: int = 0               # transitions in the offline prompt; 0: the model's context length
     seed: int = 0
     device: str = "auto"
-    context_gain: bool = True          # held-out tasks also run with another task's prompt (the context gain)
+    context_gain: bool = True          # held-out tasks also run with another task's prompt and an empty context
+    batch_tasks: int = 16              # tasks of one group and condition stepped through one forward per step
 
 
 @dataclass

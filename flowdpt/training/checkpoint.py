@@ -15,13 +15,13 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from ..errors import FlowDPTError
-from ..model import FlowDPT, ModelConfig
+from ..model import ModelConfig, build_model
 
 MODEL_FILE, CONFIG_FILE, META_FILE, STATE_FILE = "model.safetensors", "config.json", "metadata.json", \
     "training_state.pt"
 
 
-def save_checkpoint(path: str | Path, model: FlowDPT, config: dict[str, Any], metadata: dict[str, Any],
+def save_checkpoint(path: str | Path, model: torch.nn.Module, config: dict[str, Any], metadata: dict[str, Any],
                     state: dict[str, Any] | None = None) -> Path:
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
@@ -70,13 +70,13 @@ def read_checkpoint_info(path: str | Path) -> tuple[dict, dict, Path]:
     return json.loads((ck / CONFIG_FILE).read_text()), json.loads((ck / META_FILE).read_text()), ck
 
 
-def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[FlowDPT, dict, dict, Path]:
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, dict, dict, Path]:
     """Rebuild the model from config.json and load the weights. Returns (model, config, metadata, dir)."""
     ck = resolve_checkpoint(path)
     config = json.loads((ck / CONFIG_FILE).read_text())
     metadata = json.loads((ck / META_FILE).read_text())
     mcfg = ModelConfig.from_dict(config["model"])
-    model = FlowDPT(mcfg)
+    model = build_model(mcfg)
     sd = load_file(ck / MODEL_FILE, device=str(device))
     missing, unexpected = model.load_state_dict(sd, strict=False)
     if missing or unexpected:

@@ -4,6 +4,7 @@ Position k of a training sequence sees k context transitions, so the loss by pos
 query-only loss (k = 0) to the full-context loss (k = L). A group whose curve stays flat has not learned to
 read its context; it acts from the query alone. The loss is noisy per position (random t and x0), so
 positions are pooled in power-of-two buckets (0, 1, 2-3, 4-7, ...) and averaged over the logging interval.
+A NaN position is one the model did not train at (the cached layout trains a sample of prefixes).
 """
 from __future__ import annotations
 
@@ -26,24 +27,26 @@ class ContextCurve:
 
     def __init__(self):
         self.sums: dict[str, np.ndarray] = {}
-        self.rows: dict[str, int] = {}
+        self.rows: dict[str, np.ndarray] = {}  # per position: rows that had a loss there
 
     def add(self, groups: list[str], counts: list[int], per_position: torch.Tensor) -> None:
         pp = per_position.float().cpu().numpy()
         start = 0
         for g, n in zip(groups, counts):
-            block = pp[start:start + n].sum(0)
-            self.sums[g] = self.sums.get(g, 0.0) + block
-            self.rows[g] = self.rows.get(g, 0) + n
+            block = pp[start:start + n]
+            self.sums[g] = self.sums.get(g, 0.0) + np.nansum(block, 0)
+            self.rows[g] = self.rows.get(g, 0) + (~np.isnan(block)).sum(0)
             start += n
 
     def flush(self) -> dict[str, dict[str, float]]:
         """{group: {"0": loss, "1": ..., "2-3": ..., ...}} for the interval, then start over."""
         out = {}
         for g, s in sorted(self.sums.items()):
-            mean = s / self.rows[g]
-            out[g] = {(f"{lo}" if hi - lo == 1 else f"{lo}-{hi - 1}"): float(mean[lo:hi].mean())
-                      for lo, hi in buckets(len(mean))}
+            n = self.rows[g]
+            out[g] = {}
+            for lo, hi in buckets(len(s)):
+                if n[lo:hi].sum():  # the bucket's mean loss over the positions trained at
+                    out[g][f"{lo}" if hi - lo == 1 else f"{lo}-{hi - 1}"] = float(s[lo:hi].sum() / n[lo:hi].sum())
         self.sums, self.rows = {}, {}
         return out
 

@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 
 from ..data.catalog import metadata_for_checkpoint
 from ..data.sampler import DPTBatchSampler, DPTDataset, collate_groups
-from ..model import FlowDPT
+from ..model import build_model
 from .checkpoint import STATE_FILE, prune_checkpoints, resolve_checkpoint, save_checkpoint
 from .config import TrainConfig
 from .context_curve import ContextCurve
@@ -115,7 +115,7 @@ class Trainer:
             cfg.model.groups.update(groups)
         else:
             cfg.model.groups = groups
-        self.model = FlowDPT(cfg.model).to(self.device)
+        self.model = build_model(cfg.model).to(self.device)
         self.optimizer = configure_optimizer(self.model, cfg.optim.lr, cfg.optim.betas, cfg.optim.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, warmup_cosine(cfg.steps, cfg.optim.warmup_ratio, cfg.optim.min_lr_ratio))

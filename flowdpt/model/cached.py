@@ -1,0 +1,196 @@
+"""CachedFlowDPT, top to bottom: the cached-context layout (``layout: cached``), beyond the paper.
+
+In the paper's layout the query comes first and every context token attends to it, so nothing can be kept
+between actions. Here context tokens (and BOS) attend to themselves only, and query tokens attend to BOS,
+to a prefix of the context and to themselves. A context token's keys and values then depend on its own
+transition alone: they are computed once, when the transition arrives, and kept. With no positional encoding
+and a shuffled context, the query's attention over the kept tokens is a function of the set, so the online
+FIFO drop of the oldest transition is an overwrite of its slot, with nothing to recompute.
+
+Training puts ``cached_queries`` copies of the query after the context, copy j seeing the first k_j context
+tokens (k_j evenly spaced over 0..L, 0 and L included), and applies the flow loss at each copy: the paper's
+loss at every prefix, sampled. Encoders, blocks' weights and heads are the paper model's modules (same names),
+so the two layouts differ only in who attends to whom.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+
+from .config import ModelConfig
+from .flowdpt import Block, Encoder, GroupedModel, Head, Transformer, module_key
+
+
+class CachedEncoder(Encoder):
+    """The paper model's per-group encoders and BOS; here the query and the context are encoded apart."""
+
+    def query(self, group: str, query_obs: torch.Tensor) -> torch.Tensor:
+        """(B, d): cat(obs_emb(query), 0)."""
+        q = self.obs_encoders[module_key(group)](query_obs)
+        return torch.cat([q, q.new_zeros(q.shape[0], self.cfg.act_emb + self.cfg.rew_emb)], dim=-1)
+
+    def context(self, group: str, obs: torch.Tensor, act: torch.Tensor, rew: torch.Tensor) -> torch.Tensor:
+        """(B, n, d) context tokens (no BOS)."""
+        k = module_key(group)
+        return torch.cat([self.obs_encoders[k](obs), self.acs_encoders[k](act), self.rews_encoders[k](rew)], -1)
+
+
+def _split_heads(block: Block, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(q, k, v), each (B, H, T, hd), of LN1(x) for one block, with its q/k norms."""
+    att = block.attention
+    B, T, _ = x.shape
+    q, k, v = att.in_proj(block.norm1(x)).view(B, T, 3, att.n_heads, att.head_dim).unbind(2)
+    return att.q_norm(q).transpose(1, 2), att.k_norm(k).transpose(1, 2), v.transpose(1, 2)
+
+
+def context_step(block: Block, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One block for context tokens (B, n, d), each attending to itself alone: its attention output is its
+    own value. Returns (next x, keys, values) of this block, the keys and values being what queries read."""
+    _, k, v = _split_heads(block, x)
+    B, _, n, _ = v.shape
+    x = x + block.drop(block.attention.out_proj(v.transpose(1, 2).reshape(B, n, -1)))
+    return x + block.mlp(block.norm2(x)), k, v
+
+
+def query_step(block: Block, x: torch.Tensor, ck: torch.Tensor, cv: torch.Tensor,
+               visible: torch.Tensor) -> torch.Tensor:
+    """One block for query tokens x (B, m, d) over context keys/values ck, cv (B, H, n, hd): query j sees
+    the context slots where ``visible`` (B or 1, m, n) is True, and itself (never another query)."""
+    q, k, v = _split_heads(block, x)
+    B, H, m, hd = q.shape
+    keys, vals = torch.cat([ck, k], dim=2), torch.cat([cv, v], dim=2)
+    own = torch.eye(m, dtype=torch.bool, device=x.device).expand(visible.shape[0], m, m)
+    mask = torch.cat([visible, own], dim=-1)[:, None]  # (B, 1, m, n + m)
+    p = block.attention.dropout if block.training else 0.0
+    y = F.scaled_dot_product_attention(q, keys, vals, attn_mask=mask, dropout_p=p)
+    x = x + block.drop(block.attention.out_proj(y.transpose(1, 2).reshape(B, m, H * hd)))
+    return x + block.mlp(block.norm2(x))
+
+
+class ContextCache:
+    """Per-block keys and values of BOS and up to ``context_len`` context slots, for one group's rows.
+    Slot 0 is BOS; a row's transitions fill slots 1..L and then overwrite the oldest (FIFO)."""
+
+    def __init__(self, keys: list[torch.Tensor], values: list[torch.Tensor], context_len: int):
+        self.keys, self.values = keys, values          # per block: (B, H, 1 + L, hd)
+        B = keys[0].shape[0]
+        self.context_len = context_len
+        self.filled = torch.zeros(B, dtype=torch.long, device=keys[0].device)  # real transitions held
+        self.written = torch.zeros(B, dtype=torch.long, device=keys[0].device)  # transitions ever written
+
+    def visible(self) -> torch.Tensor:
+        """(B, 1, 1 + L): BOS and the filled slots."""
+        slots = torch.arange(1 + self.context_len, device=self.filled.device)
+        return ((slots[None] == 0) | (slots[None] <= self.filled[:, None]))[:, None]
+
+
+# ------------------------------------------------------------------------------------------------ model
+class CachedFlowDPT(GroupedModel):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = CachedEncoder(cfg)
+        self.transformer = Transformer(cfg)  # the blocks, ln_f and init of the paper model
+        self.head = Head(cfg)
+
+    def prefixes(self, L: int) -> torch.Tensor:
+        """Context sizes k_j seen by the training query copies: evenly spaced over 0..L, ends included."""
+        m = max(2, min(self.cfg.cached_queries, L + 1))
+        return torch.linspace(0, L, m).round().long().unique()
+
+    def _run(self, ctx: torch.Tensor, q: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+        """Queries (B, m, d) through every block over BOS + context tokens ctx (B, n, d): hidden (B, m, d)."""
+        x = torch.cat([self.encoder.bos.to(ctx.dtype).expand(ctx.shape[0], 1, -1), ctx], dim=1)
+        for b in self.transformer.blocks:
+            x_next, k, v = context_step(b, x)
+            q = query_step(b, q, k, v, visible)
+            x = x_next
+        return self.transformer.ln_f(q)
+
+    def forward(self, batch: Sequence) -> dict[str, torch.Tensor]:
+        """Training loss: the head's loss at every query copy (a prefix of the context each), averaged over
+        copies and samples. ``per_position`` is (B, L + 1) with NaN at the prefixes no copy saw."""
+        L = batch[0].context_observations.shape[1]
+        ks = self.prefixes(L).to(batch[0].query_observation.device)
+        slots = torch.arange(1 + L, device=ks.device)
+        visible = ((slots[None] == 0) | (slots[None] <= ks[:, None]))[None]  # (1, m, 1 + L)
+        # each group's rows through its own encoders, then the blocks once over the whole batch
+        ctx = torch.cat([self.encoder.context(g.group, g.context_observations, g.context_actions,
+                                              g.context_rewards) for g in batch], dim=0)
+        q = torch.cat([self.encoder.query(g.group, g.query_observation) for g in batch], dim=0)
+        h = self._run(ctx, q.unsqueeze(1).expand(-1, len(ks), -1), visible)
+        losses, start = [], 0
+        for g in batch:
+            n = g.query_observation.shape[0]
+            target = g.target_action.to(h.dtype).unsqueeze(1).expand(-1, len(ks), -1)
+            losses.append(self.head[g.group].loss(h[start:start + n], target))  # (n, m)
+            start += n
+        per_copy = torch.cat(losses, dim=0)
+        per_pos = per_copy.new_full((per_copy.shape[0], L + 1), float("nan"))
+        per_pos[:, ks] = per_copy.detach()
+        return {"loss": per_copy.mean(), "loss_query_only": per_copy[:, 0].mean().detach(),
+                "loss_last": per_copy[:, -1].mean().detach(), "per_sample": per_copy.mean(1).detach(),
+                "per_position": per_pos}
+
+    # ------------------------------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def new_cache(self, rows: int, device: torch.device | str, dtype: torch.dtype = torch.float32) -> ContextCache:
+        """An empty cache for ``rows`` rows: BOS's keys and values in slot 0 of every block."""
+        H, hd, L = self.cfg.n_heads, self.cfg.d_model // self.cfg.n_heads, self.cfg.context_len
+        keys = [torch.zeros(rows, H, 1 + L, hd, device=device, dtype=dtype) for _ in self.transformer.blocks]
+        values = [torch.zeros_like(k) for k in keys]
+        x = self.encoder.bos.to(device=device, dtype=dtype)[None]  # (1, 1, d)
+        for b, kk, vv in zip(self.transformer.blocks, keys, values):
+            x, k, v = context_step(b, x)
+            kk[:, :, :1], vv[:, :, :1] = k, v
+        return ContextCache(keys, values, L)
+
+    @torch.no_grad()
+    def append(self, cache: ContextCache, group: str, rows: torch.Tensor, obs: torch.Tensor, act: torch.Tensor,
+               rew: torch.Tensor) -> None:
+        """Write n transitions per row (obs (R, n, o), act (R, n, a), rew (R, n)) for the cache rows ``rows``
+        (R,), each into its next slot: the oldest once the row holds ``context_len`` (FIFO). One token per
+        transition per block; nothing else is recomputed."""
+        n = obs.shape[1]
+        if n == 0:
+            return
+        x = self.encoder.context(group, obs, act, rew).to(cache.keys[0].dtype)
+        slot = 1 + (cache.written[rows, None] + torch.arange(n, device=rows.device)[None]) % cache.context_len
+        for b, kk, vv in zip(self.transformer.blocks, cache.keys, cache.values):
+            x, k, v = context_step(b, x)
+            # (R, H, n, hd) into (rows, :, slot): advanced indexing pairs each row with its own slots
+            kk[rows[:, None], :, slot] = k.transpose(1, 2)
+            vv[rows[:, None], :, slot] = v.transpose(1, 2)
+        cache.written[rows] += n
+        cache.filled[rows] = torch.clamp(cache.filled[rows] + n, max=cache.context_len)
+
+    @torch.no_grad()
+    def act_cached(self, group: str, cache: ContextCache, rows: torch.Tensor | None, query_obs: torch.Tensor,
+                   noise: torch.Tensor | None = None, generator: torch.Generator | None = None,
+                   steps: int | None = None) -> torch.Tensor:
+        """Actions (R, a) for the cache rows ``rows`` (None: every row, with no gather of the cache): one
+        query token per block over the kept context."""
+        q = self.encoder.query(group, query_obs).unsqueeze(1).to(cache.keys[0].dtype)
+        pick = (lambda t: t) if rows is None else (lambda t: t[rows])  # noqa: E731
+        visible = pick(cache.visible())
+        for b, kk, vv in zip(self.transformer.blocks, cache.keys, cache.values):
+            q = query_step(b, q, pick(kk), pick(vv), visible)
+        h = self.transformer.ln_f(q)[:, 0]
+        return self.head[group].sample(h, steps or self.cfg.flow_steps, noise=noise, generator=generator)
+
+    @torch.no_grad()
+    def act(self, group: str, query_obs: torch.Tensor, ctx_obs: torch.Tensor, ctx_act: torch.Tensor,
+            ctx_rew: torch.Tensor, ctx_len: torch.Tensor | None = None, noise: torch.Tensor | None = None,
+            generator: torch.Generator | None = None, steps: int | None = None) -> torch.Tensor:
+        """Actions from right-padded contexts, recomputing everything (what the cache must equal)."""
+        B, L = ctx_obs.shape[:2]
+        if ctx_len is None:
+            ctx_len = torch.full((B,), L, dtype=torch.long, device=query_obs.device)
+        ctx = self.encoder.context(group, ctx_obs, ctx_act, ctx_rew)
+        q = self.encoder.query(group, query_obs).unsqueeze(1)
+        slots = torch.arange(1 + L, device=ctx_len.device)
+        visible = ((slots[None] == 0) | (slots[None] <= ctx_len[:, None]))[:, None]
+        h = self._run(ctx, q, visible)[:, 0]
+        return self.head[group].sample(h, steps or self.cfg.flow_steps, noise=noise, generator=generator)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from pathlib import Path
 
 import pytest
 import torch
@@ -225,6 +226,41 @@ def test_resume_continues_exactly(collected, tmp_path):
     # and training moved the weights (the comparison is not between two untouched models)
     w_half = load_file(half_dir / "checkpoints" / f"step-{N // 2:07d}" / MODEL_FILE)
     assert any(not torch.equal(w_half[k], w_res[k]) for k in w_res)
+
+
+class _Payload:
+    """A pickle that runs code when unpickled: it would create the file named in its argument."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (Path.touch, (Path(self.path),))
+
+
+def test_a_training_state_that_would_run_code_is_refused_not_executed(collected, tmp_path):
+    from flowdpt.training.checkpoint import STATE_FILE
+    run = tmp_path / "run"
+    Trainer(tiny_train_config(collected.root, run, steps=2, save_every=0), progress=False).train()
+    ck = run / "checkpoints" / "step-0000002"
+    state = torch.load(ck / STATE_FILE, weights_only=True)  # what flowdpt writes loads without pickle
+    assert set(state) == {"optimizer", "scheduler", "step", "rng"}
+    marker = tmp_path / "pwned"
+    torch.save({"step": 2, "evil": _Payload(marker)}, ck / STATE_FILE)
+    with pytest.raises(FlowDPTError, match=r"training_state.*refused rather than unpickled"):
+        Trainer(tiny_train_config(collected.root, run, steps=4), resume=True, progress=False)
+    assert not marker.exists()
+
+
+def test_demonstrator_weights_that_would_unpickle_are_refused(tmp_path):
+    import numpy as np
+    from flowdpt.demonstrators.actor import NumpyActor
+    path = tmp_path / "actor.npz"
+    marker = tmp_path / "pwned"
+    np.savez(path, w0=np.zeros((2, 2)), evil=np.array([_Payload(marker)], dtype=object))
+    with pytest.raises(FlowDPTError, match=r"actor.npz: demonstrator weights must be plain numeric arrays"):
+        NumpyActor.load(path)
+    assert not marker.exists()
 
 
 def test_resume_without_checkpoint_starts_from_scratch(collected, tmp_path, capsys):

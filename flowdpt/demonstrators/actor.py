@@ -47,6 +47,8 @@ class NumpyActor:
                 return cls(dict(np.load(f, allow_pickle=False)))
         except FileNotFoundError as e:
             raise FlowDPTError(f"no demonstrator weights at {path}") from e
+        except ValueError as e:  # an object array: numpy refuses to unpickle it, and so do we
+            raise FlowDPTError(f"{path}: demonstrator weights must be plain numeric arrays ({e})") from None
 
     def reset(self) -> None:
         pass

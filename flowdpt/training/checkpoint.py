@@ -85,6 +85,18 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
     return model.to(device), config, metadata, ck
 
 
+def load_training_state(path: str | Path, device: str | torch.device = "cpu") -> dict[str, Any]:
+    """The optimizer/scheduler/RNG state of a checkpoint, loaded with ``weights_only=True``: a file holding
+    anything but tensors and plain containers (e.g. a pickle that would run code) is refused, not executed."""
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # torch raises UnpicklingError (or RuntimeError for a torn file)
+        why = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+        raise FlowDPTError(f"{path}: not a training state this version can load safely ({why}); it is "
+                           f"refused rather than unpickled. Delete the checkpoint to start from the previous "
+                           f"one, or train from scratch") from None
+
+
 def prune_checkpoints(ckdir: Path, keep: int) -> None:
     steps = sorted(p for p in ckdir.glob("step-*") if p.is_dir() and not p.name.endswith(".tmp"))
     for p in steps[:-keep] if keep > 0 else []:

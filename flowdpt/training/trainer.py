@@ -26,7 +26,7 @@ from tqdm.auto import tqdm
 from ..data.catalog import metadata_for_checkpoint
 from ..data.sampler import DPTBatchSampler, DPTDataset, collate_groups
 from ..model import build_model
-from .checkpoint import STATE_FILE, prune_checkpoints, resolve_checkpoint, save_checkpoint
+from .checkpoint import STATE_FILE, load_training_state, prune_checkpoints, resolve_checkpoint, save_checkpoint
 from .config import TrainConfig
 from .context_curve import ContextCurve
 
@@ -70,7 +70,12 @@ def _seed_all(seed: int) -> None:
 
 
 def _rng_state(device: torch.device) -> dict[str, Any]:
-    st = {"torch": torch.get_rng_state(), "python": random.getstate(), "numpy": np.random.get_state()}
+    """Every RNG's state as tensors, ints and tuples only, so that the training state loads with
+    ``torch.load(weights_only=True)`` (no pickle of arbitrary objects, e.g. numpy arrays)."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    st = {"torch": torch.get_rng_state(), "python": random.getstate(),
+          "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                    "has_gauss": int(has_gauss), "cached_gaussian": float(cached)}}
     if device.type == "cuda":
         st["cuda"] = torch.cuda.get_rng_state(device)
     return st
@@ -79,7 +84,9 @@ def _rng_state(device: torch.device) -> dict[str, Any]:
 def _set_rng_state(st: dict[str, Any], device: torch.device) -> None:
     torch.set_rng_state(st["torch"])
     random.setstate(st["python"])
-    np.random.set_state(st["numpy"])
+    n = st["numpy"]
+    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
     if "cuda" in st and device.type == "cuda":
         torch.cuda.set_rng_state(st["cuda"], device)
 
@@ -146,7 +153,7 @@ class Trainer:
             return
         from safetensors.torch import load_file
         self.model.load_state_dict(load_file(ck / "model.safetensors", device=str(self.device)))
-        st = torch.load(ck / STATE_FILE, map_location=self.device, weights_only=False)
+        st = load_training_state(ck / STATE_FILE, self.device)
         self.optimizer.load_state_dict(st["optimizer"])
         self.scheduler.load_state_dict(st["scheduler"])
         self.step = int(st["step"])

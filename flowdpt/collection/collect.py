@@ -22,6 +22,7 @@ from tqdm.auto import tqdm
 from .. import __version__
 from ..data.format import history_files, metadata_path, read_layout, write_history, write_json_atomic
 from ..errors import FlowDPTError
+from ..locks import exclusive
 from ..shards import take_shard
 from ..tasks import Task, get_task, load_plugins, policy_episodes, select_tasks
 from .schedules import make_schedule
@@ -136,6 +137,13 @@ def collect_task(task_name: str, out: str, cfg: CollectConfig, plugins: tuple[st
     load_plugins(plugins)
     task = get_task(task_name)
     tdir = task_dir(out, task)
+    if is_complete(tdir):  # checked before locking too, so that skipping a complete task touches nothing
+        return _collect_task(task, tdir, cfg)
+    with exclusive(tdir, f"flowdpt collect {task.name}"):  # two runs on one task: the second refuses
+        return _collect_task(task, tdir, cfg)
+
+
+def _collect_task(task, tdir: Path, cfg: CollectConfig) -> dict[str, Any]:
     if is_complete(tdir):
         for stale in tdir.glob("*.partial"):
             stale.unlink()  # never part of a complete task; `data check` would flag it forever otherwise

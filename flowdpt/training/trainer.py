@@ -25,6 +25,7 @@ from tqdm.auto import tqdm
 
 from ..data.catalog import metadata_for_checkpoint
 from ..data.sampler import DPTBatchSampler, DPTDataset, collate_groups
+from ..locks import exclusive
 from ..model import build_model
 from .checkpoint import STATE_FILE, load_training_state, prune_checkpoints, resolve_checkpoint, save_checkpoint
 from .config import TrainConfig
@@ -198,6 +199,12 @@ class Trainer:
             epoch, skip = epoch + 1, 0
 
     def train(self) -> Path | None:
+        if self.rank != 0:
+            return self._train()
+        with exclusive(self.out, "flowdpt train"):  # a second run into the same directory refuses
+            return self._train()
+
+    def _train(self) -> Path | None:
         cfg = self.cfg
         if self.rank == 0:
             self.out.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,70 @@
+"""One writer per directory: an advisory ``flock`` on ``DIR/.flowdpt.lock``.
+
+The kernel drops a flock when its holder exits, however it exits, so a crashed or killed run never leaves a
+directory locked and nothing needs cleaning up. The lock file names its holder for the error message and is
+removed on release (a killed holder leaves it behind, unlocked, and the next run takes it). Locks are
+re-entrant within a process (``flowdpt reproduce`` collects and trains in one). flock is not reliable on
+every network file system; sharded cluster runs write disjoint task directories and do not rely on it.
+"""
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import socket
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+from .errors import FlowDPTError
+
+LOCK_FILE = ".flowdpt.lock"
+_held: dict[str, int] = {}  # lock path -> depth, for re-entry within this process
+
+
+@contextmanager
+def exclusive(directory: str | Path, what: str) -> Iterator[None]:
+    """Hold ``directory``'s lock for the block, or raise a FlowDPTError naming the process that holds it."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    path = d / LOCK_FILE
+    key = str(path.resolve())
+    if key in _held:
+        _held[key] += 1
+        try:
+            yield
+        finally:
+            _held[key] -= 1
+        return
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                holder = json.loads(path.read_text() or "{}")
+            except (OSError, ValueError):
+                holder = {}
+            os.close(fd)
+            who = (f"{holder.get('what', 'flowdpt')} (pid {holder.get('pid', '?')} on {holder.get('host', '?')}, "
+                   f"since {holder.get('since', '?')})")
+            raise FlowDPTError(f"{d} is in use by {who}; wait for it to finish or stop it, then rerun "
+                               f"(a process that dies releases the lock by itself)") from None
+        try:  # the file may have been removed by a holder releasing it between our open and our flock
+            if os.stat(path).st_ino == os.fstat(fd).st_ino:
+                break
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+    os.ftruncate(fd, 0)
+    os.write(fd, json.dumps({"what": what, "pid": os.getpid(), "host": socket.gethostname(),
+                             "since": time.strftime("%Y-%m-%d %H:%M:%S")}).encode())
+    _held[key] = 1
+    try:
+        yield
+    finally:
+        del _held[key]
+        path.unlink(missing_ok=True)  # while still held, so no one can take a file that is going away
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)

@@ -111,6 +111,36 @@ def test_batched_reset_errors(ckpt):
         agent.reset([TASK, "point-goal/nope"])
 
 
+def test_a_new_task_of_a_known_group(ckpt):
+    """add_task: with a known task's statistics the new task acts exactly like it; without, the group's pooled
+    statistics are used; unknown groups, wrong dims and duplicate names are clear errors."""
+    agent = Agent.load(ckpt, device="cpu")
+    m = agent.metadata[LQR]
+    agent.add_task("my/lqr-twin", m["group_name"], obs_mean=m["obs_mean"], obs_std=m["obs_std"],
+                   reward_scale=m["reward_scale"])
+    obs = np.random.default_rng(1).normal(size=(3, LQR_OBS)).astype(np.float32)
+    acts = []
+    for name in (LQR, "my/lqr-twin"):
+        agent.reset(name, num_envs=3, seeds=[4, 5, 6])
+        acts.append(agent.act(obs))
+    np.testing.assert_array_equal(acts[0], acts[1])
+    agent.add_task("my/lqr-new", m["group_name"])
+    agent.reset("my/lqr-new")
+    from flowdpt.data.catalog import pooled_stats
+    members = [x for x in agent.metadata.values() if x["group_name"] == m["group_name"] and x.get("split") == "train"]
+    gm, gs = pooled_stats([x["transitions"] for x in members], [x["obs_mean"] for x in members],
+                          [x["obs_std"] for x in members])
+    np.testing.assert_allclose(agent.obs_mean[0], gm, rtol=1e-6)
+    np.testing.assert_allclose(agent.obs_std[0], gs + 1e-6, rtol=1e-6)
+    assert np.all(np.isfinite(agent.act(obs[0])))
+    with pytest.raises(UnknownTaskError, match="group 'linear-lq' is not in this checkpoint; did you mean"):
+        agent.add_task("x", "linear-lq")
+    with pytest.raises(ValueError, match="obs_mean .* shape \\(3,\\); group 'linear-lqr' has 2-dimensional"):
+        agent.add_task("y", "linear-lqr", obs_mean=[0, 0, 0], obs_std=[1, 1, 1])
+    with pytest.raises(ValueError, match="already in this checkpoint"):
+        agent.add_task(LQR, "linear-lqr")
+
+
 def test_seeds_matter_and_default_seeds_are_distinct(ckpt):
     agent = Agent.load(ckpt, device="cpu")
     agent.reset(TASK, num_envs=2)

@@ -188,13 +188,18 @@ def group_stats(tasks: list[TaskData]) -> dict[str, tuple[np.ndarray, np.ndarray
     out = {}
     for g in sorted({t.group for t in tasks}):
         members = [t for t in tasks if t.group == g and t.split == "train"] or [t for t in tasks if t.group == g]
-        n = np.array([t.transitions for t in members], np.float64)
-        mu = np.stack([t.obs_mean for t in members])
-        sd = np.stack([t.obs_std for t in members])
-        mean = (n[:, None] * mu).sum(0) / n.sum()
-        var = (((n - 1)[:, None] * sd ** 2).sum(0) + (n[:, None] * (mu - mean) ** 2).sum(0)) / max(n.sum() - 1, 1)
-        out[g] = (mean, np.sqrt(var))
+        out[g] = pooled_stats([t.transitions for t in members], [t.obs_mean for t in members],
+                              [t.obs_std for t in members])
     return out
+
+
+def pooled_stats(counts, means, stds) -> tuple[np.ndarray, np.ndarray]:
+    """The mean and std of the union of several samples, from each one's size, mean and std (ddof 1)."""
+    n = np.asarray(counts, np.float64)
+    mu, sd = np.stack([np.asarray(m, np.float64) for m in means]), np.stack([np.asarray(x, np.float64) for x in stds])
+    mean = (n[:, None] * mu).sum(0) / n.sum()
+    var = (((n - 1)[:, None] * sd ** 2).sum(0) + (n[:, None] * (mu - mean) ** 2).sum(0)) / max(n.sum() - 1, 1)
+    return mean, np.sqrt(var)
 
 
 def summary(tasks: list[TaskData]) -> dict[str, Any]:

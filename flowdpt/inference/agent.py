@@ -41,6 +41,39 @@ class Agent:
     def tasks(self) -> list[str]:
         return sorted(self.metadata)
 
+    def add_task(self, task_name: str, group: str, *, obs_mean: Sequence[float] | None = None,
+                 obs_std: Sequence[float] | None = None, reward_scale: float = 1.0,
+                 random_score: float | None = None, demonstrator_score: float | None = None) -> None:
+        """Let the agent act on a task the checkpoint has never seen, of a group it knows (a user's new env
+        of the group's shape; the authors' ``add_task``). Its observation statistics, or else the group's,
+        pooled over the group's training tasks. The scores are only needed to normalise evaluation."""
+        if task_name in self.metadata:
+            raise ValueError(f"task {task_name!r} is already in this checkpoint")
+        members = [m for m in self.metadata.values() if m["group_name"] == group]
+        if not members:
+            known = sorted({m["group_name"] for m in self.metadata.values()})
+            close = difflib.get_close_matches(group, known, n=3, cutoff=0.4)
+            raise UnknownTaskError(f"group {group!r} is not in this checkpoint"
+                                   + (f"; did you mean {', '.join(map(repr, close))}?" if close else
+                                      f" (it has {len(known)} groups, e.g. {', '.join(known[:3])})"))
+        obs_dim = int(members[0]["observation_shape"]["proprio"][0])
+        if obs_mean is None or obs_std is None:
+            from ..data.catalog import pooled_stats
+            train = [m for m in members if m.get("split") == "train"] or members
+            gm, gs = pooled_stats([m.get("transitions", 1) for m in train], [m["obs_mean"] for m in train],
+                                  [m["obs_std"] for m in train])
+            obs_mean = gm if obs_mean is None else obs_mean
+            obs_std = gs if obs_std is None else obs_std
+        for name, v in (("obs_mean", obs_mean), ("obs_std", obs_std)):
+            if np.asarray(v).shape != (obs_dim,):
+                raise ValueError(f"{name} for {task_name!r} has shape {np.asarray(v).shape}; group {group!r} "
+                                 f"has {obs_dim}-dimensional observations")
+        self.metadata[task_name] = {
+            "group_name": group, "observation_shape": {"proprio": [obs_dim]},
+            "action_dim": int(members[0]["action_dim"]), "reward_scale": float(reward_scale),
+            "obs_mean": np.asarray(obs_mean, np.float64).tolist(), "obs_std": np.asarray(obs_std, np.float64).tolist(),
+            "split": "new", "random_score": random_score, "demonstrator_score": demonstrator_score}
+
     # ------------------------------------------------------------------------------------------ reset
     def reset(self, task_name: str | Sequence[str], prompt: Mapping[str, np.ndarray] | tuple | Sequence | None = None,
               num_envs: int = 1, seeds: Sequence[int] | None = None) -> None:

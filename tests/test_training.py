@@ -159,6 +159,24 @@ def test_crash_mid_save_never_leaves_a_half_checkpoint(tmp_path):
         resolve_checkpoint(tmp_path / "nothing-here")
 
 
+def test_a_full_disk_during_a_save_keeps_the_last_checkpoint_and_says_so(tmp_path, monkeypatch):
+    import errno
+    import flowdpt.training.checkpoint as ckmod
+    model = tiny_model()
+    ckdir = tmp_path / "run" / "checkpoints"
+    good = save_checkpoint(ckdir / "step-0000010", model, _cfg_dict(model), {}, {"step": 10})
+
+    def full_disk(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr(ckmod.torch, "save", full_disk)  # the model file is written, the state file fails
+    with pytest.raises(FlowDPTError, match=r"could not write checkpoint step-0000020 \(.*No space left on device\); "
+                                           r"nothing of it was kept and the last complete checkpoint, "
+                                           r"step-0000010, is intact"):
+        save_checkpoint(ckdir / "step-0000020", model, _cfg_dict(model), {}, {"step": 20})
+    assert sorted(p.name for p in ckdir.iterdir()) == ["latest", "step-0000010"]
+    assert resolve_checkpoint(tmp_path / "run") == good and load_checkpoint(good)[3] == good
+
+
 def test_trained_checkpoint_metadata_and_config(tiny_run, collected):
     ck = tiny_run.ckpt
     assert ck.parent == tiny_run.out / "checkpoints" and ck.name == "step-0000030"

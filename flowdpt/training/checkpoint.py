@@ -23,17 +23,28 @@ MODEL_FILE, CONFIG_FILE, META_FILE, STATE_FILE = "model.safetensors", "config.js
 
 def save_checkpoint(path: str | Path, model: torch.nn.Module, config: dict[str, Any], metadata: dict[str, Any],
                     state: dict[str, Any] | None = None) -> Path:
+    """Write into ``path``.tmp, then rename: a save that fails half-way (a crash, a full disk) never touches
+    the checkpoints already there, and its temp dir is removed or, after a crash, ignored and replaced."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    sd = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    save_file(sd, tmp / MODEL_FILE, metadata={"format": "flowdpt", "model_type": "FMDPT"})
-    (tmp / CONFIG_FILE).write_text(json.dumps({**config, "model_type": "FMDPT"}, indent=2))
-    (tmp / META_FILE).write_text(json.dumps(metadata, indent=1))
-    if state is not None:
-        torch.save(state, tmp / STATE_FILE)
+    try:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir(parents=True)
+        sd = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+        save_file(sd, tmp / MODEL_FILE, metadata={"format": "flowdpt", "model_type": "FMDPT"})
+        (tmp / CONFIG_FILE).write_text(json.dumps({**config, "model_type": "FMDPT"}, indent=2))
+        (tmp / META_FILE).write_text(json.dumps(metadata, indent=1))
+        if state is not None:
+            torch.save(state, tmp / STATE_FILE)
+    except (OSError, RuntimeError) as e:  # torch.save reports a failed write as a RuntimeError
+        shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            kept = f"the last complete checkpoint, {resolve_checkpoint(path.parent).name}, is intact"
+        except FlowDPTError:
+            kept = "there is no earlier checkpoint"
+        raise FlowDPTError(f"could not write checkpoint {path.name} ({e}); nothing of it was kept and {kept}; "
+                           f"free space and rerun with --resume") from None
     if path.exists():
         shutil.rmtree(path)
     os.replace(tmp, path)

@@ -175,6 +175,23 @@ def _add_model_commands(sub) -> None:
     e.add_argument("--shard", help="K/N: run only the K-th of N disjoint slices of the jobs (then `eval merge`)")
     e.set_defaults(fn=cmd_eval)
 
+    an = sub.add_parser("analyze", help="the paper's analyses of a checkpoint: prompt sweep, online curves, "
+                                        "action-belief contraction (JSON + PNG + report.md)")
+    an.add_argument("checkpoint", help="a checkpoint or run directory, or `report` to rebuild DIR/report.md")
+    an.add_argument("--out", required=True, help="the report directory")
+    an.add_argument("--analysis", action="append", choices=["prompt-sweep", "online", "belief"],
+                    help="which (repeatable; default: all three)")
+    an.add_argument("--tasks", default="test", help="held-out tasks analysed (globs, or train / test / all)")
+    an.add_argument("--train-tasks", default="train", help="training tasks of the online curves")
+    an.add_argument("--belief-tasks", help="tasks of the belief analysis (default: the first two of --tasks)")
+    an.add_argument("--episodes", type=int, help="episodes per seed (default: 10 online, 2 offline)")
+    an.add_argument("--seeds", type=int, default=3)
+    an.add_argument("--prompt-source", choices=["dataset", "demonstrator"], default="demonstrator")
+    an.add_argument("--data", help="dataset directory for --prompt-source dataset")
+    an.add_argument("--workers", type=int, default=1)
+    an.add_argument("--seed", type=int, default=0)
+    an.set_defaults(fn=cmd_analyze)
+
     r = sub.add_parser("reproduce", help="collect -> train -> evaluate -> report for a recipe (resumable)")
     r.add_argument("--recipe", default="cpu", help="a shipped recipe (cpu, paper, smoke) or a YAML path")
     r.add_argument("--out", help="output directory (data/, train/, eval/, results.json, report.md)")
@@ -326,6 +343,42 @@ def cmd_eval(a) -> int:
         cols = ["task", "own"] + [k for k in ("other", "empty", "gain_other", "gain_empty")
                                   if any(k in g for g in res["context_gain"].values())]
         print_table([{"task": t, **g} for t, g in res["context_gain"].items()], cols)
+    return 0
+
+
+def cmd_analyze(a) -> int:
+    import time
+    from pathlib import Path
+    from .evaluation import analyses
+    from .evaluation.evaluate import select_checkpoint_tasks
+    from .training.checkpoint import read_checkpoint_info
+    out = Path(a.out)
+    if a.checkpoint == "report" and not Path("report").exists():
+        print(f"report: {analyses.write_report(out)}")
+        return 0
+    out.mkdir(parents=True, exist_ok=True)
+    config, metadata, ck = read_checkpoint_info(a.checkpoint)
+    L = int(config["model"]["context_len"])
+    test = select_checkpoint_tasks(metadata, a.tasks)
+    common = dict(seeds=a.seeds, source=a.prompt_source, data=a.data, workers=a.workers, seed0=a.seed,
+                  plugins=tuple(a.plugin or ()))
+    for name in a.analysis or analyses.ANALYSES:
+        t0 = time.perf_counter()
+        if name == "prompt-sweep":
+            res = analyses.prompt_sweep(ck, test, out / "prompt-sweep", context_len=L, episodes=a.episodes or 2,
+                                        **common)
+        elif name == "online":
+            train = select_checkpoint_tasks(metadata, a.train_tasks)
+            res = analyses.online_curves(ck, train, test, out / "online", context_len=L,
+                                         episodes=a.episodes or 10, **common)
+        else:
+            from .inference import Agent
+            tasks = select_checkpoint_tasks(metadata, a.belief_tasks) if a.belief_tasks else test[:2]
+            res = analyses.belief(Agent.load(ck, device="cpu", seed=a.seed), tasks, source=a.prompt_source,
+                                  data=a.data, seed=a.seed)
+        res["wall_s"] = time.perf_counter() - t0
+        print(f"{name}: {res['wall_s']:.0f} s -> {analyses.save(out, res)}")
+    print(f"report: {analyses.write_report(out)}")
     return 0
 
 

@@ -178,10 +178,13 @@ class Agent:
         return ((obs - self.obs_mean) / self.obs_std).astype(np.float32)
 
     # -------------------------------------------------------------------------------------------- act
-    def act(self, observations: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
+    def act(self, observations: np.ndarray, active: np.ndarray | None = None,
+            noise: np.ndarray | None = None) -> np.ndarray:
         """Actions for the current observations, shape (num_envs, act_dim), or (act_dim,) for one 1-D
         observation. ``active`` (bool, num_envs) limits the step to some envs; the others keep their
-        context unchanged and get NaN actions."""
+        context unchanged and get NaN actions. ``noise`` (num_envs, act_dim): the flow's starting points,
+        instead of drawing them from the envs' generators (for analyses that compare conditions on the same
+        draws)."""
         if self.task is None:
             raise FlowDPTError("call agent.reset(task_name) before agent.act")
         obs = np.asarray(observations, np.float32)
@@ -202,7 +205,11 @@ class Agent:
         if len(rows):
             n = int(self.ctx_len[rows].max())
             t = self._t
-            noise = torch.stack([torch.randn(self.act_dim, generator=self.generators[i]) for i in rows]).to(self.device)
+            if noise is None:
+                noise = torch.stack([torch.randn(self.act_dim, generator=self.generators[i]) for i in rows])
+            else:
+                noise = torch.as_tensor(np.asarray(noise, np.float32).reshape(self.num_envs, self.act_dim)[rows])
+            noise = noise.to(self.device)
             with torch.no_grad(), self.autocast():
                 if self.cached:  # one query token per block over the kept keys and values
                     every = len(rows) == self.num_envs

@@ -188,7 +188,8 @@ def test_report_is_rebuilt_from_results_alone(trained, tmp_path):
     assert p.wait(timeout=600) == 0
     assert run(Recipe.load("smoke"), out, ["report"], progress=False) == 0
     text = (out / "report.md").read_text()
-    for needle in ("| point-goal | test |", "| linear-lqr | train |", "context gain", "own − empty", "online_test.png",
+    for needle in ("| point-goal | test |", "| linear-lqr | train |", "Context gain per held-out task", "own − empty",
+                   "gain vs other", "online_test.png",
                    "domains_test.png"):
         assert needle in text
     assert "Training loss by context size" in text  # from the training log's per-group context curve

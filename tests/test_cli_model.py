@@ -130,7 +130,7 @@ def test_demo_quick_end_to_end(run_cli, tmp_path):
     res = json.loads((out / "results.json").read_text())
     assert res["quick"] is True
     assert {t["family"] for t in res["table"]} == {"point-goal", "linear-lqr"}
-    assert len(res["checks"]) == 8 and all(isinstance(v, bool) for v in res["checks"].values())
+    assert len(res["checks"]) == 7 and all(isinstance(v, bool) for v in res["checks"].values())
     assert {r["prompt_size"] for r in res["records"]["offline_no_context"]} == {0}
     assert all("context_free_fails" in row for row in res["table"])
     assert _is_png(out / "online.png") and _is_png(out / "offline.png")

@@ -78,6 +78,7 @@ def online_curves(checkpoint: str | Path, train: Sequence[str], test: Sequence[s
                   data: str | None = None, workers: int = 1, seed0: int = 0,
                   plugins: tuple[str, ...] = ()) -> dict[str, Any]:
     """Online curves on both splits, and the training tasks offline with a full prompt beside them."""
+    train = [t for t in train if t not in set(test)]  # a task named in both is analysed once, as held out
     jobs = [EvalJob(t, "online", episodes, seeds, label="online") for t in list(train) + list(test)]
     jobs += [EvalJob(t, "offline", 2, seeds, context_len, source, label="own") for t in train]
     run_jobs(checkpoint, jobs, out / "jobs", workers=workers, data=data, seed0=seed0, plugins=plugins)

@@ -97,10 +97,7 @@ def run_batch(agent, tasks: Sequence[Task], episodes: int, seeds: int, prompts: 
     n = len(pairs)
     try:
         noise_seeds = [seed0 * 7919 + i for _ in tasks for i in range(seeds)]
-        if len(tasks) == 1:
-            agent.reset(tasks[0].name, prompt=prompts[0] if prompts else None, num_envs=seeds, seeds=noise_seeds)
-        else:
-            agent.reset([t.name for t in tasks], prompt=prompts, num_envs=seeds, seeds=noise_seeds)
+        agent.reset([t.name for t in tasks], prompt=prompts, num_envs=seeds, seeds=noise_seeds)
         obs = envs.reset()
         returns = np.zeros((n, episodes))
         ep = np.zeros(n, int)

@@ -16,6 +16,14 @@ from ..errors import FlowDPTError, UnknownTaskError
 from ..training.checkpoint import load_checkpoint
 
 
+def _unknown(kind: str, name: str, known: list[str]) -> UnknownTaskError:
+    """The error for a task or group name the checkpoint lacks, with the closest names it has."""
+    close = difflib.get_close_matches(name, known, n=3, cutoff=0.4)
+    return UnknownTaskError(f"{kind} {name!r} is not in this checkpoint"
+                            + (f"; did you mean {', '.join(map(repr, close))}?" if close else
+                               f" (it knows {len(known)} {kind}s, e.g. {', '.join(known[:3])})"))
+
+
 class Agent:
     def __init__(self, model, config: dict[str, Any], metadata: dict[str, dict[str, Any]],
                  device: torch.device, seed: int = 0, steps: int | None = None):
@@ -51,11 +59,7 @@ class Agent:
             raise ValueError(f"task {task_name!r} is already in this checkpoint")
         members = [m for m in self.metadata.values() if m["group_name"] == group]
         if not members:
-            known = sorted({m["group_name"] for m in self.metadata.values()})
-            close = difflib.get_close_matches(group, known, n=3, cutoff=0.4)
-            raise UnknownTaskError(f"group {group!r} is not in this checkpoint"
-                                   + (f"; did you mean {', '.join(map(repr, close))}?" if close else
-                                      f" (it has {len(known)} groups, e.g. {', '.join(known[:3])})"))
+            raise _unknown("group", group, sorted({m["group_name"] for m in self.metadata.values()}))
         obs_dim = int(members[0]["observation_shape"]["proprio"][0])
         if obs_mean is None or obs_std is None:
             from ..data.catalog import pooled_stats
@@ -90,10 +94,7 @@ class Agent:
             raise ValueError("reset needs at least one task")
         for name in names:
             if name not in self.metadata:
-                close = difflib.get_close_matches(name, self.tasks, n=3, cutoff=0.4)
-                raise UnknownTaskError(f"task {name!r} is not in this checkpoint"
-                                       + (f"; did you mean {', '.join(map(repr, close))}?" if close else
-                                          f" (it knows {len(self.tasks)} tasks, e.g. {', '.join(self.tasks[:3])})"))
+                raise _unknown("task", name, self.tasks)
         metas = [self.metadata[n] for n in names]
         groups = sorted({m["group_name"] for m in metas})
         if len(groups) > 1:

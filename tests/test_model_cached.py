@@ -83,6 +83,32 @@ def test_training_loss_at_every_sampled_prefix_and_backward():
     assert all(p.grad is not None for p in m.parameters())  # both groups are in the batch
 
 
+def test_distinct_query_states_per_copy():
+    """Each copy's own query state and target reach its loss; one state repeated over the copies is the
+    single-query loss, noise for noise; a batch whose copy count is not the model's is refused."""
+    m = make().train()
+    torch.manual_seed(1)
+    b = batch("ga", 3, L, 6)
+    n = len(m.prefixes(L))
+    qs, ts = torch.randn(3, n, 3), torch.randn(3, n, 2)
+    multi = GroupBatch("ga", b.tasks, qs, b.context_observations, b.context_actions, b.context_rewards, ts)
+    torch.manual_seed(2)
+    got = m([multi])["per_position"][:, m.prefixes(L)]
+    rep = GroupBatch("ga", b.tasks, qs[:, :1].expand(-1, n, -1), b.context_observations, b.context_actions,
+                     b.context_rewards, ts[:, :1].expand(-1, n, -1))
+    single = GroupBatch("ga", b.tasks, qs[:, 0], b.context_observations, b.context_actions, b.context_rewards,
+                        ts[:, 0])
+    torch.manual_seed(2)
+    a = m([rep])["per_position"]
+    torch.manual_seed(2)
+    torch.testing.assert_close(a, m([single])["per_position"], equal_nan=True)
+    assert not torch.allclose(got, a[:, m.prefixes(L)])  # the states differ, so the losses do
+    wrong = GroupBatch("ga", b.tasks, qs[:, :2], b.context_observations, b.context_actions, b.context_rewards,
+                       ts[:, :2])
+    with pytest.raises(ValueError, match="2 query states per sequence, the model 5 copies"):
+        m([wrong])
+
+
 @pytest.mark.parametrize("group", ["ga", "gb.v1"])
 def test_cached_decoding_equals_recomputing_offline(group):
     m = make()

@@ -282,6 +282,34 @@ def test_independent_query(handmade, ds_all, share):
         assert all(np.array_equal(a[k], b[k]) for k in a if k not in ("task", "group"))
 
 
+def test_several_query_states_per_sample(handmade, ds_all):
+    """queries=m: m query states, each a stored transition labelled with the demonstrator's action at that step
+    and never in the context; the window is the single-query sampler's (its order differs: the shuffle comes
+    after the query draws)."""
+    m = 6
+    ds = DPTDataset(handmade.root, context_len=L, split=None, samples_per_epoch=600, seed=7, preload=True,
+                    independent_query=0.5, queries=m)
+    one = DPTDataset(handmade.root, context_len=L, split=None, samples_per_epoch=600, seed=7, preload=True,
+                     independent_query=0.5)
+    stats = {n: task_stats(h) for n, h in handmade.tasks.items()}
+    distinct = []
+    for i in range(40):
+        it = ds[i]
+        ht = handmade.tasks[it["task"]]
+        assert it["query_observation"].shape == (m, ht.obs_dim) and it["target_action"].shape == (m, ht.act_dim)
+        qs = set()
+        for j in range(m):
+            _, qg, _ = trace(handmade, {**it, "query_observation": it["query_observation"][j],
+                                        "target_action": it["target_action"][j]}, *stats[it["task"]])
+            qs.add(qg)
+        distinct.append(len(qs))
+        rows = lambda x: sorted(map(tuple, x["context_observations"].tolist()))  # noqa: E731
+        assert rows(it) == rows(one[i])
+    assert np.mean(distinct) > 2.5, distinct  # about half the copies leave the window's end, each anew
+    with pytest.raises(ValueError, match="queries must be >= 1"):
+        DPTDataset(handmade.root, context_len=L, split=None, queries=0)
+
+
 def test_bad_selection_and_weights(handmade):
     with pytest.raises(DatasetError, match="nope/\\*"):
         DPTDataset(handmade.root, context_len=L, tasks="nope/*")

@@ -306,3 +306,18 @@ def test_context_curve_pools_positions_per_group():
     assert out["b"] == {k: 5.0 for k in out["b"]}
     assert context_gain(out["a"]) == pytest.approx(-12.0) and context_gain(out["b"]) == 0.0
     assert c.flush() == {}  # a flush starts a new interval
+
+
+def test_distinct_queries_train_the_cached_layout_and_are_refused_by_the_paper_one(collected, tmp_path):
+    """data.distinct_queries feeds the cached model one query state per copy; the paper layout has one query
+    slot, so asking for it there is an error that names both settings."""
+    cfg = tiny_train_config(collected.root, tmp_path / "multi", steps=3, save_every=0,
+                            data={"distinct_queries": True, "independent_query": 0.5})
+    cfg.model.layout, cfg.model.cached_queries = "cached", 4
+    tr = Trainer(cfg, progress=False)
+    item = tr.dataset[0]
+    assert item["query_observation"].ndim == 2 and item["query_observation"].shape[0] == 4
+    tr.train()
+    paper = tiny_train_config(collected.root, tmp_path / "paper", steps=3, data={"distinct_queries": True})
+    with pytest.raises(ValueError, match="distinct_queries needs model.layout: cached"):
+        Trainer(paper, progress=False)

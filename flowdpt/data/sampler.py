@@ -151,18 +151,25 @@ class DPTDataset(Dataset):
     than the window's last one (DPT's independent query state, Lee et al. 2023). The window's end is what online
     inference sees; a query far from its context is what a fixed offline prompt sees, and the model cannot
     answer it by copying a neighbouring step, only by reading what task the context shows.
+    ``queries``: query states per sample (the cached layout's query copies). With more than one, the query and
+    the target are (queries, dim): copy 0 is drawn as above, each further copy anew by the same rule, so one
+    window supervises that many states instead of one. The paper layout has a single query slot.
     """
 
     def __init__(self, root: str | Path, context_len: int = 256, tasks: str | Sequence[str] | None = None, *,
                  split: str | None = "train", weights: str | Mapping[str, float] = "volume",
                  obs_norm: str = "task", samples_per_epoch: int | None = None, seed: int = 0,
                  preload: bool | None = None, use_cache: bool = True, permute: bool = True,
-                 domain_share: Mapping[str, float] | None = None, independent_query: float = 0.0):
+                 domain_share: Mapping[str, float] | None = None, independent_query: float = 0.0,
+                 queries: int = 1):
         if context_len < 1:
             raise ValueError(f"context_len must be >= 1, got {context_len}")
         if not 0.0 <= independent_query <= 1.0:
             raise ValueError(f"independent_query is a share of samples in [0, 1], got {independent_query}")
         self.independent_query = float(independent_query)
+        if int(queries) < 1:
+            raise ValueError(f"queries must be >= 1, got {queries}")
+        self.queries = int(queries)
         if obs_norm not in ("task", "group", "none"):
             raise ValueError(f"obs_norm must be 'task', 'group' or 'none', got {obs_norm!r}")
         self.root, self.context_len, self.seed, self.permute = Path(root), int(context_len), int(seed), permute
@@ -251,10 +258,16 @@ class DPTDataset(Dataset):
         rew = reader.read(REW_KEY, ranges).reshape(-1)
         q = int(ranges[-1, 1]) - 1  # the query: last gathered transition
         query = obs[-1]
-        if self.independent_query and rng.random() < self.independent_query:
-            q = self._outside(ranges, fi.length, rng, default=q)
-            query = reader.read(OBS_KEY, np.array([[q, q + 1]]))[0]
-        target = reader.read("demo", np.array([[q, q + 1]]))[0]
+        if self.queries == 1:
+            if self.independent_query and rng.random() < self.independent_query:
+                q = self._outside(ranges, fi.length, rng, default=q)
+                query = reader.read(OBS_KEY, np.array([[q, q + 1]]))[0]
+            target = reader.read("demo", np.array([[q, q + 1]]))[0]
+        else:
+            draw = rng.random(self.queries) < self.independent_query
+            qs = np.array([self._outside(ranges, fi.length, rng, default=q) if d else q for d in draw])
+            rows = np.stack([qs, qs + 1], axis=1)
+            query, target = reader.read(OBS_KEY, rows), reader.read("demo", rows)
         mean, std = self.norm[t.name]
         obs = (obs - mean) / std
         query = (query - mean) / std
@@ -287,11 +300,11 @@ class GroupBatch:
 
     group: str
     tasks: list[str]
-    query_observation: torch.Tensor     # (B, obs_dim)
+    query_observation: torch.Tensor     # (B, obs_dim), or (B, queries, obs_dim) with several query copies
     context_observations: torch.Tensor  # (B, L, obs_dim)
     context_actions: torch.Tensor       # (B, L, act_dim)
     context_rewards: torch.Tensor       # (B, L)
-    target_action: torch.Tensor         # (B, act_dim)
+    target_action: torch.Tensor         # (B, act_dim), or (B, queries, act_dim)
 
     def to(self, device, non_blocking: bool = False) -> "GroupBatch":
         mv = lambda x: x.to(device, non_blocking=non_blocking)  # noqa: E731

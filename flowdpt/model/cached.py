@@ -87,6 +87,11 @@ class ContextCache:
 
 
 # ------------------------------------------------------------------------------------------------ model
+def prefix_sizes(copies: int, L: int) -> torch.Tensor:
+    """Context sizes k_j seen by the training query copies: evenly spaced over 0..L, ends included."""
+    return torch.linspace(0, L, max(2, min(copies, L + 1))).round().long().unique()
+
+
 class CachedFlowDPT(GroupedModel):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -96,9 +101,7 @@ class CachedFlowDPT(GroupedModel):
         self.head = Head(cfg)
 
     def prefixes(self, L: int) -> torch.Tensor:
-        """Context sizes k_j seen by the training query copies: evenly spaced over 0..L, ends included."""
-        m = max(2, min(self.cfg.cached_queries, L + 1))
-        return torch.linspace(0, L, m).round().long().unique()
+        return prefix_sizes(self.cfg.cached_queries, L)
 
     def _run(self, ctx: torch.Tensor, q: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
         """Queries (B, m, d) through every block over BOS + context tokens ctx (B, n, d): hidden (B, m, d)."""
@@ -119,12 +122,17 @@ class CachedFlowDPT(GroupedModel):
         # each group's rows through its own encoders, then the blocks once over the whole batch
         ctx = torch.cat([self.encoder.context(g.group, g.context_observations, g.context_actions,
                                               g.context_rewards) for g in batch], dim=0)
-        q = torch.cat([self.encoder.query(g.group, g.query_observation) for g in batch], dim=0)
-        h = self._run(ctx, q.unsqueeze(1).expand(-1, len(ks), -1), visible)
+        # one query for every copy, or (data.distinct_queries) a query state of its own per copy
+        q = torch.cat([self.encoder.query(g.group, g.query_observation.flatten(0, -2)).view(
+            *g.query_observation.shape[:-1], -1) for g in batch], dim=0)
+        if q.dim() == 3 and q.shape[1] != len(ks):
+            raise ValueError(f"the batch has {q.shape[1]} query states per sequence, the model {len(ks)} copies")
+        h = self._run(ctx, q if q.dim() == 3 else q.unsqueeze(1).expand(-1, len(ks), -1), visible)
         losses, start = [], 0
         for g in batch:
             n = g.query_observation.shape[0]
-            target = g.target_action.to(h.dtype).unsqueeze(1).expand(-1, len(ks), -1)
+            target = g.target_action.to(h.dtype)
+            target = target if target.dim() == 3 else target.unsqueeze(1).expand(-1, len(ks), -1)
             losses.append(self.head[g.group].loss(h[start:start + n], target))  # (n, m)
             start += n
         per_copy = torch.cat(losses, dim=0)

@@ -27,6 +27,7 @@ from ..data.catalog import metadata_for_checkpoint
 from ..data.sampler import DPTBatchSampler, DPTDataset, collate_groups
 from ..locks import exclusive
 from ..model import build_model
+from ..model.cached import prefix_sizes
 from .checkpoint import STATE_FILE, load_training_state, prune_checkpoints, resolve_checkpoint, save_checkpoint
 from .config import TrainConfig
 from .context_curve import ContextCurve
@@ -113,10 +114,14 @@ class Trainer:
         _seed_all(cfg.seed * 1000 + self.rank)
 
         d = cfg.data
+        if d.distinct_queries and cfg.model.layout != "cached":
+            raise ValueError(f"data.distinct_queries needs model.layout: cached (the {cfg.model.layout!r} layout "
+                             f"has one query slot per sequence)")
+        queries = len(prefix_sizes(cfg.model.cached_queries, cfg.model.context_len)) if d.distinct_queries else 1
         self.dataset = DPTDataset(d.root, cfg.model.context_len, d.tasks, split="train", weights=d.weights,
                                   obs_norm=d.obs_norm, samples_per_epoch=d.samples_per_epoch, seed=cfg.seed,
                                   preload=d.preload, domain_share=d.domain_share,
-                                  independent_query=d.independent_query)
+                                  independent_query=d.independent_query, queries=queries)
         self.metadata = metadata_for_checkpoint(self.dataset.all_tasks, d.obs_norm)
         groups = {t.group: [t.obs_dim, t.action_dim] for t in self.dataset.all_tasks}
         if cfg.model.groups and cfg.model.groups != groups:

@@ -21,16 +21,20 @@ suites:
              eval_steps_per_s: 70}
 collect: {workers: 2}
 train:
-  model: {n_layers: 4, n_heads: 4, d_model: 128, d_ff: 512, obs_emb: 63, act_emb: 63, rew_emb: 2, context_len: 128}
-  # Equal domain shares, tilted towards the domains the first run left furthest from their demonstrators;
-  # half the queries drawn anywhere in the task's history so that a fixed offline prompt is not out of
-  # distribution (docs/REPRODUCE.md, "levers").
-  data: {weights: domain, obs_norm: group, independent_query: 0.5,
-         domain_share: {controlgym: 0.5, sinergym: 0.5, industrial_benchmark: 0.75, metadrive: 1.25,
-                        citylearn: 1.25, metaworld: 1.5, mujoco: 1.5}}
+  # The cached-context layout with a query state per query copy: 32 (state, demonstrator action) pairs
+  # supervised per window instead of one, for about the cost of the paper layout's step. One pair per window
+  # left MuJoCo and Meta-World with a few thousand labelled states per group in the first two runs
+  # (docs/REPRODUCE.md, "levers").
+  model: {n_layers: 4, n_heads: 4, d_model: 128, d_ff: 512, obs_emb: 63, act_emb: 63, rew_emb: 2, context_len: 128,
+          layout: cached, cached_queries: 32}
+  # Equal domain shares, tilted towards the domains furthest from their demonstrators; half the queries
+  # drawn anywhere in the task's history so that a fixed offline prompt is not out of distribution.
+  data: {weights: domain, obs_norm: group, independent_query: 0.5, distinct_queries: true,
+         domain_share: {controlgym: 0.75, sinergym: 0.5, industrial_benchmark: 0.75, metadrive: 1.0,
+                        citylearn: 1.5, metaworld: 1.5, mujoco: 1.5}}
   optim: {lr: 1.5e-3, weight_decay: 0.01, warmup_ratio: 0.05, min_lr_ratio: 0.05}
   batch_size: 32
-  steps: 7000
+  steps: 5500
   save_every: 500
   log_every: 50
 eval: {workers: 2}

@@ -1,4 +1,4 @@
-"""The ``flowdpt`` command line: tasks, collect, data, model, train, eval, demo, bench."""
+"""The ``flowdpt`` command line: tasks, collect, data, model, train, eval, analyze, ablate, demo, bench."""
 from __future__ import annotations
 
 import argparse
@@ -202,6 +202,22 @@ def _add_model_commands(sub) -> None:
     r.add_argument("--shard", help="K/N: evaluate only the K-th of N slices of the jobs (a SLURM array)")
     r.add_argument("--no-progress", action="store_true")
     r.set_defaults(fn=cmd_reproduce)
+
+    ab = sub.add_parser("ablate", help="ablations as one command: train the variants alike, evaluate, report")
+    ab.add_argument("what", choices=["head"], help="head: the flow head against the Gaussian head")
+    ab.add_argument("--family", default="detour", help="the task family (default: detour, the multimodal one)")
+    ab.add_argument("--out", required=True, help="the ablation directory (data/, flow/, gaussian/, eval/, "
+                                                 "ablation.json, ablation.md, PNGs)")
+    ab.add_argument("--steps", type=int, help="training steps of each head (default: the ablation's budget)")
+    ab.add_argument("--seed", type=int, default=0)
+    ab.add_argument("--config", help="a TrainConfig YAML or shipped name used for both heads (default: the "
+                                     "ablation's small model)")
+    ab.add_argument("--stage", action="append", choices=["collect", "train", "evaluate", "belief", "report"],
+                    help="run only this stage (repeatable; default: all; `report` alone rebuilds the report "
+                         "from ablation.json)")
+    ab.add_argument("--workers", type=int, default=1, help="evaluation processes")
+    ab.add_argument("--no-progress", action="store_true")
+    ab.set_defaults(fn=cmd_ablate)
 
     d = sub.add_parser("demo", help="the end-to-end demo: collect, train tiny, evaluate held-out tasks")
     d.add_argument("--out", default="runs/demo")
@@ -426,6 +442,20 @@ def cmd_reproduce(a) -> int:
 def cmd_demo(a) -> int:
     from .demo import run_demo
     return run_demo(a.out, quick=a.quick, steps=a.steps, seed=a.seed, layout=a.layout)
+
+
+def cmd_ablate(a) -> int:
+    from pathlib import Path
+    from .ablation import run_head_ablation
+    res = run_head_ablation(a.family, a.out, steps=a.steps, seed=a.seed, config=a.config, stages=a.stage,
+                            workers=a.workers, progress=not a.no_progress)
+    acc = res.get("acceptance")
+    if acc:
+        print(f"prompted IQM: flow {acc['flow_iqm']:.3f}, gaussian {acc['gaussian_iqm']:.3f}, difference "
+              f"{acc['difference']:+.3f} (margin {acc['margin']:+.2f}: {'passed' if acc['passed'] else 'not met'})")
+    if (Path(a.out) / "ablation.md").exists():
+        print(f"report: {Path(a.out) / 'ablation.md'}")
+    return 0
 
 
 def cmd_bench(a) -> int:

@@ -1,4 +1,4 @@
 """Demonstrators: controllers that know the task (goal, true dynamics) and act well in it."""
-from .analytic import GoalSeeker, LQRController, lqr_gain
+from .analytic import DetourSeeker, GoalSeeker, LQRController, lqr_gain, segment_hits_disk
 
-__all__ = ["GoalSeeker", "LQRController", "lqr_gain"]
+__all__ = ["DetourSeeker", "GoalSeeker", "LQRController", "lqr_gain", "segment_hits_disk"]

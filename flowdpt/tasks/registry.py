@@ -16,7 +16,7 @@ from .base import DemonstratorFactory, EnvFactory, Task
 
 # Modules that register families when imported. They must stay cheap to import: a suite's own package is
 # imported only when one of its environments is made.
-BUILTIN_FAMILY_MODULES = ["flowdpt.tasks.point_goal", "flowdpt.tasks.linear_lqr"]
+BUILTIN_FAMILY_MODULES = ["flowdpt.tasks.point_goal", "flowdpt.tasks.linear_lqr", "flowdpt.tasks.detour"]
 # Suite adapters, imported when present (each registers with replace=True over the authors' metadata rows).
 DOMAIN_MODULES = ["flowdpt.tasks.domains.metaworld", "flowdpt.tasks.domains.controlgym",
                   "flowdpt.tasks.domains.citylearn", "flowdpt.tasks.domains.industrial_benchmark",

@@ -1,0 +1,126 @@
+"""``detour``: a 2-D point mass must go round an obstacle to a hidden goal: the multimodal built-in family.
+
+Every episode starts at the centre of the arena. The goal lies on a ring, in a direction that differs per task
+and is hidden from the agent; a round obstacle sits right in front of the start, on the line to the goal. The
+demonstrator goes round it on the left or on the right, two mirror-image detours of the same length: on the
+axis (within ``AXIS_BAND`` of the start-goal line, in front of the obstacle) it forks at ``FORK_DEG`` either side
+of the obstacle's direction, the side a coin tossed per episode; off the axis it keeps to the side it is on,
+on the tangent of the obstacle grown by ``CLEARANCE``, then straight to the goal. So at the start state the
+demonstrator's action has two modes, ``2 * FORK_DEG`` apart, and their mean points into the obstacle: a
+unimodal head that averages them (a Gaussian fitted by likelihood puts its mean there and spreads over both)
+walks into it, unless its noise happens to land it far enough to one side. Hitting the obstacle
+ends the episode, forfeiting the reward still to come. Once the agent has stepped to one side its own state
+says which detour it is on, and the demonstrator's action is unimodal again: the multimodality is at the
+decision state, which is why the obstacle is close to the start (a first step that does not commit hits it).
+
+- Observation: the position (x, y) in [-1, 1]^2; the goal and the obstacle are not observed, so the prompt
+  (where the demonstrator's paths go and where the reward is) is what tells a task from another.
+- Action: a displacement in [-1, 1]^2, its norm clipped to 1, times ``STEP_SIZE``.
+- Reward: ``max(0, 1 - distance to goal / RING_RADIUS)`` after each step (0 at the start, 1 on the goal);
+  an episode ends after ``EPISODE_LENGTH`` steps, or at once on a step whose segment touches the obstacle.
+- Tasks: goal directions on a regular grid of ``N_TRAIN`` angles for training; held-out directions lie
+  half-way between two training ones (like ``point-goal``), ``N_TEST`` of them spread round the ring.
+"""
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+
+from ..demonstrators import DetourSeeker, segment_hits_disk
+from .base import Task
+from .registry import _register
+
+RING_RADIUS = 0.75      # goal distance from the start
+OBSTACLE_RADIUS = 0.2
+OBSTACLE_GAP = 0.07     # start to obstacle edge: less than the forward part of the mean of the two fork actions
+CLEARANCE = 0.08        # the demonstrator's margin round the obstacle once it has forked
+STEP_SIZE = 0.2
+FORK_DEG = 60.0         # the fork actions' angle either side of the direction to the obstacle
+AXIS_BAND = 0.05        # |lateral offset| from the start-goal axis within which the demonstrator tosses its coin
+EPISODE_LENGTH = 16
+N_TRAIN, N_TEST = 32, 8
+START = (0.0, 0.0)
+
+
+class DetourEnv(gym.Env):
+    """Point mass in [-1, 1]^2 from ``START``; goal and obstacle hidden; touching the obstacle terminates."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, goal, obstacle, *, obstacle_radius: float = OBSTACLE_RADIUS, step_size: float = STEP_SIZE,
+                 episode_length: int = EPISODE_LENGTH, seed: int | None = None):
+        self.goal = np.asarray(goal, np.float64)
+        self.obstacle = np.asarray(obstacle, np.float64)
+        self.start = np.asarray(START, np.float64)
+        self.obstacle_radius, self.step_size, self.episode_length = obstacle_radius, step_size, episode_length
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self._np_random, _ = gym.utils.seeding.np_random(seed)
+        self.pos = self.start.copy()
+        self.t = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)  # the start is fixed; the seed drives the demonstrator's coin (DetourSeeker)
+        self.pos = self.start.copy()
+        self.t = 0
+        return self.pos.astype(np.float32), {}
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, np.float64).reshape(2), -1.0, 1.0)
+        a = a / max(1.0, float(np.linalg.norm(a)))
+        new = np.clip(self.pos + self.step_size * a, -1.0, 1.0)
+        self.t += 1
+        crashed = segment_hits_disk(self.pos, new, self.obstacle, self.obstacle_radius)
+        if not crashed:
+            self.pos = new
+        dist = float(np.linalg.norm(self.pos - self.goal))
+        reward = 0.0 if crashed else max(0.0, 1.0 - dist / RING_RADIUS)
+        info = {"distance": dist, "crashed": crashed}
+        return self.pos.astype(np.float32), reward, crashed, self.t >= self.episode_length, info
+
+
+def geometry(angle_deg: float) -> tuple[list[float], list[float]]:
+    """Goal and obstacle centre of the task whose goal lies at ``angle_deg`` on the ring."""
+    u = np.array([math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))])
+    start = np.asarray(START)
+    goal = start + RING_RADIUS * u
+    obstacle = start + (OBSTACLE_RADIUS + OBSTACLE_GAP) * u
+    return goal.tolist(), obstacle.tolist()
+
+
+def goal_angles() -> tuple[list[float], list[float]]:
+    """Training angles on a regular grid; held-out angles half-way between two of them, spread round the ring."""
+    train = [360.0 * k / N_TRAIN for k in range(N_TRAIN)]
+    test = [360.0 * (k + 0.5) / N_TRAIN for k in range(0, N_TRAIN, N_TRAIN // N_TEST)]
+    return train, test
+
+
+def _make_env(task: Task, seed: int | None) -> gym.Env:
+    p = task.params
+    return DetourEnv(p["goal"], p["obstacle"], obstacle_radius=p["obstacle_radius"], step_size=p["step_size"],
+                     episode_length=task.episode_length, seed=seed)
+
+
+def _make_demonstrator(task: Task, env: gym.Env) -> DetourSeeker:
+    base = env.unwrapped
+    return DetourSeeker(base.goal, base.obstacle, base.obstacle_radius + CLEARANCE, base.step_size,
+                        axis_band=AXIS_BAND, fork_angle=math.radians(FORK_DEG), rng_fn=lambda: base.np_random)
+
+
+def _tasks() -> list[Task]:
+    train, test = goal_angles()
+    out = []
+    for split, angles in (("train", train), ("test", test)):
+        for deg in angles:
+            goal, obstacle = geometry(deg)
+            out.append(Task(
+                name=f"detour/angle-{deg:05.1f}", domain="detour", group="detour", split=split,
+                obs_dim=2, action_dim=2, episode_length=EPISODE_LENGTH, reward_scale=1.0, episode_sparsity=1.0,
+                params={"goal": goal, "obstacle": obstacle, "angle_deg": deg, "obstacle_radius": OBSTACLE_RADIUS,
+                        "step_size": STEP_SIZE}))
+    return out
+
+
+_register("detour", _tasks(), _make_env, _make_demonstrator)

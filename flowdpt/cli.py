@@ -225,7 +225,8 @@ def _add_model_commands(sub) -> None:
     d.add_argument("--steps", type=int, help="training steps (default: the demo's budget)")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--layout", choices=["paper", "cached"], default="paper",
-                   help="the model layout (cached: the context's keys and values are kept between actions)")
+                   help="the model layout (cached: the context's keys and values are kept between actions, "
+                        "and each training query copy has a query state of its own)")
     d.set_defaults(fn=cmd_demo)
 
     dm = sub.add_parser("demonstrators", help="trained demonstrators").add_subparsers(dest="sub", required=True)

@@ -36,6 +36,7 @@ def demo_config(out: Path, quick: bool, steps: int | None, seed: int,
     collect_cfg = CollectConfig(episodes=60 if quick else 200, seed=seed)
     train_cfg = TrainConfig.from_yaml("tiny")
     train_cfg.model.layout = layout
+    train_cfg.data.distinct_queries = layout == "cached"  # what the cached layout's query copies allow
     train_cfg.steps = steps or (150 if quick else train_cfg.steps)
     train_cfg.data.root, train_cfg.out_dir, train_cfg.seed = str(out / "data"), str(out / "run"), seed
     train_cfg.save_every, train_cfg.log_every = max(train_cfg.steps // 5, 1), 50

@@ -174,9 +174,53 @@ def eval_throughput(checkpoint: str, tasks: str = "all", max_tasks: int = 16, se
     return out
 
 
+def checkpoint_action(checkpoint: str, device: torch.device, context: int | None = None,
+                      reps: int = 1) -> dict[str, Any]:
+    """Load a checkpoint as the Agent does (memory-mapped weights) and time one online action with a full
+    context of ``context`` transitions (default: the model's): peak resident memory of the load against the
+    weights' fp32 size, and seconds per act + observe."""
+    import resource
+    from .inference import Agent
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    t = time.perf_counter()
+    agent = Agent.load(checkpoint, device=str(device))
+    load_s = time.perf_counter() - t
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    weights = sum(p.numel() * 4 for p in agent.model.parameters())
+    if context:
+        agent.context_len = int(context)
+    task = agent.tasks[0]
+    agent.reset(task)
+    rng = np.random.default_rng(0)
+    L = agent.context_len
+    agent.ctx_obs[:] = rng.normal(size=agent.ctx_obs.shape)
+    agent.ctx_act[:] = rng.normal(size=agent.ctx_act.shape)
+    agent.ctx_rew[:] = rng.normal(size=agent.ctx_rew.shape)
+    agent.ctx_len[:] = L  # a full context: each act sees L transitions, each observe drops the oldest
+
+    def step():
+        agent.act(rng.normal(size=agent.obs_dim).astype(np.float32))
+        agent.observe([0.0])
+    seconds = _timed(step, reps, device, warmup=0)
+    return {"checkpoint": str(checkpoint), "task": task, "context": L, "params": weights // 4,
+            "weights_fp32_bytes": weights, "load_s": load_s, "peak_rss_before_load_bytes": rss0,
+            "peak_rss_after_load_bytes": rss, "rss_over_weights": rss / weights, "online_action_s": seconds,
+            "peak_rss_after_action_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}
+
+
 def run_bench(quick: bool = False, device: str = "auto", json_path: str | None = None,
-              eval_checkpoint: str | None = None, eval_tasks: str = "all", layouts: bool = False) -> int:
+              eval_checkpoint: str | None = None, eval_tasks: str = "all", layouts: bool = False,
+              action_checkpoint: str | None = None, context: int | None = None) -> int:
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else torch.device(device)
+    if action_checkpoint:  # one online action of a saved checkpoint (e.g. the paper preset) and its load's memory
+        r = checkpoint_action(action_checkpoint, dev, context)
+        gib = 2 ** 30
+        print(f"{r['checkpoint']} on {dev}: {r['params']:,} parameters ({r['weights_fp32_bytes'] / gib:.2f} GiB fp32)")
+        print(f"  load {r['load_s']:.1f} s, peak RSS after load {r['peak_rss_after_load_bytes'] / gib:.2f} GiB "
+              f"= {r['rss_over_weights']:.2f}x the weights (before: {r['peak_rss_before_load_bytes'] / gib:.2f} GiB)")
+        print(f"  one online action at context {r['context']}: {r['online_action_s']:.2f} s (task {r['task']})")
+        _write_json(json_path, {"device": str(dev), "action": r})
+        return 0
     if eval_checkpoint:  # only the evaluation figure: it needs a trained checkpoint and real environments
         r = eval_throughput(eval_checkpoint, eval_tasks, device=str(dev))
         print(f"evaluation in real environments on {dev}, group {r['group']}: {r['tasks']} tasks x {r['seeds']} "
@@ -185,9 +229,7 @@ def run_bench(quick: bool = False, device: str = "auto", json_path: str | None =
             print(f"  {k:20s} {r[k]['actions']:>8d} actions in {r[k]['seconds']:7.1f} s = "
                   f"{r[k]['actions_per_s']:8.1f} actions/s")
         print(f"  speed-up {r['speedup']:.1f}x; largest return difference {r['max_abs_return_diff']:.2g}")
-        if json_path:
-            with open(json_path, "w") as f:
-                json.dump({"device": str(dev), "eval": r}, f, indent=1)
+        _write_json(json_path, {"device": str(dev), "eval": r})
         return 0
     if layouts:  # only the two layouts' per-action cost
         return _bench_layouts(dev, quick, json_path)
@@ -219,10 +261,14 @@ def run_bench(quick: bool = False, device: str = "auto", json_path: str | None =
             out["inference"].append({"context": ctx, "envs": envs, "actions_per_s": fast,
                                      "reference_actions_per_s": ref, "speedup": fast / ref})
             print(f"{ctx:>7d} {envs:>4d} {fast:>14.1f} {ref:>15.2f} {fast / ref:>8.1f}x")
-    if json_path:
-        with open(json_path, "w") as f:
-            json.dump(out, f, indent=1)
+    _write_json(json_path, out)
     return 0
+
+
+def _write_json(path: str | None, obj: dict[str, Any]) -> None:
+    if path:
+        with open(path, "w") as f:
+            json.dump(obj, f, indent=1)
 
 
 def _bench_layouts(dev: torch.device, quick: bool, json_path: str | None) -> int:
@@ -243,7 +289,5 @@ def _bench_layouts(dev: torch.device, quick: bool, json_path: str | None) -> int
     out["flops_paper_preset_4096"] = f
     print(f"\nFLOPs per action, paper preset, context 4096 (counted): paper layout {f['paper'] / 1e12:.3f} TFLOP, "
           f"cached layout {f['cached'] / 1e9:.2f} GFLOP ({f['paper'] / f['cached']:.0f}x fewer)")
-    if json_path:
-        with open(json_path, "w") as fh:
-            json.dump(out, fh, indent=1)
+    _write_json(json_path, out)
     return 0

@@ -1,4 +1,4 @@
-"""The ``flowdpt`` command line: tasks, collect, data, model, train, eval, analyze, ablate, demo, bench."""
+"""The ``flowdpt`` command line: tasks, collect, data, model, train, eval, analyze, ablate, demo, bench, convert."""
 from __future__ import annotations
 
 import argparse
@@ -250,7 +250,22 @@ def _add_model_commands(sub) -> None:
     bn.add_argument("--eval-tasks", default="all", help="with --eval: task globs, or train / test / all")
     bn.add_argument("--layouts", action="store_true", help="instead: per-action latency and FLOPs of the paper "
                                                          "and the cached-context layouts")
+    bn.add_argument("--action", metavar="CKPT", help="instead: load this checkpoint (peak RSS against its weights) "
+                                                     "and time one online action with a full context")
+    bn.add_argument("--context", type=int, help="with --action: the context length (default: the checkpoint's)")
     bn.set_defaults(fn=cmd_bench)
+
+    cv = sub.add_parser("convert", help="convert checkpoints to and from the authors' release").add_subparsers(
+        dest="sub", required=True)
+    cf = cv.add_parser("from-authors", help="the authors' checkpoint dir (model.pth, config.json, metadata.json) "
+                                            "-> a flowdpt checkpoint")
+    cf.add_argument("dir")
+    cf.add_argument("--out", required=True, help="the flowdpt checkpoint directory to write")
+    cf.set_defaults(fn=cmd_convert_from)
+    ct = cv.add_parser("to-authors", help="a flowdpt checkpoint -> the authors' checkpoint layout")
+    ct.add_argument("checkpoint")
+    ct.add_argument("--out", required=True, help="the directory to write model.pth, config.json, metadata.json to")
+    ct.set_defaults(fn=cmd_convert_to)
 
 
 def cmd_demonstrators_train(a) -> int:
@@ -319,6 +334,12 @@ def cmd_eval(a) -> int:
         return cmd_eval_merge(a)
     config, metadata, ck = read_checkpoint_info(a.checkpoint)
     tasks = select_checkpoint_tasks(metadata, a.tasks)
+    if isinstance(config.get("converted_from"), dict):  # the authors' weights on flowdpt's envs
+        from .interop import layout_warning
+        for t in tasks:
+            w = layout_warning(t, metadata[t])
+            if w:
+                print(f"warning: {w}", file=sys.stderr)
     if a.mode == "offline":
         sizes = a.prompt_size or [int(config["model"]["context_len"])]
         jobs = [EvalJob(t, "offline", a.episodes, a.seeds, int(k), a.prompt_source, label="own")
@@ -459,10 +480,22 @@ def cmd_ablate(a) -> int:
     return 0
 
 
+def cmd_convert_from(a) -> int:
+    from .interop import from_authors
+    print("\n".join(from_authors(a.dir, a.out).lines()))
+    return 0
+
+
+def cmd_convert_to(a) -> int:
+    from .interop import to_authors
+    print("\n".join(to_authors(a.checkpoint, a.out).lines()))
+    return 0
+
+
 def cmd_bench(a) -> int:
     from .bench import run_bench
     return run_bench(quick=a.quick, device=a.device, json_path=a.json, eval_checkpoint=a.eval,
-                     eval_tasks=a.eval_tasks, layouts=a.layouts)
+                     eval_tasks=a.eval_tasks, layouts=a.layouts, action_checkpoint=a.action, context=a.context)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -265,6 +265,12 @@ def test_a_training_state_that_would_run_code_is_refused_not_executed(collected,
     assert set(state) == {"optimizer", "scheduler", "step", "rng"}
     marker = tmp_path / "pwned"
     torch.save({"step": 2, "evil": _Payload(marker)}, ck / STATE_FILE)
+    with pytest.raises(FlowDPTError, match=r"training_state.pt: contents differ from the sha256"):
+        Trainer(tiny_train_config(collected.root, run, steps=4), resume=True, progress=False)
+    # an attacker who also rewrites config.json's checksums still gets no code run
+    cfg = json.loads((ck / "config.json").read_text())
+    cfg["checksums"].pop(STATE_FILE)
+    (ck / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(FlowDPTError, match=r"training_state.*refused rather than unpickled"):
         Trainer(tiny_train_config(collected.root, run, steps=4), resume=True, progress=False)
     assert not marker.exists()

@@ -20,7 +20,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .. import __version__
-from ..data.format import history_files, metadata_path, read_layout, write_history, write_json_atomic
+from ..data.format import file_sha256, history_files, metadata_path, read_layout, write_history, write_json_atomic
 from ..errors import FlowDPTError
 from ..locks import exclusive
 from ..shards import take_shard
@@ -127,6 +127,8 @@ def is_complete(tdir: Path) -> bool:
             with h5py.File(tdir / name, "r") as f:
                 if read_layout(f).length != info["transitions"]:
                     return False
+            if info.get("sha256") and file_sha256(tdir / name) != info["sha256"]:
+                return False  # damaged since: collected again
         return set(meta["files"]) == {f.name for f in history_files(tdir)}
     except Exception:
         return False
@@ -160,7 +162,8 @@ def _collect_task(task, tdir: Path, cfg: CollectConfig) -> dict[str, Any]:
         write_history(tdir / name, h["observations"], h["actions"], h["rewards"], h["step_nums"],
                       h["demonstrator_actions"], attrs={"task_name": task.name})
         n = len(h["rewards"])
-        files[name] = {"transitions": n, "episodes": len(h["episode_returns"]),
+        files[name] = {"transitions": n, "sha256": file_sha256(tdir / name),
+                       "episodes": len(h["episode_returns"]),
                        "episode_returns": h["episode_returns"], "eps": h["eps"]}
         if any(x is not None for x in h["episode_success"]):  # next to the returns, where the suite has it
             files[name]["episode_success"] = h["episode_success"]

@@ -13,12 +13,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import h5py
 import numpy as np
 
 from ..errors import DatasetError, UnknownTaskError
-from .format import (ACT_KEY, OBS_KEY, STEP_KEY, episode_starts, find_task_dirs, history_files, read_layout,
-                     read_metadata)
+from .authors import read_stats_json, stats_for
+from .format import (OBS_KEY, STEP_KEY, check_listed_files, episode_starts, find_task_dirs,
+                     history_files, metadata_path, open_h5, read_layout, read_metadata, verify_sha256)
 
 
 def cache_dir() -> Path:
@@ -62,8 +62,12 @@ class TaskData:
         return sum(f.episodes for f in self.files)
 
 
-def index_file(path: Path, use_cache: bool = True) -> tuple[FileIndex, int, int]:
-    """Episode index of one history file (cached on path, size and mtime). Returns (index, obs_dim, act_dim)."""
+def index_file(path: Path, use_cache: bool = True, sha256: str | None = None) -> tuple[FileIndex, int, int]:
+    """Episode index of one history file (cached on path, size and mtime). Returns (index, obs_dim, act_dim).
+    ``sha256``: the checksum the metadata records, verified whenever the index is built (so once per change
+    of the file, not on every run)."""
+    if not path.is_file():
+        raise DatasetError(f"{path}: not a regular file")
     st = path.stat()
     key = hashlib.sha1(f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}|v1".encode()).hexdigest()
     cfile = cache_dir() / "index" / f"{key}.npz"
@@ -74,7 +78,8 @@ def index_file(path: Path, use_cache: bool = True) -> tuple[FileIndex, int, int]
                     int(z["act_dim"]))
         except Exception:
             pass  # a damaged cache entry is rebuilt below
-    with h5py.File(path, "r") as f:
+    verify_sha256(path, sha256)
+    with open_h5(path) as f:
         lay = read_layout(f, str(path))
         steps = np.concatenate([f[g][STEP_KEY][()] for g in lay.groups]).reshape(-1)
     if steps[0] != 0:
@@ -98,14 +103,23 @@ def _catalog_task(name: str):
         return None
 
 
-def load_task_dir(tdir: Path, use_cache: bool = True) -> TaskData:
+def load_task_dir(tdir: Path, use_cache: bool = True, root_stats: dict[str, Any] | None = None,
+                  root: Path | None = None) -> TaskData:
+    """One task directory. ``root_stats``: the dataset's stats.json (the authors' layout), used for a task
+    whose own metadata has no statistics."""
     meta = read_metadata(tdir)
     name = meta["task_name"]
     cat = _catalog_task(name)
     files = history_files(tdir)
     if not files:
         raise DatasetError(f"{tdir}: task {name!r} has metadata but no .h5 history files")
-    indexed = [index_file(p, use_cache) for p in files]
+    check_listed_files(tdir, meta, files)
+    listed = meta.get("files") or {}
+    indexed = [index_file(p, use_cache, (listed.get(p.name) or {}).get("sha256")) for p in files]
+    for (fi, _, _), p in zip(indexed, files):
+        n = (listed.get(p.name) or {}).get("transitions")
+        if n is not None and n != fi.length:
+            raise DatasetError(f"{p}: holds {fi.length} transitions, the task metadata says {n}")
     dims = {(o, a) for _, o, a in indexed}
     if len(dims) > 1:
         raise DatasetError(f"{tdir}: files disagree on (obs_dim, action_dim): {sorted(dims)}")
@@ -136,8 +150,13 @@ def load_task_dir(tdir: Path, use_cache: bool = True) -> TaskData:
     if meta.get("obs_mean") is not None and meta.get("obs_std") is not None:
         td.obs_mean = np.asarray(meta["obs_mean"], np.float64)
         td.obs_std = np.asarray(meta["obs_std"], np.float64)
+        for k, v in (("obs_mean", td.obs_mean), ("obs_std", td.obs_std)):
+            if v.shape != (obs_dim,):
+                raise DatasetError(f"{metadata_path(tdir)}: {k} has {v.size} entries, the files hold "
+                                   f"{obs_dim}-dimensional observations")
     else:
-        td.obs_mean, td.obs_std = _stats_from_files(td, use_cache)
+        shipped = stats_for(root_stats, name, obs_dim, root or tdir.parent) if root_stats else None
+        td.obs_mean, td.obs_std = shipped if shipped is not None else _stats_from_files(td, use_cache)
     return td
 
 
@@ -150,7 +169,7 @@ def _stats_from_files(td: TaskData, use_cache: bool) -> tuple[np.ndarray, np.nda
         return z["mean"], z["std"]
     n, s, ss, shift = 0, 0.0, 0.0, None
     for fi in td.files:
-        with h5py.File(fi.path, "r") as f:
+        with open_h5(fi.path) as f:
             for g in read_layout(f).groups:
                 x = f[g][OBS_KEY][()].astype(np.float64)
                 if shift is None:  # sums of squares about a shift: no cancellation when |mean| >> std
@@ -173,14 +192,27 @@ def scan(root: str | Path, use_cache: bool = True) -> list[TaskData]:
     root = Path(root)
     if not root.is_dir():
         raise DatasetError(f"{root}: dataset directory does not exist")
-    tasks = [load_task_dir(d, use_cache) for d in find_task_dirs(root)]
+    stats = read_stats_json(root)
+    tasks = [load_task_dir(d, use_cache, stats, root) for d in find_task_dirs(root)]
     if not tasks:
         raise DatasetError(f"{root}: no task directories found (expected <task_dir>/<task_dir>.json and *.h5)")
     names = [t.name for t in tasks]
     dup = {n for n in names if names.count(n) > 1}
     if dup:
         raise DatasetError(f"{root}: task names appear in more than one directory: {sorted(dup)}")
+    check_group_dims(tasks)
     return tasks
+
+
+def check_group_dims(tasks: list[TaskData]) -> None:
+    """Tasks of one group share its encoders and head, so their (obs_dim, action_dim) must agree."""
+    first: dict[str, TaskData] = {}
+    for t in tasks:
+        f = first.setdefault(t.group, t)
+        if (f.obs_dim, f.action_dim) != (t.obs_dim, t.action_dim):
+            raise DatasetError(f"group {t.group!r} mixes (obs_dim, action_dim): {metadata_path(t.task_dir)} "
+                               f"({t.name}) has ({t.obs_dim}, {t.action_dim}), {metadata_path(f.task_dir)} "
+                               f"({f.name}) has ({f.obs_dim}, {f.action_dim})")
 
 
 def group_stats(tasks: list[TaskData]) -> dict[str, tuple[np.ndarray, np.ndarray]]:

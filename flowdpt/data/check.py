@@ -4,12 +4,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import h5py
 import numpy as np
 
 from ..errors import DatasetError
-from .catalog import load_task_dir
-from .format import find_task_dirs, history_files, metadata_path, read_history, read_layout, read_metadata
+from .authors import read_stats_json
+from .catalog import check_group_dims, load_task_dir
+from .format import find_task_dirs, history_files, metadata_path, open_h5, read_history, read_layout, read_metadata
 
 
 def check_dataset(root: str | Path, deep: bool = True) -> dict[str, Any]:
@@ -19,10 +19,15 @@ def check_dataset(root: str | Path, deep: bool = True) -> dict[str, Any]:
     """
     root = Path(root)
     errors: list[str] = []
-    tasks, groups, files, episodes, transitions = [], set(), 0, 0, 0
+    tasks, groups, files, episodes, transitions, loaded = [], set(), 0, 0, 0, []
     if not root.is_dir():
         return {"ok": False, "errors": [f"{root}: dataset directory does not exist"], "tasks": 0}
     dirs = list(find_task_dirs(root))
+    try:
+        stats = read_stats_json(root)  # the authors' layout: statistics at the root
+    except DatasetError as e:
+        errors.append(str(e))
+        stats = {}
     if not dirs:
         errors.append(f"{root}: no task directories found (expected <task_dir>/<task_dir>.json and *.h5 files)")
     for d in dirs:
@@ -37,28 +42,28 @@ def check_dataset(root: str | Path, deep: bool = True) -> dict[str, Any]:
         bad_here = False
         for p in history_files(d):
             try:
+                if not p.is_file():
+                    raise DatasetError(f"{p}: not a regular file")
                 if deep:
                     read_history(p)
                 else:
-                    with h5py.File(p, "r") as f:
+                    with open_h5(p) as f:
                         read_layout(f, str(p))
             except DatasetError as e:
                 errors.append(str(e))
-                bad_here = True
-            except OSError as e:
-                errors.append(f"{p}: not a readable HDF5 file ({e})")
                 bad_here = True
         for p in d.glob("*.partial"):
             errors.append(f"{p}: a half-written file (an interrupted collection); rerun `flowdpt collect` to redo it")
         if bad_here:
             continue
         try:
-            td = load_task_dir(d, use_cache=False)
+            td = load_task_dir(d, use_cache=False, root_stats=stats, root=root)
         except DatasetError as e:
             errors.append(str(e))
             continue
         if not np.all(np.isfinite(td.obs_std)) or np.any(np.asarray(td.obs_std) < 0):
             errors.append(f"{d}: obs_std in the metadata is not finite and non-negative")
+        loaded.append(td)
         tasks.append({"task": td.name, "group": td.group, "split": td.split, "obs_dim": td.obs_dim,
                       "action_dim": td.action_dim, "files": len(td.files), "episodes": td.episodes,
                       "transitions": td.transitions})
@@ -66,6 +71,10 @@ def check_dataset(root: str | Path, deep: bool = True) -> dict[str, Any]:
         files += len(td.files)
         episodes += td.episodes
         transitions += td.transitions
+    try:
+        check_group_dims(loaded)
+    except DatasetError as e:
+        errors.append(str(e))
     return {"ok": not errors, "root": str(root), "tasks": len(tasks), "groups": len(groups), "files": files,
             "episodes": episodes, "transitions": transitions, "errors": errors, "per_task": tasks}
 

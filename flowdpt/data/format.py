@@ -6,12 +6,14 @@ files and ``<basename(dir)>.json``.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Iterable
 
 import h5py
 import numpy as np
@@ -65,6 +67,25 @@ class HistoryLayout:
         return int(self.stops[-1]) if len(self.stops) else 0
 
 
+def _why(e: BaseException) -> str:
+    """The first line of an h5py/OS error, for a one-line message."""
+    text = str(e).strip()
+    return (text.splitlines()[0][:200] if text else type(e).__name__)
+
+
+@contextmanager
+def open_h5(path: str | Path) -> Iterator[h5py.File]:
+    """``h5py.File(path, "r")`` whose failures, there and in the block, are one DatasetError naming the file:
+    a torn or bit-flipped file makes h5py raise OSError, KeyError, RuntimeError or ValueError from anywhere."""
+    try:
+        with h5py.File(path, "r") as f:
+            yield f
+    except DatasetError:
+        raise
+    except (OSError, KeyError, RuntimeError, ValueError, TypeError, IndexError) as e:
+        raise DatasetError(f"{path}: not a readable HDF5 file ({_why(e)})") from None
+
+
 def read_layout(f: h5py.File, name: str = "") -> HistoryLayout:
     """Parse and check group names and keys; raise one clear DatasetError naming the file and the fault."""
     name = name or f.filename
@@ -94,9 +115,16 @@ def read_layout(f: h5py.File, name: str = "") -> HistoryLayout:
         demo_key = key
         n = end - start + 1  # `end` is inclusive
         for k in (OBS_KEY, ACT_KEY, REW_KEY, STEP_KEY, key):
-            if grp[k].shape[0] != n:
-                raise DatasetError(f"{name}: group {g!r}: {k!r} has {grp[k].shape[0]} rows, "
+            ds = grp[k]
+            if not isinstance(ds, h5py.Dataset):
+                raise DatasetError(f"{name}: group {g!r}: {k!r} is not a dataset")
+            if ds.dtype.kind not in "biuf" or (k == STEP_KEY and ds.dtype.kind not in "iuf"):
+                raise DatasetError(f"{name}: group {g!r}: {k!r} has dtype {ds.dtype}, expected a real number type")
+            if len(ds.shape) == 0 or ds.shape[0] != n:
+                raise DatasetError(f"{name}: group {g!r}: {k!r} has {ds.shape[0] if ds.shape else 0} rows, "
                                    f"but the group name says {n}")
+            if k in (REW_KEY, STEP_KEY) and ds.shape[1:] not in ((), (1,)):
+                raise DatasetError(f"{name}: group {g!r}: {k!r} has shape {ds.shape}, expected ({n},) or ({n}, 1)")
         d = (grp[OBS_KEY].shape[1:], grp[ACT_KEY].shape[1:], grp[key].shape[1:])
         if len(d[0]) != 1 or len(d[1]) != 1 or d[1] != d[2]:
             raise DatasetError(f"{name}: group {g!r}: expected 2-D observation/action arrays with matching "
@@ -112,7 +140,7 @@ def read_layout(f: h5py.File, name: str = "") -> HistoryLayout:
 
 def read_history(path: str | Path, check: bool = True) -> dict[str, np.ndarray]:
     """Read a whole history into memory as ``observation, action, reward, step_num, demonstrator_action``."""
-    with h5py.File(path, "r") as f:
+    with open_h5(path) as f:
         lay = read_layout(f, str(path))
         cat = lambda k: np.concatenate([f[g][k][()] for g in lay.groups])  # noqa: E731
         out = {"observation": cat(OBS_KEY).astype(np.float32), "action": cat(ACT_KEY).astype(np.float32),
@@ -133,6 +161,23 @@ def check_history(h: dict[str, np.ndarray], name: str) -> None:
         if bad.any():
             row = int(np.argwhere(bad)[0][0])
             raise DatasetError(f"{name}: {k} has {int(bad.sum())} NaN/inf values (first at step {row})")
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes: collect records it per history, readers compare it (a flipped bit in
+    an array is valid HDF5 holding a wrong number; only a checksum tells)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def verify_sha256(path: str | Path, expected: str | None) -> None:
+    """Raise a DatasetError naming ``path`` unless its SHA-256 is ``expected`` (None: nothing recorded)."""
+    if expected is not None and file_sha256(path) != expected:
+        raise DatasetError(f"{path}: contents differ from the sha256 recorded in the task metadata "
+                           f"(the file is corrupted or was changed after collection)")
 
 
 def episode_starts(step_num: np.ndarray) -> np.ndarray:
@@ -159,11 +204,66 @@ def read_metadata(task_dir: str | Path) -> dict[str, Any]:
         raise DatasetError(f"{task_dir}: no metadata file {p.name} (every task directory needs <dirname>.json)")
     try:
         meta = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{p}: not valid JSON ({e})") from e
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{p}: not valid JSON ({e})") from None
+    except OSError as e:
+        raise DatasetError(f"{p}: cannot read the metadata file ({_why(e)})") from None
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{p}: metadata is a JSON {type(meta).__name__}, expected an object")
     if "task_name" not in meta:
         raise DatasetError(f"{p}: metadata has no 'task_name'")
+    check_metadata_types(meta, p)
     return meta
+
+
+_NUM = (int, float)
+_META_TYPES: dict[str, tuple[str, Any]] = {  # field: (what it must be, test); absent or null fields are fine
+    "task_name": ("a non-empty string", lambda v: isinstance(v, str) and v != ""),
+    "group_name": ("a non-empty string", lambda v: isinstance(v, str) and v != ""),
+    "split": ("a string", lambda v: isinstance(v, str)), "type": ("a string", lambda v: isinstance(v, str)),
+    "domain": ("a string", lambda v: isinstance(v, str)),
+    "reward_scale": ("a finite number", lambda v: _finite_number(v)),
+    "episode_sparsity": ("a finite number", lambda v: _finite_number(v)),
+    "action_dim": ("a positive integer", lambda v: isinstance(v, int) and not isinstance(v, bool) and v > 0),
+    "observation_shape": ("an object like {\"proprio\": [dim]}",
+                          lambda v: isinstance(v, dict) and (v.get("proprio") is None or (
+                              isinstance(v["proprio"], list) and len(v["proprio"]) == 1
+                              and isinstance(v["proprio"][0], int) and v["proprio"][0] > 0))),
+    "obs_mean": ("a list of finite numbers", lambda v: _finite_list(v)),
+    "obs_std": ("a list of finite numbers >= 0", lambda v: _finite_list(v) and min(v, default=0) >= 0),
+    "files": ("an object {file name: {...}}", lambda v: isinstance(v, dict) and all(isinstance(x, dict)
+                                                                                    for x in v.values())),
+}
+
+
+def _finite_number(v: Any) -> bool:
+    return isinstance(v, _NUM) and not isinstance(v, bool) and bool(np.isfinite(v))
+
+
+def _finite_list(v: Any) -> bool:
+    return isinstance(v, list) and all(_finite_number(x) for x in v)
+
+
+def check_metadata_types(meta: dict[str, Any], where: str | Path) -> None:
+    """Each known field, where present, has the type readers rely on: a wrong one is a DatasetError naming
+    the file and the field, not a TypeError deep inside training."""
+    for k, (what, ok) in _META_TYPES.items():
+        if meta.get(k) is not None and not ok(meta[k]):
+            raise DatasetError(f"{where}: metadata field {k!r} must be {what}, got {json.dumps(meta[k])[:80]}")
+
+
+def check_listed_files(task_dir: str | Path, meta: dict[str, Any], files: Iterable[Path]) -> None:
+    """Where the metadata lists its history files (ours does; the authors' release does not), the directory
+    must hold exactly those: a missing or extra history is an error, not a silently different dataset."""
+    listed = meta.get("files")
+    if not listed:
+        return
+    have = {p.name for p in files}
+    missing, extra = sorted(set(listed) - have), sorted(have - set(listed))
+    if missing:
+        raise DatasetError(f"{Path(task_dir) / missing[0]}: listed in the task metadata but missing")
+    if extra:
+        raise DatasetError(f"{Path(task_dir) / extra[0]}: a history file the task metadata does not list")
 
 
 def find_task_dirs(root: str | Path) -> Iterator[Path]:

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from ..errors import FlowDPTError, UnknownTaskError
-from ..training.checkpoint import load_checkpoint
+from ..training.checkpoint import META_FILE, check_metadata, load_checkpoint
 
 
 def _unknown(kind: str, name: str, known: list[str]) -> UnknownTaskError:
@@ -42,7 +42,8 @@ class Agent:
     @classmethod
     def load(cls, ckpt_dir: str | Path, device: str = "auto", seed: int = 0, steps: int | None = None) -> "Agent":
         dev = torch.device("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else torch.device(device)
-        model, config, metadata, _ = load_checkpoint(ckpt_dir, dev)
+        model, config, metadata, ck = load_checkpoint(ckpt_dir, dev)
+        check_metadata(metadata, model.cfg, ck / META_FILE)  # what reset() reads: fail here, naming the file
         return cls(model, config, metadata, dev, seed=seed, steps=steps)
 
     @property

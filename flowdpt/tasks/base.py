@@ -127,3 +127,11 @@ def _jsonable(x: Any) -> Any:
     if isinstance(x, np.generic):
         return x.item()
     return x
+
+
+def ring_split(n_train: int, n_test: int) -> tuple[list[float], list[float]]:
+    """Angles (degrees) of a family's tasks round a ring: ``n_train`` training angles on a regular grid and
+    ``n_test`` held-out angles half-way between two training ones, spread round the ring."""
+    train = [360.0 * k / n_train for k in range(n_train)]
+    test = [360.0 * (k + 0.5) / n_train for k in range(0, n_train, n_train // n_test)]
+    return train, test

@@ -29,7 +29,7 @@ import gymnasium as gym
 import numpy as np
 
 from ..demonstrators import DetourSeeker, segment_hits_disk
-from .base import Task
+from .base import Task, ring_split
 from .registry import _register
 
 RING_RADIUS = 0.75      # goal distance from the start
@@ -90,13 +90,6 @@ def geometry(angle_deg: float) -> tuple[list[float], list[float]]:
     return goal.tolist(), obstacle.tolist()
 
 
-def goal_angles() -> tuple[list[float], list[float]]:
-    """Training angles on a regular grid; held-out angles half-way between two of them, spread round the ring."""
-    train = [360.0 * k / N_TRAIN for k in range(N_TRAIN)]
-    test = [360.0 * (k + 0.5) / N_TRAIN for k in range(0, N_TRAIN, N_TRAIN // N_TEST)]
-    return train, test
-
-
 def _make_env(task: Task, seed: int | None) -> gym.Env:
     p = task.params
     return DetourEnv(p["goal"], p["obstacle"], obstacle_radius=p["obstacle_radius"], step_size=p["step_size"],
@@ -110,7 +103,7 @@ def _make_demonstrator(task: Task, env: gym.Env) -> DetourSeeker:
 
 
 def _tasks() -> list[Task]:
-    train, test = goal_angles()
+    train, test = ring_split(N_TRAIN, N_TEST)
     out = []
     for split, angles in (("train", train), ("test", test)):
         for deg in angles:

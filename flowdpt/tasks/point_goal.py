@@ -15,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 
 from ..demonstrators import GoalSeeker
-from .base import Task
+from .base import Task, ring_split
 from .registry import _register
 
 RING_RADIUS = 0.6
@@ -57,13 +57,6 @@ class PointGoalEnv(gym.Env):
         return self.pos.astype(np.float32), reward, False, self.t >= self.episode_length, {"distance": dist}
 
 
-def goal_angles() -> tuple[list[float], list[float]]:
-    """Training angles on a 9-degree grid; held-out angles half-way between two of them."""
-    train = [360.0 * k / N_TRAIN for k in range(N_TRAIN)]
-    test = [360.0 * (k + 0.5) / N_TRAIN for k in range(0, N_TRAIN, N_TRAIN // N_TEST)]
-    return train, test
-
-
 def _make_env(task: Task, seed: int | None) -> gym.Env:
     p = task.params
     return PointGoalEnv(p["goal"], step_size=p["step_size"], reward_radius=p["reward_radius"],
@@ -76,7 +69,7 @@ def _make_demonstrator(task: Task, env: gym.Env) -> GoalSeeker:
 
 
 def _tasks() -> list[Task]:
-    train, test = goal_angles()
+    train, test = ring_split(N_TRAIN, N_TEST)
     out = []
     for split, angles in (("train", train), ("test", test)):
         for deg in angles:

@@ -1,7 +1,10 @@
 """Checkpoints: a directory with model.safetensors, config.json, metadata.json and training_state.pt.
 
 Written into ``<name>.tmp`` and renamed, so a crash never leaves a half checkpoint under the real name;
-``latest`` is a small file naming the newest complete one.
+``latest`` is a small file naming the newest complete one. config.json records the SHA-256 of the weights and
+the training state, and every reader checks what it loads (checksum, keys, shapes, dtypes, finite values,
+metadata fields) so that a damaged checkpoint is one error naming the file, never a traceback or a model that
+silently computes with wrong weights.
 """
 from __future__ import annotations
 
@@ -11,9 +14,12 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from ..data.format import file_sha256
 from ..errors import FlowDPTError
 from ..model import ModelConfig, build_model
 
@@ -33,10 +39,11 @@ def save_checkpoint(path: str | Path, model: torch.nn.Module, config: dict[str, 
         tmp.mkdir(parents=True)
         sd = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
         save_file(sd, tmp / MODEL_FILE, metadata={"format": "flowdpt", "model_type": "FMDPT"})
-        (tmp / CONFIG_FILE).write_text(json.dumps({**config, "model_type": "FMDPT"}, indent=2))
-        (tmp / META_FILE).write_text(json.dumps(metadata, indent=1))
         if state is not None:
             torch.save(state, tmp / STATE_FILE)
+        sums = {f: file_sha256(tmp / f) for f in (MODEL_FILE, STATE_FILE) if (tmp / f).exists()}
+        (tmp / CONFIG_FILE).write_text(json.dumps({**config, "model_type": "FMDPT", "checksums": sums}, indent=2))
+        (tmp / META_FILE).write_text(json.dumps(metadata, indent=1))
     except (OSError, RuntimeError) as e:  # torch.save reports a failed write as a RuntimeError
         shutil.rmtree(tmp, ignore_errors=True)
         try:
@@ -75,24 +82,131 @@ def resolve_checkpoint(path: str | Path) -> Path:
                        f"checkpoints/latest)")
 
 
+def _why(e: BaseException) -> str:
+    text = str(e).strip()
+    return f"{type(e).__name__}: {text.splitlines()[0][:200]}" if text else type(e).__name__
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise FlowDPTError(f"{path}: not a readable JSON file ({_why(e)})") from None
+
+
 def read_checkpoint_info(path: str | Path) -> tuple[dict, dict, Path]:
     """(config, metadata, dir) without loading the weights: enough to plan an evaluation."""
     ck = resolve_checkpoint(path)
-    return json.loads((ck / CONFIG_FILE).read_text()), json.loads((ck / META_FILE).read_text()), ck
+    config, metadata = _read_json(ck / CONFIG_FILE), _read_json(ck / META_FILE)
+    model_cfg(config, ck / CONFIG_FILE)
+    if not isinstance(metadata, dict) or not all(isinstance(m, dict) for m in metadata.values()):
+        raise FlowDPTError(f"{ck / META_FILE}: expected an object {{task name: {{metadata}}}}")
+    return config, metadata, ck
+
+
+def model_cfg(config: Any, where: Path) -> ModelConfig:
+    """The ModelConfig of a checkpoint's config.json, or an error naming the file."""
+    if not isinstance(config, dict) or not isinstance(config.get("model"), dict):
+        raise FlowDPTError(f"{where}: no 'model' section (an object of model settings)")
+    g = config["model"].get("groups")
+    if not isinstance(g, dict) or not g or not all(
+            isinstance(v, list) and len(v) == 2 and all(isinstance(x, int) and x > 0 for x in v) for v in g.values()):
+        raise FlowDPTError(f"{where}: model.groups must be a non-empty object {{group: [obs_dim, action_dim]}}, "
+                           f"got {json.dumps(g)[:80]}")
+    for k in ("n_layers", "n_heads", "d_model", "d_ff", "obs_emb", "act_emb", "context_len", "flow_steps"):
+        v = config["model"].get(k, 1)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise FlowDPTError(f"{where}: model.{k} must be a positive integer, got {json.dumps(v)[:40]}")
+    try:
+        return ModelConfig.from_dict(config["model"])
+    except (TypeError, ValueError, ArithmeticError) as e:
+        raise FlowDPTError(f"{where}: bad model settings ({_why(e)})") from None
+
+
+def verify_file(ck: Path, name: str, config: dict[str, Any]) -> None:
+    """Compare a checkpoint file with the SHA-256 config.json recorded for it (older checkpoints have none)."""
+    want = (config.get("checksums") or {}).get(name) if isinstance(config.get("checksums"), dict) else None
+    p = ck / name
+    if not p.is_file():
+        raise FlowDPTError(f"{p}: missing or not a regular file")
+    if want is not None and file_sha256(p) != want:
+        raise FlowDPTError(f"{p}: contents differ from the sha256 recorded in {CONFIG_FILE} (the file is "
+                           f"corrupted or was changed after it was saved)")
+
+
+def load_weights(ck: Path, model: torch.nn.Module, config: dict[str, Any], device: str | torch.device = "cpu") -> None:
+    """Load ck/model.safetensors into ``model`` after checking its checksum, and that it holds exactly the
+    model's tensors, each of the model's shape and dtype and finite."""
+    p = ck / MODEL_FILE
+    verify_file(ck, MODEL_FILE, config)
+    try:
+        sd = load_file(p, device=str(device))
+    except (SafetensorError, OSError, RuntimeError, ValueError) as e:
+        raise FlowDPTError(f"{p}: not a readable safetensors file ({_why(e)})") from None
+    want = model.state_dict()
+    missing, unexpected = sorted(set(want) - set(sd)), sorted(set(sd) - set(want))
+    if missing or unexpected:
+        raise FlowDPTError(f"{p}: weights do not match {CONFIG_FILE} (missing {missing[:3]}, unexpected "
+                           f"{unexpected[:3]})")
+    for k, v in sd.items():
+        if v.shape != want[k].shape or v.dtype != want[k].dtype:
+            raise FlowDPTError(f"{p}: tensor {k!r} is {v.dtype} {tuple(v.shape)}, the model built from "
+                               f"{CONFIG_FILE} expects {want[k].dtype} {tuple(want[k].shape)}")
+        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            raise FlowDPTError(f"{p}: tensor {k!r} holds NaN/inf values")
+    # a model built on the meta device takes the loaded tensors themselves; a real one copies them in
+    model.load_state_dict(sd, assign=any(p.is_meta for p in model.parameters()))
+
+
+def check_metadata(metadata: Any, mcfg: ModelConfig, where: Path) -> None:
+    """Each task's metadata names a group of the model and carries observation statistics of its width:
+    what Agent.reset reads, checked by Agent.load so that a damaged file fails there, naming itself."""
+    if not isinstance(metadata, dict) or not metadata:
+        raise FlowDPTError(f"{where}: expected a non-empty object {{task name: {{metadata}}}}")
+    for task, m in metadata.items():
+        if not isinstance(m, dict):
+            raise FlowDPTError(f"{where}: task {task!r}: metadata is not an object")
+        g = m.get("group_name")
+        if not isinstance(g, str) or g not in mcfg.groups:
+            raise FlowDPTError(f"{where}: task {task!r}: group_name {g!r} is not a group of the model "
+                               f"({', '.join(sorted(mcfg.groups))})")
+        obs_dim, act_dim = mcfg.groups[g]
+        shape = m.get("observation_shape")
+        if not isinstance(shape, dict) or shape.get("proprio") != [obs_dim]:
+            raise FlowDPTError(f"{where}: task {task!r}: observation_shape must be {{'proprio': [{obs_dim}]}} "
+                               f"(group {g!r}), got {m.get('observation_shape')!r}")
+        if m.get("action_dim") != act_dim:
+            raise FlowDPTError(f"{where}: task {task!r}: action_dim must be {act_dim} (group {g!r}), got "
+                               f"{m.get('action_dim')!r}")
+        for k in ("obs_mean", "obs_std"):
+            v = m.get(k)
+            ok = isinstance(v, list) and len(v) == obs_dim and all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v)
+            if not ok or (k == "obs_std" and min(v) < 0):
+                raise FlowDPTError(f"{where}: task {task!r}: {k} must be {obs_dim} finite numbers"
+                                   f"{' >= 0' if k == 'obs_std' else ''}, got {json.dumps(v)[:60]}")
+        for k in ("reward_scale", "random_score", "demonstrator_score"):
+            v = m.get(k)
+            if v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v)):
+                raise FlowDPTError(f"{where}: task {task!r}: {k} must be a finite number, got {json.dumps(v)[:40]}")
+
+
+def build_checked(config: dict[str, Any], where: Path) -> torch.nn.Module:
+    """The model a checkpoint's config describes; settings that cannot build one are an error naming it."""
+    mcfg = model_cfg(config, where)
+    try:
+        return build_model(mcfg)
+    except (TypeError, ValueError, KeyError, AttributeError, ZeroDivisionError, RuntimeError, AssertionError) as e:
+        raise FlowDPTError(f"{where}: the model settings do not build a model ({_why(e)})") from None
 
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, dict, dict, Path]:
     """Rebuild the model from config.json and load the weights. Returns (model, config, metadata, dir)."""
     ck = resolve_checkpoint(path)
-    config = json.loads((ck / CONFIG_FILE).read_text())
-    metadata = json.loads((ck / META_FILE).read_text())
-    mcfg = ModelConfig.from_dict(config["model"])
-    model = build_model(mcfg)
-    sd = load_file(ck / MODEL_FILE, device=str(device))
-    missing, unexpected = model.load_state_dict(sd, strict=False)
-    if missing or unexpected:
-        raise FlowDPTError(f"{ck}: weights do not match the config (missing {missing[:5]}, unexpected "
-                           f"{unexpected[:5]})")
+    config, metadata, _ = read_checkpoint_info(ck)
+    with torch.device("meta"):  # shapes only: the tensors loaded below become the parameters (no second copy)
+        model = build_checked(config, ck / CONFIG_FILE)
+    load_weights(ck, model, config, device)
     return model.to(device), config, metadata, ck
 
 

@@ -28,7 +28,9 @@ from ..data.sampler import DPTBatchSampler, DPTDataset, collate_groups
 from ..locks import exclusive
 from ..model import build_model
 from ..model.cached import prefix_sizes
-from .checkpoint import STATE_FILE, load_training_state, prune_checkpoints, resolve_checkpoint, save_checkpoint
+from ..errors import FlowDPTError
+from .checkpoint import (STATE_FILE, load_training_state, load_weights, prune_checkpoints, read_checkpoint_info,
+                         resolve_checkpoint, save_checkpoint, verify_file)
 from .config import TrainConfig
 from .context_curve import ContextCurve
 
@@ -153,18 +155,30 @@ class Trainer:
     def _resume(self) -> None:
         try:
             ck = resolve_checkpoint(self.out)
-        except Exception:
+        except FlowDPTError:
             if self.rank == 0:
                 print(f"no checkpoint in {self.out}; starting from scratch")
             return
-        from safetensors.torch import load_file
-        self.model.load_state_dict(load_file(ck / "model.safetensors", device=str(self.device)))
+        config = read_checkpoint_info(ck)[0]
+        load_weights(ck, self.model, config, self.device)  # checksum, keys, shapes, dtypes, finite
+        verify_file(ck, STATE_FILE, config)
         st = load_training_state(ck / STATE_FILE, self.device)
-        self.optimizer.load_state_dict(st["optimizer"])
-        self.scheduler.load_state_dict(st["scheduler"])
-        self.step = int(st["step"])
-        rng = st["rng"][self.rank] if self.rank < len(st["rng"]) else st["rng"][0]
-        _set_rng_state(rng, self.device)
+        try:  # a state of the right format but the wrong content: one line naming the file, no traceback
+            self.optimizer.load_state_dict(st["optimizer"])
+            self.scheduler.load_state_dict(st["scheduler"])
+            self.step = int(st["step"])
+            rng = st["rng"][self.rank] if self.rank < len(st["rng"]) else st["rng"][0]
+            _set_rng_state(rng, self.device)
+            for group in self.optimizer.param_groups:
+                for prm in group["params"]:
+                    for k, v in self.optimizer.state.get(prm, {}).items():
+                        if k != "step" and torch.is_tensor(v) and v.shape != prm.shape:
+                            raise ValueError(f"optimizer {k} of shape {tuple(v.shape)} for a parameter of "
+                                             f"shape {tuple(prm.shape)}")
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError, RuntimeError) as e:
+            raise FlowDPTError(f"{ck / STATE_FILE}: the training state does not fit this run "
+                               f"({type(e).__name__}: {str(e).strip().splitlines()[0][:160] if str(e).strip() else ''})"
+                               ) from None
         if self.rank == 0:
             print(f"resumed from {ck} at step {self.step}")
 

@@ -16,3 +16,14 @@ class MissingExtraError(FlowDPTError, ImportError):
 
 class DatasetError(FlowDPTError, ValueError):
     pass
+
+
+def first_line(e: BaseException, limit: int = 200) -> str:
+    """The first line of an exception's message (its type's name when it has none), for one-line errors."""
+    text = str(e).strip()
+    return text.splitlines()[0][:limit] if text else type(e).__name__
+
+
+def describe(e: BaseException, limit: int = 200) -> str:
+    """``Type: first line`` of an exception (the type alone when it has no message)."""
+    return f"{type(e).__name__}: {first_line(e, limit)}" if str(e).strip() else type(e).__name__

@@ -18,7 +18,7 @@ from typing import Any, Iterator, Iterable
 import h5py
 import numpy as np
 
-from ..errors import DatasetError
+from ..errors import DatasetError, first_line
 
 GROUP_SIZE = 10_000
 OBS_KEY, ACT_KEY, REW_KEY, STEP_KEY = "proprio_observation", "action", "reward", "step_num"
@@ -67,12 +67,6 @@ class HistoryLayout:
         return int(self.stops[-1]) if len(self.stops) else 0
 
 
-def _why(e: BaseException) -> str:
-    """The first line of an h5py/OS error, for a one-line message."""
-    text = str(e).strip()
-    return (text.splitlines()[0][:200] if text else type(e).__name__)
-
-
 @contextmanager
 def open_h5(path: str | Path) -> Iterator[h5py.File]:
     """``h5py.File(path, "r")`` whose failures, there and in the block, are one DatasetError naming the file:
@@ -83,7 +77,7 @@ def open_h5(path: str | Path) -> Iterator[h5py.File]:
     except DatasetError:
         raise
     except (OSError, KeyError, RuntimeError, ValueError, TypeError, IndexError) as e:
-        raise DatasetError(f"{path}: not a readable HDF5 file ({_why(e)})") from None
+        raise DatasetError(f"{path}: not a readable HDF5 file ({first_line(e)})") from None
 
 
 def read_layout(f: h5py.File, name: str = "") -> HistoryLayout:
@@ -207,7 +201,7 @@ def read_metadata(task_dir: str | Path) -> dict[str, Any]:
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(f"{p}: not valid JSON ({e})") from None
     except OSError as e:
-        raise DatasetError(f"{p}: cannot read the metadata file ({_why(e)})") from None
+        raise DatasetError(f"{p}: cannot read the metadata file ({first_line(e)})") from None
     if not isinstance(meta, dict):
         raise DatasetError(f"{p}: metadata is a JSON {type(meta).__name__}, expected an object")
     if "task_name" not in meta:

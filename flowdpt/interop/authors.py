@@ -23,7 +23,7 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from ..errors import FlowDPTError, UnknownTaskError
+from ..errors import FlowDPTError, UnknownTaskError, describe
 from ..model import ModelConfig
 from ..model.flowdpt import FlowDPT, module_key
 
@@ -79,8 +79,7 @@ def load_authors_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True, mmap=zipfile.is_zipfile(path))
     except Exception as e:  # UnpicklingError for a refused global, RuntimeError/EOFError for a torn file
-        why = str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
-        raise FlowDPTError(f"{path}: not a state dict that can be loaded safely ({type(e).__name__}: {why}); "
+        raise FlowDPTError(f"{path}: not a state dict that can be loaded safely ({describe(e, 160)}); "
                            f"it was refused, not unpickled") from None
     if not isinstance(obj, Mapping):
         raise FlowDPTError(f"{path}: holds a {type(obj).__name__}, not a state dict (a mapping of names to tensors)")

@@ -20,7 +20,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from ..data.format import file_sha256
-from ..errors import FlowDPTError
+from ..errors import FlowDPTError, describe, first_line
 from ..model import ModelConfig, build_model
 
 MODEL_FILE, CONFIG_FILE, META_FILE, STATE_FILE = "model.safetensors", "config.json", "metadata.json", \
@@ -82,16 +82,11 @@ def resolve_checkpoint(path: str | Path) -> Path:
                        f"checkpoints/latest)")
 
 
-def _why(e: BaseException) -> str:
-    text = str(e).strip()
-    return f"{type(e).__name__}: {text.splitlines()[0][:200]}" if text else type(e).__name__
-
-
 def _read_json(path: Path) -> Any:
     try:
         return json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, ValueError) as e:
-        raise FlowDPTError(f"{path}: not a readable JSON file ({_why(e)})") from None
+        raise FlowDPTError(f"{path}: not a readable JSON file ({describe(e)})") from None
 
 
 def read_checkpoint_info(path: str | Path) -> tuple[dict, dict, Path]:
@@ -120,7 +115,7 @@ def model_cfg(config: Any, where: Path) -> ModelConfig:
     try:
         return ModelConfig.from_dict(config["model"])
     except (TypeError, ValueError, ArithmeticError) as e:
-        raise FlowDPTError(f"{where}: bad model settings ({_why(e)})") from None
+        raise FlowDPTError(f"{where}: bad model settings ({describe(e)})") from None
 
 
 def verify_file(ck: Path, name: str, config: dict[str, Any]) -> None:
@@ -142,7 +137,7 @@ def load_weights(ck: Path, model: torch.nn.Module, config: dict[str, Any], devic
     try:
         sd = load_file(p, device=str(device))
     except (SafetensorError, OSError, RuntimeError, ValueError) as e:
-        raise FlowDPTError(f"{p}: not a readable safetensors file ({_why(e)})") from None
+        raise FlowDPTError(f"{p}: not a readable safetensors file ({describe(e)})") from None
     want = model.state_dict()
     missing, unexpected = sorted(set(want) - set(sd)), sorted(set(sd) - set(want))
     if missing or unexpected:
@@ -197,7 +192,7 @@ def build_checked(config: dict[str, Any], where: Path) -> torch.nn.Module:
     try:
         return build_model(mcfg)
     except (TypeError, ValueError, KeyError, AttributeError, ZeroDivisionError, RuntimeError, AssertionError) as e:
-        raise FlowDPTError(f"{where}: the model settings do not build a model ({_why(e)})") from None
+        raise FlowDPTError(f"{where}: the model settings do not build a model ({describe(e)})") from None
 
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, dict, dict, Path]:
@@ -216,8 +211,7 @@ def load_training_state(path: str | Path, device: str | torch.device = "cpu") ->
     try:
         return torch.load(path, map_location=device, weights_only=True)
     except Exception as e:  # torch raises UnpicklingError (or RuntimeError for a torn file)
-        why = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-        raise FlowDPTError(f"{path}: not a training state this version can load safely ({why}); it is "
+        raise FlowDPTError(f"{path}: not a training state this version can load safely ({first_line(e)}); it is "
                            f"refused rather than unpickled. Delete the checkpoint to start from the previous "
                            f"one, or train from scratch") from None
 

@@ -28,7 +28,7 @@ from ..data.sampler import DPTBatchSampler, DPTDataset, collate_groups
 from ..locks import exclusive
 from ..model import build_model
 from ..model.cached import prefix_sizes
-from ..errors import FlowDPTError
+from ..errors import FlowDPTError, describe
 from .checkpoint import (STATE_FILE, load_training_state, load_weights, prune_checkpoints, read_checkpoint_info,
                          resolve_checkpoint, save_checkpoint, verify_file)
 from .config import TrainConfig
@@ -177,8 +177,7 @@ class Trainer:
                                              f"shape {tuple(prm.shape)}")
         except (KeyError, TypeError, ValueError, IndexError, AttributeError, RuntimeError) as e:
             raise FlowDPTError(f"{ck / STATE_FILE}: the training state does not fit this run "
-                               f"({type(e).__name__}: {str(e).strip().splitlines()[0][:160] if str(e).strip() else ''})"
-                               ) from None
+                               f"({describe(e, 160)})") from None
         if self.rank == 0:
             print(f"resumed from {ck} at step {self.step}")
 

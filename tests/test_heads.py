@@ -103,6 +103,23 @@ def test_flow_head_sample_is_deterministic_given_noise():
         assert torch.allclose(a, heun(lambda x, t: head.velocity(hc, x, t), noise, 8), atol=1e-6)
 
 
+@pytest.mark.parametrize("rows,steps", [(1, 32), (7, 8)])
+def test_cpu_decode_kernel_equals_the_torch_loop(monkeypatch, rows, steps):
+    """The compiled CPU decode (model/cpu_decode.py) and the torch loop give the same actions."""
+    from flowdpt.model import cpu_decode
+    assert cpu_decode.kernel() is not None  # numba is a dependency: the fast path is what runs here
+    torch.manual_seed(1)
+    head = FlowHead(CFG, 3)
+    h, noise = torch.randn(rows, 32), torch.randn(rows, 3)
+    with torch.no_grad():
+        fast = head.sample(h, steps, noise=noise)
+        monkeypatch.setattr(cpu_decode, "kernel", lambda: None)
+        slow = head.sample(h, steps, noise=noise)
+    assert fast.dtype == slow.dtype == torch.float32 and fast.shape == (rows, 3)
+    torch.testing.assert_close(fast, slow, atol=1e-5, rtol=0)
+    assert not torch.allclose(fast, noise, atol=1e-3)  # the flow moved the noise
+
+
 def test_flow_loss_is_rectified_flow_and_zero_for_the_true_field():
     """With a velocity field that is exactly a* - x0 along the straight path, the loss vanishes; the loss
     is per row (averaged over action dims only)."""

@@ -212,20 +212,29 @@ def test_right_padded_contexts_equal_each_row_alone():
         assert (full0[0] - batched[0]).abs().max() > 1e-4
 
 
-def test_act_uses_flow_steps_from_config_and_steps_override():
+def _record_decodes(monkeypatch) -> list[int]:
+    """The ``steps`` of every decode, whichever loop runs it (the torch ``heun`` or the CPU kernel)."""
+    import flowdpt.model.flowdpt as fm
+    from flowdpt.model import cpu_decode
+    seen: list[int] = []
+    heun_, kernel_ = fm.heun, cpu_decode.heun_flow
+    monkeypatch.setattr(fm, "heun", lambda f, x0, steps, **kw: seen.append(steps) or heun_(f, x0, steps, **kw))
+    monkeypatch.setattr(cpu_decode, "heun_flow", lambda x0, fixed, w, slope, steps: seen.append(steps)
+                        or kernel_(x0, fixed, w, slope, steps))
+    return seen
+
+
+def test_act_uses_flow_steps_from_config_and_steps_override(monkeypatch):
     model = make_model(flow_steps=4)
     gb = group_batch("ga", 2, 3, 11)
     args = (gb.query_observation, gb.context_observations, gb.context_actions, gb.context_rewards)
-    calls = []
-    hk = model.head["ga"].layers[-1].register_forward_hook(lambda m, i, o: calls.append(1))
+    seen = _record_decodes(monkeypatch)
     noise = torch.zeros(2, 2)
     with torch.no_grad():
-        model.act("ga", *args, noise=noise)
-        assert len(calls) == 2 * 4
-        calls.clear()
-        model.act("ga", *args, noise=noise, steps=6)
-        assert len(calls) == 2 * 6
-    hk.remove()
+        a4 = model.act("ga", *args, noise=noise)
+        a6 = model.act("ga", *args, noise=noise, steps=6)
+    assert seen == [4, 6]
+    assert not torch.allclose(a4, a6, atol=1e-7)  # the steps reach the solver
 
 
 # ----------------------------------------------------------------------------- once per group per batch
@@ -239,7 +248,6 @@ def _count_calls(model):
         mods[f"rew:{g}"] = model.encoder.rews_encoders[k]
         head = model.head[g]
         mods[f"head:{g}"] = head.trans_emb if isinstance(head, FlowHead) else head.layers
-        mods[f"vel:{g}"] = head.layers[-1] if isinstance(head, FlowHead) else head.layers  # once per evaluation
     for name, m in mods.items():
         def hook(mod, inp, out, name=name):
             counts[name] = counts.get(name, 0) + 1
@@ -263,7 +271,15 @@ def test_each_groups_encoders_and_head_run_once_per_batch():
     assert torch.isfinite(out["loss"])
 
 
-def test_decode_computes_linear_h_once_and_velocity_2m_times():
+def test_decode_computes_linear_h_once_and_velocity_2m_times(monkeypatch):
+    """In the torch loop (GPUs, and CPUs without numba); the CPU kernel is the same loop (test_heads.py)."""
+    import flowdpt.model.flowdpt as fm
+    from flowdpt.model import cpu_decode
+    monkeypatch.setattr(cpu_decode, "kernel", lambda: None)
+    evaluations = []
+    heun_ = fm.heun
+    monkeypatch.setattr(fm, "heun", lambda f, x0, steps, **kw: heun_(
+        lambda x, k: evaluations.append(k) or f(x, k), x0, steps, **kw))
     model = make_model(flow_steps=5)
     gb = group_batch("ga", 4, 3, 14)
     counts, rows, hooks = _count_calls(model)
@@ -272,7 +288,7 @@ def test_decode_computes_linear_h_once_and_velocity_2m_times():
     for h in hooks:
         h.remove()
     assert counts["head:ga"] == 1 and rows["head:ga"] == [4]      # trans_emb(h): once per action
-    assert counts["vel:ga"] == 2 * 5                               # Heun: 2 evaluations per step
+    assert len(evaluations) == 2 * 5                               # Heun: 2 evaluations per step
     assert counts["obs:ga"] == counts["act:ga"] == counts["rew:ga"] == 1
     assert "obs:gb.v1" not in counts
 

@@ -37,21 +37,36 @@ class CachedEncoder(Encoder):
         return torch.cat([self.obs_encoders[k](obs), self.acs_encoders[k](act), self.rews_encoders[k](rew)], -1)
 
 
+def _norm(m: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """A LayerNorm (or Identity) as one functional call: on a CPU, at one query token, the module call's
+    overhead costs more than the op, and a block makes a dozen of them."""
+    return F.layer_norm(x, m.normalized_shape, m.weight, m.bias, m.eps) if isinstance(m, torch.nn.LayerNorm) else x
+
+
 def _split_heads(block: Block, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(q, k, v), each (B, H, T, hd), of LN1(x) for one block, with its q/k norms."""
     att = block.attention
     B, T, _ = x.shape
-    q, k, v = att.in_proj(block.norm1(x)).view(B, T, 3, att.n_heads, att.head_dim).unbind(2)
-    return att.q_norm(q).transpose(1, 2), att.k_norm(k).transpose(1, 2), v.transpose(1, 2)
+    qkv = F.linear(_norm(block.norm1, x), att.in_proj.weight, att.in_proj.bias)
+    q, k, v = qkv.view(B, T, 3, att.n_heads, att.head_dim).unbind(2)
+    return _norm(att.q_norm, q).transpose(1, 2), _norm(att.k_norm, k).transpose(1, 2), v.transpose(1, 2)
+
+
+def _finish(block: Block, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """The rest of a block after attention output y (B, H, T, hd): out_proj, residual, MLP, residual."""
+    B, _, T, _ = y.shape
+    att, mlp = block.attention, block.mlp
+    drop = (lambda t: block.drop(t)) if block.training else (lambda t: t)  # noqa: E731
+    x = x + drop(F.linear(y.transpose(1, 2).reshape(B, T, -1), att.out_proj.weight, att.out_proj.bias))
+    u = F.linear(F.gelu(F.linear(_norm(block.norm2, x), mlp.fc.weight, mlp.fc.bias)), mlp.proj.weight, mlp.proj.bias)
+    return x + (mlp.drop(u) if block.training else u)
 
 
 def context_step(block: Block, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One block for context tokens (B, n, d), each attending to itself alone: its attention output is its
     own value. Returns (next x, keys, values) of this block, the keys and values being what queries read."""
     _, k, v = _split_heads(block, x)
-    B, _, n, _ = v.shape
-    x = x + block.drop(block.attention.out_proj(v.transpose(1, 2).reshape(B, n, -1)))
-    return x + block.mlp(block.norm2(x)), k, v
+    return _finish(block, x, v), k, v
 
 
 def query_step(block: Block, x: torch.Tensor, ck: torch.Tensor, cv: torch.Tensor,
@@ -59,31 +74,45 @@ def query_step(block: Block, x: torch.Tensor, ck: torch.Tensor, cv: torch.Tensor
     """One block for query tokens x (B, m, d) over context keys/values ck, cv (B, H, n, hd): query j sees
     the context slots where ``visible`` (B or 1, m, n) is True, and itself (never another query)."""
     q, k, v = _split_heads(block, x)
-    B, H, m, hd = q.shape
+    m = q.shape[2]
     keys, vals = torch.cat([ck, k], dim=2), torch.cat([cv, v], dim=2)
     own = torch.eye(m, dtype=torch.bool, device=x.device).expand(visible.shape[0], m, m)
     mask = torch.cat([visible, own], dim=-1)[:, None]  # (B, 1, m, n + m)
     p = block.attention.dropout if block.training else 0.0
-    y = F.scaled_dot_product_attention(q, keys, vals, attn_mask=mask, dropout_p=p)
-    x = x + block.drop(block.attention.out_proj(y.transpose(1, 2).reshape(B, m, H * hd)))
-    return x + block.mlp(block.norm2(x))
+    return _finish(block, x, F.scaled_dot_product_attention(q, keys, vals, attn_mask=mask, dropout_p=p))
+
+
+def decode_step(block: Block, x: torch.Tensor, keys: torch.Tensor, vals: torch.Tensor,
+                mask: torch.Tensor | None) -> torch.Tensor:
+    """One block for one query token per row (B, 1, d) at inference, over a cache's keys and values whose
+    last slot is scratch: the query's own key and value go there, so no concatenation of the cache is made.
+    ``mask`` (B, 1, 1, slots) or None when every slot is visible."""
+    q, k, v = _split_heads(block, x)
+    keys[:, :, -1:], vals[:, :, -1:] = k, v
+    return _finish(block, x, F.scaled_dot_product_attention(q, keys, vals, attn_mask=mask))
 
 
 class ContextCache:
-    """Per-block keys and values of BOS and up to ``context_len`` context slots, for one group's rows.
-    Slot 0 is BOS; a row's transitions fill slots 1..L and then overwrite the oldest (FIFO)."""
+    """Per-block keys and values of BOS, up to ``context_len`` context slots and one scratch slot, for one
+    group's rows. Slot 0 is BOS; a row's transitions fill slots 1..L and then overwrite the oldest (FIFO);
+    slot L + 1 holds the acting query's own key and value (``decode_step``)."""
 
     def __init__(self, keys: list[torch.Tensor], values: list[torch.Tensor], context_len: int):
-        self.keys, self.values = keys, values          # per block: (B, H, 1 + L, hd)
+        self.keys, self.values = keys, values          # per block: (B, H, 2 + L, hd)
         B = keys[0].shape[0]
         self.context_len = context_len
         self.filled = torch.zeros(B, dtype=torch.long, device=keys[0].device)  # real transitions held
         self.written = torch.zeros(B, dtype=torch.long, device=keys[0].device)  # transitions ever written
 
-    def visible(self) -> torch.Tensor:
-        """(B, 1, 1 + L): BOS and the filled slots."""
-        slots = torch.arange(1 + self.context_len, device=self.filled.device)
-        return ((slots[None] == 0) | (slots[None] <= self.filled[:, None]))[:, None]
+    def mask(self, rows: torch.Tensor | None = None) -> torch.Tensor | None:
+        """(R, 1, 1, 2 + L) attention mask of the rows (None: all): BOS, the filled slots and the scratch
+        slot. None when every slot of every row is filled, so attention runs without a mask."""
+        filled = self.filled if rows is None else self.filled[rows]
+        if filled.device.type != "meta" and bool((filled == self.context_len).all()):  # (meta: FLOP counting)
+            return None
+        slots = torch.arange(2 + self.context_len, device=filled.device)
+        return ((slots[None] == 0) | (slots[None] <= filled[:, None]) | (slots[None] == 1 + self.context_len)
+                )[:, None, None]
 
 
 # ------------------------------------------------------------------------------------------------ model
@@ -147,7 +176,7 @@ class CachedFlowDPT(GroupedModel):
     def new_cache(self, rows: int, device: torch.device | str, dtype: torch.dtype = torch.float32) -> ContextCache:
         """An empty cache for ``rows`` rows: BOS's keys and values in slot 0 of every block."""
         H, hd, L = self.cfg.n_heads, self.cfg.d_model // self.cfg.n_heads, self.cfg.context_len
-        keys = [torch.zeros(rows, H, 1 + L, hd, device=device, dtype=dtype) for _ in self.transformer.blocks]
+        keys = [torch.zeros(rows, H, 2 + L, hd, device=device, dtype=dtype) for _ in self.transformer.blocks]
         values = [torch.zeros_like(k) for k in keys]
         x = self.encoder.bos.to(device=device, dtype=dtype)[None]  # (1, 1, d)
         for b, kk, vv in zip(self.transformer.blocks, keys, values):
@@ -182,10 +211,10 @@ class CachedFlowDPT(GroupedModel):
         query token per block over the kept context."""
         q = self.encoder.query(group, query_obs).unsqueeze(1).to(cache.keys[0].dtype)
         pick = (lambda t: t) if rows is None else (lambda t: t[rows])  # noqa: E731
-        visible = pick(cache.visible())
+        mask = cache.mask(rows)  # once for every block
         for b, kk, vv in zip(self.transformer.blocks, cache.keys, cache.values):
-            q = query_step(b, q, pick(kk), pick(vv), visible)
-        h = self.transformer.ln_f(q)[:, 0]
+            q = decode_step(b, q, pick(kk), pick(vv), mask)
+        h = _norm(self.transformer.ln_f, q)[:, 0]
         return self.head[group].sample(h, steps or self.cfg.flow_steps, noise=noise, generator=generator)
 
     @torch.no_grad()

@@ -13,6 +13,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from . import cpu_decode
 from .config import ModelConfig
 from .ode import grid, heun
 
@@ -32,7 +33,13 @@ class MLPEncoder(nn.Module):
                                     nn.Linear(d_out, d_out), nn.LeakyReLU(), nn.LayerNorm(d_out))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.layers(x)
+        # the Sequential's layers as functional calls: same result, and at one row (acting) the six module
+        # calls cost more than their ops
+        l0, act, n0, l1, _, n1 = self.layers
+        x = F.layer_norm(F.leaky_relu(F.linear(x, l0.weight, l0.bias), act.negative_slope), n0.normalized_shape,
+                         n0.weight, n0.bias, n0.eps)
+        return F.layer_norm(F.leaky_relu(F.linear(x, l1.weight, l1.bias), act.negative_slope), n1.normalized_shape,
+                            n1.weight, n1.bias, n1.eps)
 
 
 class RewardEncoder(nn.Module):
@@ -214,7 +221,7 @@ class FlowHead(nn.Module):
         LeakyReLU(cat(hc, noise_emb(x), fourier(t))), which is a sum of three slices of its weight: the hc
         slice is computed once per action, the time slice once for the steps + 1 grid times, and only the x
         slice at each of the 2 x steps evaluations (what makes a decode a few small matmuls per evaluation,
-        on a CPU where per-op overhead, not FLOPs, is the cost)."""
+        on a CPU where per-op overhead, not FLOPs, is the cost: there the loop runs compiled)."""
         hc = self.trans_emb(h)
         x0 = noise if noise is not None else torch.randn(h.shape[0], self.act_dim, device=h.device,
                                                            dtype=h.dtype, generator=generator)
@@ -223,16 +230,23 @@ class FlowHead(nn.Module):
         w = first.weight
         ts = torch.tensor(grid(steps), device=h.device, dtype=hc.dtype)[:, None]
         t_part = F.linear(relu(self.time_emb(ts)), w[:, 2 * d:])  # (steps + 1, d)
-        fixed = (F.linear(relu(hc), w[:, :d], first.bias)[None] + t_part[:, None]).unbind(0)  # per grid time
-        w_xt = w[:, d:2 * d].t()
-        ne, slope = self.noise_emb, relu.negative_slope
-        # functional calls inside the loop: a module call costs more than these small matmuls on a CPU
-        # (the last layer stays a module call, one per evaluation, which tests count)
+        fixed = F.linear(relu(hc), w[:, :d], first.bias)[None] + t_part[:, None]  # (steps + 1, N, d)
+        ws = (self.noise_emb.weight, self.noise_emb.bias, w[:, d:2 * d], mid.weight, mid.bias, last.weight, last.bias)
+        slope = relu.negative_slope
+        if hc.device.type == "cpu" and hc.dtype == torch.float32 and not torch.is_grad_enabled() \
+                and hc.shape[0] <= cpu_decode.MAX_ROWS and cpu_decode.kernel() is not None:
+            # the same loop compiled, for the few rows where per-op overhead is the cost (model/cpu_decode.py)
+            weights = [cpu_decode.contiguous(t.detach().numpy().T) for t in ws]
+            return torch.from_numpy(cpu_decode.heun_flow(x0.float().numpy(), fixed.numpy(), weights, slope, steps))
+        fixed = fixed.unbind(0)  # per grid time
+        w_x, b_x, w_xt, w_mid, b_mid, w_last, b_last = (t if t.dim() == 1 else t.t() for t in ws)
+        # one fused op per layer (addmm with the bias, LeakyReLU in place): what an evaluation costs at a few
+        # rows is the number of ops it makes
 
         def field(x: torch.Tensor, k: int) -> torch.Tensor:
-            u = torch.addmm(fixed[k], F.leaky_relu(F.linear(x, ne.weight, ne.bias), slope), w_xt)
-            u = F.leaky_relu(F.linear(F.leaky_relu(u, slope), mid.weight, mid.bias), slope)
-            return last(u)
+            u = F.leaky_relu_(torch.addmm(b_x, x, w_x), slope)
+            u = F.leaky_relu_(torch.addmm(fixed[k], u, w_xt), slope)
+            return torch.addmm(b_last, F.leaky_relu_(torch.addmm(b_mid, u, w_mid), slope), w_last)
 
         return heun(field, x0.to(hc.dtype), steps, grid_index=True)
 

@@ -261,6 +261,24 @@ def test_linear_lqr_needs_context():
     assert not np.allclose(linear_lqr.system(0)[1], linear_lqr.system(2)[1])
 
 
+def test_linear_lqr_context_free_policies_fail_on_half_the_held_out_systems():
+    """What makes the family need its context: a policy that ignores the task, here the optimal controller of a
+    training system, scores at or below random on at least half of the held-out systems, for most such
+    policies (measured over all 160: 84 % of them, a median of 6 of the 8 held-out systems)."""
+    Q, R = np.eye(linear_lqr.STATE_DIM), linear_lqr.R_COST * np.eye(linear_lqr.ACTION_DIM)
+    held = [t for t in select_tasks("linear-lqr/*") if t.split == "test"]
+    policies = [LQRController(*linear_lqr.system(t.params["index"]), Q, R)
+                for t in select_tasks("linear-lqr/*") if t.split == "train"][::8]  # 20 of the 160
+    fails = np.zeros((len(held), len(policies)), bool)
+    for i, task in enumerate(held):
+        env = task.make_env(0)
+        own, rand = _rollout(env, task.make_demonstrator(env), 5), _random_score(task, 5)
+        assert own - rand > 100.0, (task.name, own, rand)
+        fails[i] = [(_rollout(env, c, 5) - rand) / (own - rand) <= 0.0 for c in policies]
+    per_policy = fails.mean(0)  # the share of held-out systems on which each context-free policy fails
+    assert np.median(per_policy) >= 0.5 and (per_policy >= 0.5).mean() >= 0.6, per_policy
+
+
 def test_point_goal_held_out_goals_lie_between_training_goals():
     tasks = select_tasks("point-goal/*")
     train = sorted(t.params["angle_deg"] for t in tasks if t.split == "train")

@@ -34,8 +34,8 @@ train:
                         citylearn: 1.5, metaworld: 1.5, mujoco: 1.5}}
   optim: {lr: 1.5e-3, weight_decay: 0.01, warmup_ratio: 0.05, min_lr_ratio: 0.05}
   batch_size: 32
-  steps: 5500                      # 27 min at 0.30 s a step (docs/REPRODUCE.md, third run)
+  steps: 12000                     # 56 min at 0.28 s a step (docs/REPRODUCE.md, fourth run; 5,500 in the third)
   save_every: 500
   log_every: 50
 eval: {workers: 2}
-expect: {train_step_s: 0.30}
+expect: {train_step_s: 0.28}

@@ -68,6 +68,41 @@ def _finished_checkpoint(out: Path, head: str, steps: int) -> str | None:
     return d["checkpoint"] if d.get("steps") == steps and Path(d["checkpoint"]).exists() else None
 
 
+def check_stages(stages: Sequence[str] | None, known: Sequence[str]) -> list[str]:
+    """The stages asked for (all of ``known`` when None), each checked against ``known``."""
+    stages = list(stages or known)
+    bad = [s for s in stages if s not in known]
+    if bad:
+        raise FlowDPTError(f"unknown stage(s) {bad}; expected some of {', '.join(known)}")
+    return stages
+
+
+def collect_family(family: str, root: Path, episodes: int, seed: int, timings: dict[str, float],
+                   progress: bool = True) -> None:
+    """CND histories of every task of ``family`` into ``root`` (complete tasks are skipped), timed."""
+    from .collection import CollectConfig, collect
+    t = time.perf_counter()
+    print(f"[collect] {family}/* -> {root} ({episodes} episodes per history; complete tasks are skipped)", flush=True)
+    collect(f"{family}/*", root, CollectConfig(episodes=episodes, seed=seed), progress=progress)
+    timings["collect_s"] = timings.get("collect_s", 0.0) + time.perf_counter() - t
+
+
+def train_arm(out: Path, name: str, cfg, steps: int, what: str, progress: bool, timings: dict[str, float]) -> str:
+    """Train one arm of an ablation into ``out / name`` unless its marker says it finished at ``steps`` (a
+    killed run resumes from its latest checkpoint); returns its final checkpoint."""
+    from .training import train
+    ck = _finished_checkpoint(out, name, steps)
+    if ck:
+        print(f"[train] {name}: done ({ck})", flush=True)
+        return ck
+    print(f"[train] {what}, {steps} steps, seed {cfg.seed} -> {out / name}", flush=True)
+    t = time.perf_counter()
+    ck = str(train(cfg, resume=True, progress=progress))
+    timings[f"train_{name}_s"] = timings.get(f"train_{name}_s", 0.0) + time.perf_counter() - t
+    write_json_atomic(_done_path(out, name), {"checkpoint": ck, "steps": steps})
+    return ck
+
+
 def _eval_jobs(tasks: Sequence[str], context_len: int, episodes: int, seeds: int):
     from .evaluation.jobs import EvalJob
     jobs = [EvalJob(t, "offline", episodes, seeds, context_len, "demonstrator", label="own") for t in tasks]
@@ -123,11 +158,7 @@ def run_head_ablation(family: str, out: str | Path, *, steps: int | None = None,
     ``budget`` overrides entries of ``DEFAULTS`` other than the model (collection episodes, evaluation
     episodes and seeds, belief samples): the tests' micro runs."""
     from .tasks import select_tasks
-    out = Path(out)
-    stages = list(stages or STAGES)
-    bad = [s for s in stages if s not in STAGES]
-    if bad:
-        raise FlowDPTError(f"unknown stage(s) {bad}; expected some of {', '.join(STAGES)}")
+    out, stages = Path(out), check_stages(stages, STAGES)
     path = out / "ablation.json"
     if stages == ["report"]:
         write_report(out)
@@ -159,26 +190,11 @@ def run_head_ablation(family: str, out: str | Path, *, steps: int | None = None,
         write_json_atomic(path, res)
 
     if "collect" in stages:
-        from .collection import CollectConfig, collect
-        t = time.perf_counter()
-        print(f"[collect] {family}/* -> {out / 'data'} ({budget['collect_episodes']} episodes per history; "
-              f"complete tasks are skipped)", flush=True)
-        collect(f"{family}/*", out / "data", CollectConfig(episodes=budget["collect_episodes"], seed=seed))
-        timings["collect_s"] = timings.get("collect_s", 0.0) + time.perf_counter() - t
+        collect_family(family, out / "data", budget["collect_episodes"], seed, timings, progress)
         save()
     if "train" in stages:
-        from .training import train
         for h in HEADS:
-            ck = _finished_checkpoint(out, h, steps)
-            if ck:
-                print(f"[train] {h}: done ({ck})", flush=True)
-            else:
-                print(f"[train] {h} head, {steps} steps, seed {seed} -> {out / h}", flush=True)
-                t = time.perf_counter()
-                ck = str(train(cfgs[h], resume=True, progress=progress))
-                timings[f"train_{h}_s"] = timings.get(f"train_{h}_s", 0.0) + time.perf_counter() - t
-                write_json_atomic(_done_path(out, h), {"checkpoint": ck, "steps": steps})
-            heads[h]["checkpoint"] = ck
+            heads[h]["checkpoint"] = train_arm(out, h, cfgs[h], steps, f"{h} head", progress, timings)
         save()
     for h in HEADS:
         if ("evaluate" in stages or "belief" in stages) and not heads[h].get("checkpoint"):
@@ -219,6 +235,14 @@ def run_head_ablation(family: str, out: str | Path, *, steps: int | None = None,
 
 
 # ---------------------------------------------------------------------------------------------- report
+def read_result(out: Path, name: str, command: str) -> dict:
+    """An ablation's saved JSON, which its report is rebuilt from; a clear error before it exists."""
+    path = out / name
+    if not path.exists():
+        raise FlowDPTError(f"{path} does not exist: run `{command}` without --stage report first")
+    return json.loads(path.read_text())
+
+
 def _cell(d: dict | None) -> str:
     return "–" if not d else f"{d['iqm']:.2f} [{d['low']:.2f}, {d['high']:.2f}]"
 
@@ -226,10 +250,7 @@ def _cell(d: dict | None) -> str:
 def write_report(out: str | Path) -> Path:
     """``ablation.md``, ``ablation_iqm.png`` and ``ablation_belief.png`` from ``ablation.json`` alone."""
     out = Path(out)
-    path = out / "ablation.json"
-    if not path.exists():
-        raise FlowDPTError(f"{path} does not exist: run `flowdpt ablate head` without --stage report first")
-    res = json.loads(path.read_text())
+    res = read_result(out, "ablation.json", "flowdpt ablate head")
     c, heads = res["config"], res["heads"]
     lines = [f"# Action-head ablation on `{c['family']}`", "",
              f"Both heads trained by one command on the same data, config, {c['steps']} steps and seed {c['seed']} "

@@ -204,17 +204,22 @@ def _add_model_commands(sub) -> None:
     r.set_defaults(fn=cmd_reproduce)
 
     ab = sub.add_parser("ablate", help="ablations as one command: train the variants alike, evaluate, report")
-    ab.add_argument("what", choices=["head"], help="head: the flow head against the Gaussian head")
-    ab.add_argument("--family", default="detour", help="the task family (default: detour, the multimodal one)")
-    ab.add_argument("--out", required=True, help="the ablation directory (data/, flow/, gaussian/, eval/, "
-                                                 "ablation.json, ablation.md, PNGs)")
-    ab.add_argument("--steps", type=int, help="training steps of each head (default: the ablation's budget)")
+    ab.add_argument("what", choices=["head", "ad"], help="head: the flow head against the Gaussian head; ad: DPT "
+                                                         "against Algorithm Distillation on the same data")
+    ab.add_argument("--family", help="the task family (default: detour, the multimodal one, for head; point-goal "
+                                     "for ad)")
+    ab.add_argument("--out", required=True, help="the ablation directory (data/, one run dir per arm, eval/, "
+                                                 "the report's JSON, markdown and PNGs)")
+    ab.add_argument("--steps", type=int, help="training steps of each arm (default: the ablation's budget)")
     ab.add_argument("--seed", type=int, default=0)
-    ab.add_argument("--config", help="a TrainConfig YAML or shipped name used for both heads (default: the "
+    ab.add_argument("--config", help="a TrainConfig YAML or shipped name used for both arms (default: the "
                                      "ablation's small model)")
+    ab.add_argument("--dpt", metavar="CKPT", help="ad: the DPT arm is this checkpoint; AD is trained with its "
+                                                  "training config (data, model, batch, steps, seed)")
+    ab.add_argument("--data", metavar="DIR", help="ad: an existing dataset holding the family (no collection)")
     ab.add_argument("--stage", action="append", choices=["collect", "train", "evaluate", "belief", "report"],
                     help="run only this stage (repeatable; default: all; `report` alone rebuilds the report "
-                         "from ablation.json)")
+                         "from the JSON; belief: head only)")
     ab.add_argument("--workers", type=int, default=1, help="evaluation processes")
     ab.add_argument("--no-progress", action="store_true")
     ab.set_defaults(fn=cmd_ablate)
@@ -468,15 +473,38 @@ def cmd_demo(a) -> int:
 
 def cmd_ablate(a) -> int:
     from pathlib import Path
+    if a.what == "ad":
+        return _ablate_ad(a)
+    if a.dpt or a.data:
+        raise FlowDPTError("--dpt and --data belong to `flowdpt ablate ad`")
     from .ablation import run_head_ablation
-    res = run_head_ablation(a.family, a.out, steps=a.steps, seed=a.seed, config=a.config, stages=a.stage,
-                            workers=a.workers, progress=not a.no_progress)
+    res = run_head_ablation(a.family or "detour", a.out, steps=a.steps, seed=a.seed, config=a.config,
+                            stages=a.stage, workers=a.workers, progress=not a.no_progress)
     acc = res.get("acceptance")
     if acc:
         print(f"prompted IQM: flow {acc['flow_iqm']:.3f}, gaussian {acc['gaussian_iqm']:.3f}, difference "
               f"{acc['difference']:+.3f} (margin {acc['margin']:+.2f}: {'passed' if acc['passed'] else 'not met'})")
     if (Path(a.out) / "ablation.md").exists():
         print(f"report: {Path(a.out) / 'ablation.md'}")
+    return 0
+
+
+def _ablate_ad(a) -> int:
+    import time
+    from pathlib import Path
+    from .ablation_ad import LABELS, run_ad_ablation
+    t = time.perf_counter()
+    res = run_ad_ablation(a.out, family=a.family or "point-goal", dpt=a.dpt, data=a.data, steps=a.steps,
+                          seed=a.seed, config=a.config, stages=a.stage, workers=a.workers,
+                          progress=not a.no_progress)
+    for arm, r in res.get("arms", {}).items():
+        if "online" in r:
+            lo, hi = r["online"]["late_episodes"]
+            late, off = r["online"]["late"], r["offline"]["iqm"]
+            print(f"{LABELS[arm]}: online IQM episodes {lo}-{hi} {late['iqm']:.3f} [{late['low']:.3f}, "
+                  f"{late['high']:.3f}], offline prompted {off['iqm']:.3f} [{off['low']:.3f}, {off['high']:.3f}]")
+    if (Path(a.out) / "ad.md").exists():
+        print(f"report: {Path(a.out) / 'ad.md'} ({time.perf_counter() - t:.0f} s)")
     return 0
 
 

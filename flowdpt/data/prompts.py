@@ -1,4 +1,5 @@
-"""Prompts for offline evaluation: fixed context transitions from a dataset or from demonstrator rollouts."""
+"""Prompts for offline evaluation: fixed context transitions from a dataset or from demonstrator rollouts.
+Each also carries ``step_nums`` (0 at an episode's first step), which only an AD agent reads."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -21,25 +22,29 @@ def prompt_from_dataset(root: str | Path, task: str, count: int, where: str = "e
     if count > n:
         raise DatasetError(f"{task}: a prompt of {count} transitions asked, the history has {n}")
     sl = slice(n - count, n) if where == "end" else slice(0, count)
-    return {"observations": h["observation"][sl], "actions": h["action"][sl], "rewards": h["reward"][sl]}
+    return {"observations": h["observation"][sl], "actions": h["action"][sl], "rewards": h["reward"][sl],
+            "step_nums": h["step_num"][sl]}
 
 
 def prompt_from_demonstrator(task, count: int, seed: int = 0) -> dict[str, np.ndarray]:
     """Roll the task's demonstrator for ``count`` transitions (whole episodes, the last one cut)."""
     env = task.make_env(seed)
     demo = task.make_demonstrator(env)
-    obs_l, act_l, rew_l, ep = [], [], [], 0
+    obs_l, act_l, rew_l, step_l, ep = [], [], [], [], 0
     while len(rew_l) < count:
         obs, _ = env.reset(seed=seed + ep)
         demo.reset()
-        done = False
+        done, t = False, 0
         while not done and len(rew_l) < count:
             a = np.asarray(demo(obs), np.float32)
             obs_l.append(np.asarray(obs, np.float32))
             act_l.append(a)
             obs, r, term, trunc, _ = env.step(a)
             rew_l.append(float(r))
+            step_l.append(t)
+            t += 1
             done = term or trunc
         ep += 1
     env.close()
-    return {"observations": np.stack(obs_l), "actions": np.stack(act_l), "rewards": np.asarray(rew_l, np.float32)}
+    return {"observations": np.stack(obs_l), "actions": np.stack(act_l), "rewards": np.asarray(rew_l, np.float32),
+            "step_nums": np.asarray(step_l, np.int64)}

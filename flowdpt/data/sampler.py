@@ -245,15 +245,20 @@ class DPTDataset(Dataset):
         rng = np.random.default_rng([self.seed, self.epoch, int(i), 0x5A])
         return self.sample(ti, rng)
 
-    def sample(self, ti: int, rng: np.random.Generator) -> dict[str, Any]:
-        """One sample of task index ``ti``."""
+    def window(self, ti: int, rng: np.random.Generator) -> tuple[TaskData, FileIndex, _FileReader, np.ndarray]:
+        """A window of ``context_len + 1`` transitions of task index ``ti``: (task, file, its reader, the
+        window's chronological [start, stop) ranges)."""
         t = self.tasks[ti]
         fi_idx = int(rng.choice(len(t.files), p=self.file_p[ti]))
         fi, reader = t.files[fi_idx], self.readers[ti][fi_idx]
         need = self.context_len + 1
         t0_hi = max(1, fi.length - int(np.ceil(need * max(t.episode_sparsity, 1.0))))
         t0 = int(rng.integers(0, min(t0_hi, fi.length - need + 1)))
-        ranges = gather_window(fi, t0, need, t.episode_sparsity, rng)
+        return t, fi, reader, gather_window(fi, t0, need, t.episode_sparsity, rng)
+
+    def sample(self, ti: int, rng: np.random.Generator) -> dict[str, Any]:
+        """One sample of task index ``ti``."""
+        t, fi, reader, ranges = self.window(ti, rng)
         obs, act = reader.read(OBS_KEY, ranges), reader.read(ACT_KEY, ranges)
         rew = reader.read(REW_KEY, ranges).reshape(-1)
         q = int(ranges[-1, 1]) - 1  # the query: last gathered transition
@@ -315,15 +320,20 @@ class GroupBatch:
         return len(self.tasks)
 
 
-def collate_groups(items: list[dict[str, Any]]) -> list[GroupBatch]:
-    """Stack items per group (groups in sorted order, items in arrival order within a group)."""
+def stack_by_group(items: list[dict[str, Any]], keys: Sequence[str]) -> list[tuple[str, list[str], list[torch.Tensor]]]:
+    """(group, tasks, one stacked tensor per key) per group: groups in sorted order, items in arrival order
+    within a group."""
     by: dict[str, list[dict[str, Any]]] = {}
     for it in items:
         by.setdefault(it["group"], []).append(it)
-    st = lambda rows, k: torch.from_numpy(np.stack([r[k] for r in rows]))  # noqa: E731
-    return [GroupBatch(g, [r["task"] for r in rows], st(rows, "query_observation"), st(rows, "context_observations"),
-                       st(rows, "context_actions"), st(rows, "context_rewards"), st(rows, "target_action"))
+    return [(g, [r["task"] for r in rows], [torch.from_numpy(np.stack([r[k] for r in rows])) for k in keys])
             for g, rows in sorted(by.items())]
+
+
+def collate_groups(items: list[dict[str, Any]]) -> list[GroupBatch]:
+    """Stack items per group (see ``stack_by_group``)."""
+    keys = ("query_observation", "context_observations", "context_actions", "context_rewards", "target_action")
+    return [GroupBatch(g, tasks, *ts) for g, tasks, ts in stack_by_group(items, keys)]
 
 
 class DPTBatchSampler(Sampler[list[int]]):

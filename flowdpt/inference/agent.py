@@ -1,6 +1,7 @@
 """``Agent``: a trained FlowDPT acting in environments, online (context grows FIFO from empty) or offline
 (a fixed prompt). Every transition is recorded whole: the reward of an episode's last step reaches the
-context too, unlike the reference, which drops it at the reset.
+context too, unlike the reference, which drops it at the reset. An AD checkpoint (``layout: ad``) acts
+through the same calls, its stream kept by ``inference/ad.py``.
 """
 from __future__ import annotations
 
@@ -36,6 +37,9 @@ class Agent:
         # layout "cached": the context's keys and values are kept between actions (model/cached.py)
         self.cached = getattr(model.cfg, "layout", "paper") == "cached"
         self._cache = None
+        # layout "ad": one chronological stream per env, its keys and values kept (inference/ad.py)
+        self.ad = getattr(model.cfg, "layout", "paper") == "ad"
+        self._stream = None
         self.autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if device.type == "cuda" \
             else nullcontext
 
@@ -86,6 +90,10 @@ class Agent:
         raw ``observations``, ``actions``, ``rewards`` arrays, or ``(dataset_dir, count)`` for the last
         ``count`` transitions of the task's history there (offline: the context never changes).
 
+        An AD agent (``layout: ad``) encodes the prompt once as the start of its stream and then appends its
+        own transitions after it (see ``inference/ad.py``); a prompt mapping may carry ``step_nums`` (0 at an
+        episode's first step) for its episode starts.
+
         ``task_name`` may be a list of tasks of one group: then ``num_envs`` contexts per task run through one
         forward per step (rows task-major: task k's env j is row k * num_envs + j), ``prompt`` is None or one
         prompt per task, and ``seeds`` has one entry per row. Each row is normalised with its own task's
@@ -124,6 +132,7 @@ class Agent:
         self.ctx_act = np.zeros((E, L, self.act_dim), np.float32)
         self.ctx_rew = np.zeros((E, L), np.float32)
         self.ctx_len = np.zeros(E, np.int64)
+        ctx_start = np.zeros((E, L), bool)  # episode starts of the prompts (layout ad)
         self.offline = prompts[0] is not None
         for k, (name, pr) in enumerate(zip(names, prompts)):
             if pr is None:
@@ -135,6 +144,8 @@ class Agent:
             self.ctx_obs[r, :n] = (p["observations"][-n:] - self.obs_mean[r][:, None]) / self.obs_std[r][:, None]
             self.ctx_act[r, :n] = p["actions"][-n:]
             self.ctx_rew[r, :n] = p["rewards"][-n:] * self.reward_scale[r][:, None]
+            if "step_nums" in p:
+                ctx_start[r, :n] = p["step_nums"][-n:] == 0
             self.ctx_len[r] = n
         self.task = names[0]
         if self.cached:
@@ -143,6 +154,15 @@ class Agent:
                 self._cache = self.model.new_cache(E, self.device, dtype)
                 for n in sorted(set(self.ctx_len.tolist()) - {0}):  # the prompts, encoded once
                     self._append(np.flatnonzero(self.ctx_len == n), slice(0, n))
+        if self.ad:
+            from .ad import ADStream
+            with torch.no_grad(), self.autocast():
+                dtype = torch.bfloat16 if self.device.type == "cuda" else torch.float32
+                self._stream = ADStream(self.model, self.group, E, self.act_dim, self.device, dtype)
+                for n in sorted(set(self.ctx_len.tolist()) - {0}):  # the prompts, encoded once as a prefix
+                    rows = np.flatnonzero(self.ctx_len == n)
+                    self._stream.prompt(rows, self.ctx_obs[rows, :n], self.ctx_act[rows, :n], self.ctx_rew[rows, :n],
+                                        ctx_start[rows, :n])
         seeds = list(seeds) if seeds is not None else [self.seed * 100_003 + i for i in range(E)]
         if len(seeds) != E:
             raise ValueError(f"seeds has {len(seeds)} entries for {E} env(s)")
@@ -160,6 +180,11 @@ class Agent:
         if p["observations"].shape != (n, self.obs_dim) or p["actions"].shape != (n, self.act_dim):
             raise ValueError(f"prompt for {self.task!r}: expected observations ({n}, {self.obs_dim}) and actions "
                              f"({n}, {self.act_dim}), got {p['observations'].shape} and {p['actions'].shape}")
+        if "step_nums" in prompt:
+            p["step_nums"] = np.asarray(prompt["step_nums"], np.float32).reshape(-1)
+            if len(p["step_nums"]) != n:
+                raise ValueError(f"prompt for {self.task!r}: step_nums has {len(p['step_nums'])} entries for "
+                                 f"{n} transitions")
         for k, v in p.items():
             if not np.all(np.isfinite(v)):
                 raise ValueError(f"prompt for {self.task!r}: {k} holds NaN or inf")
@@ -213,7 +238,9 @@ class Agent:
                 noise = torch.as_tensor(np.asarray(noise, np.float32).reshape(self.num_envs, self.act_dim)[rows])
             noise = noise.to(self.device)
             with torch.no_grad(), self.autocast():
-                if self.cached:  # one query token per block over the kept keys and values
+                if self.ad:  # one token per block over the stream's kept keys and values
+                    a = self._stream.act(rows, qn[rows], noise, self.steps)
+                elif self.cached:  # one query token per block over the kept keys and values
                     every = len(rows) == self.num_envs
                     a = self.model.act_cached(self.group, self._cache, None if every else t(rows), t(qn[rows]),
                                               noise=noise, steps=self.steps)
@@ -229,7 +256,8 @@ class Agent:
     def observe(self, rewards, dones=None) -> None:
         """Record the transition (observation, action, reward) of the last ``act`` for each active env.
         ``dones`` is accepted for the gym loop's convenience: in-context RL keeps the context across
-        episodes, so an episode end changes nothing here."""
+        episodes, so an episode end changes nothing here, except for an AD agent, whose next token is padded
+        after an episode end (None: no episode ended). An AD agent appends offline too (``reset``)."""
         if self._pending is None:
             raise FlowDPTError("agent.observe must follow agent.act")
         qn, a, mask = self._pending
@@ -237,6 +265,13 @@ class Agent:
         r = np.asarray(rewards, np.float32).reshape(-1)
         if r.shape[0] != self.num_envs:
             raise ValueError(f"expected {self.num_envs} rewards, got {r.shape[0]}")
+        if self.ad:
+            d = np.zeros(self.num_envs, bool) if dones is None else np.asarray(dones, bool).reshape(-1)
+            if d.shape[0] != self.num_envs:
+                raise ValueError(f"expected {self.num_envs} dones, got {d.shape[0]}")
+            with torch.no_grad(), self.autocast():
+                self._stream.observe(mask, a, r * self.reward_scale, d)
+            return
         if self.offline:
             return
         L = self.context_len
@@ -255,7 +290,8 @@ class Agent:
                 self._append(rows, self.ctx_len[rows] - 1)
 
     def context(self, env: int = 0) -> dict[str, np.ndarray]:
-        """The current context of one env (normalised observations, raw actions, scaled rewards)."""
+        """The current context of one env (normalised observations, raw actions, scaled rewards); for an AD
+        agent, its prompt (its stream lives in the model's cache)."""
         n = int(self.ctx_len[env])
         return {"observations": self.ctx_obs[env, :n].copy(), "actions": self.ctx_act[env, :n].copy(),
                 "rewards": self.ctx_rew[env, :n].copy()}

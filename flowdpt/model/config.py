@@ -19,7 +19,8 @@ class ModelConfig:
     bias: bool = True
     dropout: float = 0.0
     head: str = "flow"              # "flow" (rectified flow, the paper) or "gaussian" (the ablation)
-    layout: str = "paper"           # "paper" (query first, nothing cached) or "cached" (model/cached.py)
+    layout: str = "paper"           # "paper" (query first, nothing cached), "cached" (model/cached.py) or "ad"
+                                    # (the Algorithm Distillation baseline, model/ad.py)
     cached_queries: int = 32        # layout cached: query copies per training sequence (context prefixes)
     flow_steps: int = 32            # Heun steps M at inference
     fourier_min: float = 1.0
@@ -35,8 +36,8 @@ class ModelConfig:
             raise ValueError(f"d_model {self.d_model} is not divisible by n_heads {self.n_heads}")
         if self.head not in ("flow", "gaussian"):
             raise ValueError(f"head must be 'flow' or 'gaussian', got {self.head!r}")
-        if self.layout not in ("paper", "cached"):
-            raise ValueError(f"layout must be 'paper' or 'cached', got {self.layout!r}")
+        if self.layout not in ("paper", "cached", "ad"):
+            raise ValueError(f"layout must be 'paper', 'cached' or 'ad', got {self.layout!r}")
         if self.cached_queries < 2:
             raise ValueError(f"cached_queries must be >= 2 (the empty and the full context), got {self.cached_queries}")
         if self.d_model % 2:

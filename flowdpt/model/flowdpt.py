@@ -294,6 +294,15 @@ class Head(nn.Module):
 
 
 # ------------------------------------------------------------------------------------------------ model
+def loss_outputs(per_pos: torch.Tensor) -> dict[str, torch.Tensor]:
+    """A training forward's outputs from the loss at every position (N, P): the loss to optimise (the mean), and,
+    detached for the logs, the first position's (the query alone), the last's (the full context), per sample
+    and per position (the context-use curve)."""
+    return {"loss": per_pos.mean(), "loss_query_only": per_pos[:, 0].mean().detach(),
+            "loss_last": per_pos[:, -1].mean().detach(), "per_sample": per_pos.mean(1).detach(),
+            "per_position": per_pos.detach()}
+
+
 class GroupedModel(nn.Module):
     """What every layout shares: per-group encoders and heads around one transformer."""
 
@@ -340,9 +349,7 @@ class FlowDPT(GroupedModel):
             losses.append(self.head[g.group].loss(hg, target))  # (n, L + 1)
             start += n
         per_pos = torch.cat(losses, dim=0)
-        return {"loss": per_pos.mean(), "loss_query_only": per_pos[:, 0].mean().detach(),
-                "loss_last": per_pos[:, -1].mean().detach(), "per_sample": per_pos.mean(1).detach(),
-                "per_position": per_pos.detach()}
+        return loss_outputs(per_pos)
 
     @torch.no_grad()
     def act(self, group: str, query_obs: torch.Tensor, ctx_obs: torch.Tensor, ctx_act: torch.Tensor,

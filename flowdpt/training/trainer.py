@@ -14,7 +14,7 @@ import random
 import time
 from contextlib import nullcontext
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -25,6 +25,7 @@ from tqdm.auto import tqdm
 
 from ..data.catalog import metadata_for_checkpoint
 from ..data.sampler import DPTBatchSampler, DPTDataset, collate_groups
+from ..data.windows import ADDataset, collate_windows
 from ..locks import exclusive
 from ..model import build_model
 from ..model.cached import prefix_sizes
@@ -119,11 +120,19 @@ class Trainer:
         if d.distinct_queries and cfg.model.layout != "cached":
             raise ValueError(f"data.distinct_queries needs model.layout: cached (the {cfg.model.layout!r} layout "
                              f"has one query slot per sequence)")
-        queries = len(prefix_sizes(cfg.model.cached_queries, cfg.model.context_len)) if d.distinct_queries else 1
-        self.dataset = DPTDataset(d.root, cfg.model.context_len, d.tasks, split="train", weights=d.weights,
-                                  obs_norm=d.obs_norm, samples_per_epoch=d.samples_per_epoch, seed=cfg.seed,
-                                  preload=d.preload, domain_share=d.domain_share,
-                                  independent_query=d.independent_query, queries=queries)
+        common = dict(split="train", weights=d.weights, obs_norm=d.obs_norm, samples_per_epoch=d.samples_per_epoch,
+                      seed=cfg.seed, preload=d.preload, domain_share=d.domain_share)
+        self.collate: Callable[[list[dict[str, Any]]], list] = collate_groups
+        if cfg.model.layout == "ad":  # chronological windows, the taken actions as targets (data/windows.py)
+            if d.independent_query:
+                raise ValueError("data.independent_query has no meaning for model.layout: ad (an AD window has no "
+                                 "query); set it to 0")
+            self.dataset = ADDataset(d.root, cfg.model.context_len, d.tasks, **common)
+            self.collate = collate_windows
+        else:
+            queries = len(prefix_sizes(cfg.model.cached_queries, cfg.model.context_len)) if d.distinct_queries else 1
+            self.dataset = DPTDataset(d.root, cfg.model.context_len, d.tasks, independent_query=d.independent_query,
+                                      queries=queries, **common)
         self.metadata = metadata_for_checkpoint(self.dataset.all_tasks, d.obs_norm)
         groups = {t.group: [t.obs_dim, t.action_dim] for t in self.dataset.all_tasks}
         if cfg.model.groups and cfg.model.groups != groups:
@@ -210,7 +219,7 @@ class Trainer:
             # The loader's own generator: creating an iterator draws a base seed from it, which would otherwise
             # come from the global RNG and shift the flow noise of a run resumed mid-epoch by one draw.
             gen = torch.Generator().manual_seed(self.cfg.seed * 1000 + self.rank + 7919 * epoch)
-            loader = DataLoader(self.dataset, batch_sampler=self.batch_sampler, collate_fn=collate_groups,
+            loader = DataLoader(self.dataset, batch_sampler=self.batch_sampler, collate_fn=self.collate,
                                 num_workers=nw, pin_memory=self.device.type == "cuda",
                                 prefetch_factor=4 if nw else None, generator=gen)
             yield from loader
@@ -232,7 +241,8 @@ class Trainer:
         if cfg.tensorboard and self.rank == 0:
             from torch.utils.tensorboard import SummaryWriter
             tb = SummaryWriter(str(self.out / "tb"))
-        tokens_per_step = cfg.batch_size * (cfg.model.context_len + 2) * self.world
+        seq = cfg.model.context_len + (0 if cfg.model.layout == "ad" else 2)  # AD: no BOS, no query
+        tokens_per_step = cfg.batch_size * seq * self.world
         bar = tqdm(total=cfg.steps, initial=self.step, desc="train", unit="step", disable=not self.progress)
         self.model.train()
         t_last, n_last, last_path = time.perf_counter(), self.step, None
@@ -254,7 +264,7 @@ class Trainer:
                 for k in ("loss", "loss_query_only", "loss_last"):
                     acc[k] += float(out[k].detach())
                 acc["n"] += 1
-                curve.add([g.group for g in batch], [g.query_observation.shape[0] for g in batch],
+                curve.add([g.group for g in batch], [len(g) for g in batch],
                           out["per_position"])
                 bar.update()
                 if self.step % cfg.log_every == 0 or self.step == cfg.steps:

@@ -1,0 +1,74 @@
+"""The AD sampler: chronological windows of a learning history, batched by task group (``layout: ad``).
+
+A window is ``context_len + 1`` transitions taken in order from a random step of one history, by the DPT
+sampler's own rules (file choice, start step, the episode_sparsity gaps of ``gather_window``), and never
+permuted. Its last ``context_len`` steps are the tokens, each carrying the previous step's action and reward;
+the first step only lends its action and reward to the second. Targets are the actions the history took
+(``action``, noise and all), never ``demonstrator_action``: AD distils the learning algorithm, not the expert.
+Observations, rewards and the task mix are normalised and weighted as for DPT (``DPTDataset``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from .format import ACT_KEY, OBS_KEY, REW_KEY
+from .sampler import DPTDataset, stack_by_group
+
+WINDOW_KEYS = ("observations", "prev_actions", "prev_rewards", "episode_start", "target_actions")
+
+
+class ADDataset(DPTDataset):
+    """AD windows from a dataset directory; every option but the query ones is ``DPTDataset``'s. Item ``i``
+    of epoch ``e`` depends only on (seed, e, i), as there."""
+
+    def __init__(self, root: str | Path, context_len: int = 256, tasks: str | Sequence[str] | None = None,
+                 **kw: Any):
+        for k in ("independent_query", "queries", "permute"):
+            if k in kw:
+                raise ValueError(f"ADDataset has no {k!r}: an AD window is one chronological stream, with no "
+                                 f"query and no permutation")
+        super().__init__(root, context_len, tasks, permute=False, **kw)
+
+    def sample(self, ti: int, rng: np.random.Generator) -> dict[str, Any]:
+        """One window of task index ``ti``: arrays of ``context_len`` tokens (see the module docstring)."""
+        t, fi, reader, ranges = self.window(ti, rng)
+        steps = np.concatenate([np.arange(a, b) for a, b in ranges])
+        obs, act = reader.read(OBS_KEY, ranges), reader.read(ACT_KEY, ranges)
+        rew = reader.read(REW_KEY, ranges).reshape(-1) * t.reward_scale
+        # step_num == 0 (the catalog's episode starts); a window's later pieces all begin at one
+        start = np.isin(steps, fi.ep_starts)
+        mean, std = self.norm[t.name]
+        return {"task": t.name, "group": t.group, "steps": steps[1:],
+                "observations": ((obs[1:] - mean) / std).astype(np.float32),
+                "prev_actions": act[:-1].astype(np.float32), "prev_rewards": rew[:-1].astype(np.float32),
+                "episode_start": start[1:], "target_actions": act[1:].astype(np.float32)}
+
+
+@dataclass
+class WindowBatch:
+    """All windows of one task group in a batch, stacked so that the group's encoders and head run once."""
+
+    group: str
+    tasks: list[str]
+    observations: torch.Tensor    # (B, T, obs_dim), normalised
+    prev_actions: torch.Tensor    # (B, T, act_dim): the action of the step before each token's
+    prev_rewards: torch.Tensor    # (B, T): the reward of the step before, scaled
+    episode_start: torch.Tensor   # (B, T) bool: the token's step is an episode's first (step_num == 0)
+    target_actions: torch.Tensor  # (B, T, act_dim): the action the history took at the token's step
+
+    def to(self, device, non_blocking: bool = False) -> "WindowBatch":
+        return replace(self, **{f.name: getattr(self, f.name).to(device, non_blocking=non_blocking)
+                                for f in fields(self) if f.name in WINDOW_KEYS})
+
+    def __len__(self) -> int:
+        return len(self.tasks)
+
+
+def collate_windows(items: list[dict[str, Any]]) -> list[WindowBatch]:
+    """Stack windows per group (see ``stack_by_group``)."""
+    return [WindowBatch(g, tasks, *ts) for g, tasks, ts in stack_by_group(items, WINDOW_KEYS)]

@@ -113,7 +113,7 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | No
             off.iqm - wr.iqm >= THRESHOLDS["wrong_prompt_drop"]
         if fam == NEEDS_CONTEXT:
             # reported, not enforced: a property of the family more than of the model (measured: 3 of 8 at or
-            # below random, the others 0.03-0.18, query-alone IQM 0.02)
+            # below random in one run and 2 of 8 in another, the others just above; query-alone IQM 0.01-0.02)
             family_notes.append(f"{fam}: the query alone scores at or below random on {len(fails)} of "
                                 f"{len(free_t)} held-out tasks (IQM {table[-1]['offline_no_context']:.2f})")
             key = "context_gain_where_context_free_fails"

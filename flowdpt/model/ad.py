@@ -30,6 +30,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import ModelConfig
+from .cached import finish_block, split_heads
 from .flowdpt import Block, Encoder, GroupedModel, Head, Transformer, loss_outputs, module_key
 
 
@@ -63,15 +64,11 @@ def block_step(block: Block, x: torch.Tensor, bias: torch.Tensor,
                past: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, ...]:
     """One pre-LN block for tokens x (B, n, d) attending to ``past`` keys/values (B, H, m, hd), if any, then to
     themselves, under ``bias`` (B or 1, H, n, m + n). Returns (next x, this block's keys, values of x)."""
-    att = block.attention
-    B, n, d = x.shape
-    q, k, v = att.in_proj(block.norm1(x)).view(B, n, 3, att.n_heads, att.head_dim).unbind(2)
-    q, k, v = att.q_norm(q).transpose(1, 2), att.k_norm(k).transpose(1, 2), v.transpose(1, 2)
+    q, k, v = split_heads(block, x)
     keys, vals = (k, v) if past is None else (torch.cat([past[0], k], 2), torch.cat([past[1], v], 2))
-    p = att.dropout if block.training else 0.0
+    p = block.attention.dropout if block.training else 0.0
     y = F.scaled_dot_product_attention(q, keys, vals, attn_mask=bias.to(q.dtype), dropout_p=p)
-    x = x + block.drop(att.out_proj(y.transpose(1, 2).reshape(B, n, d)))
-    return x + block.mlp(block.norm2(x)), k, v
+    return finish_block(block, x, y), k, v
 
 
 # ---------------------------------------------------------------------------------------------- tokens

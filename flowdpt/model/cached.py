@@ -43,7 +43,7 @@ def _norm(m: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
     return F.layer_norm(x, m.normalized_shape, m.weight, m.bias, m.eps) if isinstance(m, torch.nn.LayerNorm) else x
 
 
-def _split_heads(block: Block, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def split_heads(block: Block, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(q, k, v), each (B, H, T, hd), of LN1(x) for one block, with its q/k norms."""
     att = block.attention
     B, T, _ = x.shape
@@ -52,7 +52,7 @@ def _split_heads(block: Block, x: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     return _norm(att.q_norm, q).transpose(1, 2), _norm(att.k_norm, k).transpose(1, 2), v.transpose(1, 2)
 
 
-def _finish(block: Block, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+def finish_block(block: Block, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """The rest of a block after attention output y (B, H, T, hd): out_proj, residual, MLP, residual."""
     B, _, T, _ = y.shape
     att, mlp = block.attention, block.mlp
@@ -65,21 +65,21 @@ def _finish(block: Block, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 def context_step(block: Block, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One block for context tokens (B, n, d), each attending to itself alone: its attention output is its
     own value. Returns (next x, keys, values) of this block, the keys and values being what queries read."""
-    _, k, v = _split_heads(block, x)
-    return _finish(block, x, v), k, v
+    _, k, v = split_heads(block, x)
+    return finish_block(block, x, v), k, v
 
 
 def query_step(block: Block, x: torch.Tensor, ck: torch.Tensor, cv: torch.Tensor,
                visible: torch.Tensor) -> torch.Tensor:
     """One block for query tokens x (B, m, d) over context keys/values ck, cv (B, H, n, hd): query j sees
     the context slots where ``visible`` (B or 1, m, n) is True, and itself (never another query)."""
-    q, k, v = _split_heads(block, x)
+    q, k, v = split_heads(block, x)
     m = q.shape[2]
     keys, vals = torch.cat([ck, k], dim=2), torch.cat([cv, v], dim=2)
     own = torch.eye(m, dtype=torch.bool, device=x.device).expand(visible.shape[0], m, m)
     mask = torch.cat([visible, own], dim=-1)[:, None]  # (B, 1, m, n + m)
     p = block.attention.dropout if block.training else 0.0
-    return _finish(block, x, F.scaled_dot_product_attention(q, keys, vals, attn_mask=mask, dropout_p=p))
+    return finish_block(block, x, F.scaled_dot_product_attention(q, keys, vals, attn_mask=mask, dropout_p=p))
 
 
 def decode_step(block: Block, x: torch.Tensor, keys: torch.Tensor, vals: torch.Tensor,
@@ -87,9 +87,9 @@ def decode_step(block: Block, x: torch.Tensor, keys: torch.Tensor, vals: torch.T
     """One block for one query token per row (B, 1, d) at inference, over a cache's keys and values whose
     last slot is scratch: the query's own key and value go there, so no concatenation of the cache is made.
     ``mask`` (B, 1, 1, slots) or None when every slot is visible."""
-    q, k, v = _split_heads(block, x)
+    q, k, v = split_heads(block, x)
     keys[:, :, -1:], vals[:, :, -1:] = k, v
-    return _finish(block, x, F.scaled_dot_product_attention(q, keys, vals, attn_mask=mask))
+    return finish_block(block, x, F.scaled_dot_product_attention(q, keys, vals, attn_mask=mask))
 
 
 class ContextCache:

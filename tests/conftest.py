@@ -49,13 +49,16 @@ def assert_import_is_cheap(task_names: list[str], suite_modules: list[str]) -> N
 def flowdpt_cache(tmp_path_factory):
     """Point the index cache at a temp dir for the whole session (and for CLI subprocesses)."""
     d = tmp_path_factory.mktemp("flowdpt-cache")
-    old = os.environ.get("FLOWDPT_CACHE")
-    os.environ["FLOWDPT_CACHE"] = str(d)
+    # JAX's compilation cache too (Kinetix): every run compiles as on a fresh machine, and ~/.cache stays clean
+    new = {"FLOWDPT_CACHE": str(d), "FLOWDPT_JAX_CACHE": str(d / "jax")}
+    old = {k: os.environ.get(k) for k in new}
+    os.environ.update(new)
     yield d
-    if old is None:
-        os.environ.pop("FLOWDPT_CACHE", None)
-    else:
-        os.environ["FLOWDPT_CACHE"] = old
+    for k, v in old.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
 
 
 def cli_cmd() -> list[str]:

@@ -15,7 +15,7 @@ import pytest
 
 from flowdpt.cli import main
 from flowdpt.errors import FlowDPTError
-from flowdpt.evaluation.jobs import EvalJob, load_records
+from flowdpt.evaluation.jobs import EvalJob, batch_jobs, job_path, load_records
 from flowdpt.reproduce import Recipe, shipped_recipes
 from flowdpt.reproduce.pipeline import Reproduction, run
 from flowdpt.shards import parse_shard, take_shard
@@ -65,10 +65,10 @@ def test_shards_are_disjoint_and_cover_the_list():
 
 def test_a_missing_suite_is_skipped_with_one_line(capsys):
     recipe = Recipe.from_dict({"suites": {"point-goal": {"tasks": "point-goal/angle-00*"},
-                                          "kinetix": {}}})
+                                          "humenv": {}}})
     rep = Reproduction(recipe, "unused")
     assert rep.suites == ["point-goal"]
-    assert "skipping suite kinetix: kinetix is not installed" in capsys.readouterr().out
+    assert "skipping suite humenv: humenv is not installed" in capsys.readouterr().out
 
 
 def test_eval_jobs_have_distinct_keys_and_the_other_prompt_is_another_task():
@@ -166,6 +166,23 @@ def test_killed_evaluation_resumes_to_the_same_results(trained, tmp_path):
     assert again.returncode == 0, out
     assert f"{total - done} job(s) run, {done} already done" in out
     assert json.loads((tmp_path / "killed" / "results.json").read_text()) == reference
+
+    # a kill between two of one batch's writes: the batch reruns whole (one batched rollout), but only its
+    # jobs without a result count as run, and the result it wrote is kept as it was
+    rep = Reproduction(Recipe.load("smoke"), trained)
+    eval_dir = tmp_path / "whole" / "eval"
+    batch = next(b for b in batch_jobs(rep.jobs(), rep.recipe.eval.batch_tasks) if len(b) > 1)
+    kept = job_path(eval_dir, batch[0])
+    before = (kept.read_bytes(), kept.stat().st_mtime_ns)
+    for j in batch[1:]:
+        job_path(eval_dir, j).unlink()
+    (tmp_path / "whole" / "results.json").unlink()
+    again = _evaluate(trained, tmp_path / "whole")
+    out = again.communicate(timeout=600)[0]
+    assert again.returncode == 0, out
+    assert f"{len(batch) - 1} job(s) run, {total - len(batch) + 1} already done" in out
+    assert (kept.read_bytes(), kept.stat().st_mtime_ns) == before
+    assert json.loads((tmp_path / "whole" / "results.json").read_text()) == reference
 
 
 def test_sharded_evaluation_merges_to_the_whole(trained, tmp_path):

@@ -71,7 +71,7 @@ def test_reference_task_without_suite_names_the_extra():
         else:  # no pip route (Bi-DexHands): a clear metadata-only error
             with pytest.raises(FlowDPTError, match="catalogued for its metadata only"):
                 t.make_env()
-    assert {"kinetix", "humenv", "bidexhands"} <= checked, checked
+    assert {"humenv", "bidexhands"} <= checked, checked  # kinetix has its adapter: tests/domains/test_kinetix.py
     assert issubclass(MissingExtraError, ImportError)
 
 
@@ -79,9 +79,9 @@ def test_tasks_list_cli(capsys):
     assert cli.main(["tasks", "list", "--domain", "point-goal", "--split", "test", "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
     assert len(rows) == point_goal.N_TEST and all(r["split"] == "test" and r["runnable"] == "yes" for r in rows)
-    assert cli.main(["tasks", "list", "--domain", "kinetix"]) == 0
+    assert cli.main(["tasks", "list", "--domain", "humenv"]) == 0
     out = capsys.readouterr().out
-    assert "kinetix/l-mjc-hopper-v1" in out and "needs [kinetix]" in out and out.rstrip().endswith("48 tasks")
+    assert "humenv/REWARD~move-ego-0-0" in out and "needs [humenv]" in out and out.rstrip().endswith("15 tasks")
     assert cli.main(["tasks", "list", "--domain", "linear-lqr", "--split", "train", "--json"]) == 0
     assert len(json.loads(capsys.readouterr().out)) == linear_lqr.N_TRAIN
 

@@ -144,7 +144,8 @@ def _init_worker(checkpoint: str, device: str, seed: int, plugins: tuple[str, ..
 
 def _work(batch: list[EvalJob], out_dir: str, data: str | None, seed0: int, plugins: tuple[str, ...]) -> str:
     for job, recs in zip(batch, run_batch_jobs(_AGENT, batch, data, seed0, plugins)):
-        write_json_atomic(job_path(out_dir, job), {"job": asdict(job), "records": recs})
+        if not _valid(job_path(out_dir, job)):  # a batch cut off between two writes keeps what it wrote
+            write_json_atomic(job_path(out_dir, job), {"job": asdict(job), "records": recs})
     return batch[0].key
 
 
@@ -173,15 +174,19 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
     todo = [b for b in mine if not all(_valid(job_path(out_dir, j)) for j in b)]
     todo.sort(key=_cost, reverse=True)  # longest first, so the last batch to finish is a short one
     data = str(data) if data else None
-    n_todo = sum(len(b) for b in todo)
+    # counted per result file: a batch killed between two of its writes reruns whole (its jobs share one
+    # batched rollout), but only its jobs without a file count as run
+    need = {j.key for b in todo for j in b if not _valid(job_path(out_dir, j))}
+    n_todo = len(need)
     bar = tqdm(total=n_todo, desc="eval", unit="job", disable=not progress)
     if workers <= 1 or len(todo) <= 1:
         _init_worker(str(checkpoint), device, seed0, plugins, threads=0, steps=steps)
         for b in todo:
             _work(b, str(out_dir), data, seed0, plugins)
-            bar.update(len(b))
+            bar.update(sum(j.key in need for j in b))
     else:
-        failed = _run_pool(todo, str(checkpoint), str(out_dir), data, device, seed0, plugins, workers, bar, steps)
+        failed = _run_pool(todo, str(checkpoint), str(out_dir), data, device, seed0, plugins, workers, bar, steps,
+                           need=need)
         if failed:
             bar.close()
             lines = "; ".join(f"{k}: {e}" for k, e in sorted(failed.items())[:3])
@@ -193,7 +198,7 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
 
 def _run_pool(todo: list[list[EvalJob]], checkpoint: str, out_dir: str, data: str | None, device: str, seed0: int,
               plugins: tuple[str, ...], workers: int, bar, steps: int | None = None,
-              restarts: int = 3) -> dict[str, str]:
+              restarts: int = 3, need: set[str] | None = None) -> dict[str, str]:
     """Run the batches in spawned workers; returns {job key: error} for the jobs that failed. A batch that
     raises is reported and the others go on. A worker that dies (a simulator's segfault) breaks the pool: a
     new pool takes the batches that have a job without a result, up to ``restarts`` times."""
@@ -224,7 +229,7 @@ def _run_pool(todo: list[list[EvalJob]], checkpoint: str, out_dir: str, data: st
                     print(f"eval: batch of {len(batch)} job(s) ({names}) failed: {type(e).__name__}: {e}",
                           flush=True)
                 bar.set_postfix_str(batch[0].task[-28:])
-                bar.update(len(batch))
+                bar.update(len(batch) if need is None else sum(j.key in need for j in batch))
         if not broken:
             break
         print(f"eval: a worker died (attempt {attempt + 1}); restarting the pool for the jobs without a result",

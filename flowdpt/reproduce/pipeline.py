@@ -29,7 +29,7 @@ STAGES = ("collect", "train", "evaluate", "report")
 # the Python package each suite needs (None: flowdpt ships what it needs)
 SUITE_PACKAGES = {"mujoco": "mujoco", "metaworld": "metaworld", "controlgym": "controlgym",
                   "industrial_benchmark": None, "citylearn": "citylearn", "metadrive": "metadrive",
-                  "sinergym": "sinergym", "point-goal": None, "linear-lqr": None}
+                  "sinergym": "sinergym", "kinetix": "kinetix", "point-goal": None, "linear-lqr": None}
 
 
 def suite_tasks(suite: str, budget: SuiteBudget, split: str) -> list[Task]:

@@ -21,7 +21,7 @@ BUILTIN_FAMILY_MODULES = ["flowdpt.tasks.point_goal", "flowdpt.tasks.linear_lqr"
 DOMAIN_MODULES = ["flowdpt.tasks.domains.metaworld", "flowdpt.tasks.domains.controlgym",
                   "flowdpt.tasks.domains.citylearn", "flowdpt.tasks.domains.industrial_benchmark",
                   "flowdpt.tasks.domains.mujoco", "flowdpt.tasks.domains.metadrive",
-                  "flowdpt.tasks.domains.sinergym"]
+                  "flowdpt.tasks.domains.sinergym", "flowdpt.tasks.domains.kinetix"]
 # pip extra that brings each of the reference's suites (None: no pip route exists).
 REFERENCE_EXTRAS = {"mujoco": "mujoco", "metaworld": "metaworld", "industrial_benchmark": "ib",
                     "citylearn": "citylearn", "controlgym": "controlgym", "metadrive": "metadrive",

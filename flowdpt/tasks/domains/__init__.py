@@ -11,7 +11,7 @@ from typing import Any
 # Meta-World or on Python 3.11 (SinerGym 3.5.1, opyplus and eppy: see requirements/no-deps.txt); the `domains`
 # extra brings what they really need at run time.
 INSTALL_ALL = ("pip install 'flowdpt[domains]' && pip install --no-deps controlgym==1.0.0 citylearn==2.1.2 "
-               "sinergym==3.5.1 opyplus==2.0.7 eppy==0.6.7")
+               "sinergym==3.5.1 opyplus==2.0.7 eppy==0.6.7 kinetix-env==3.0.2 gymnax==1.0.1")
 
 
 def package_json(relpath: str) -> dict[str, Any]:

@@ -27,6 +27,12 @@ REPO = Path(__file__).resolve().parents[1]
 if sys.path[0] != str(REPO):
     sys.path.insert(0, str(REPO))
 
+def pytest_collection_modifyitems(items):
+    """The Kinetix tests run last: JAX starts threads in this process, and a later os.fork() (a DataLoader's or
+    a test's own workers) could deadlock on a lock one of them holds, as JAX warns."""
+    items.sort(key=lambda item: "test_kinetix.py" in item.nodeid)  # stable: the rest keep their order
+
+
 # ------------------------------------------------------------------------------------------------ env
 @pytest.fixture
 def no_network(monkeypatch):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import sys
 import time
 import warnings
 import zlib
@@ -226,7 +227,10 @@ def collect(patterns: str, out: str | Path, cfg: CollectConfig | None = None, *,
             rows.append(collect_task(t.name, str(out), cfg, plugins))
             bar.update()
     else:
-        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        # fork is cheap, but not after JAX has started its threads in this process (Kinetix): a forked child
+        # can deadlock on a lock one of them held, as JAX warns
+        fork = "fork" in mp.get_all_start_methods() and "jax" not in sys.modules
+        ctx = mp.get_context("fork" if fork else "spawn")
         with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
             futs = [pool.submit(collect_task, t.name, str(out), cfg, plugins) for t in tasks]
             for fut in as_completed(futs):

@@ -171,12 +171,12 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
         raise FlowDPTError("evaluation jobs must be distinct; got duplicates: "
                            f"{sorted({k for k in keys if keys.count(k) > 1})[:3]}")
     mine = take_shard(batch_jobs(jobs, batch_tasks), shard, key=lambda b: b[0].key)
-    todo = [b for b in mine if not all(_valid(job_path(out_dir, j)) for j in b)]
-    todo.sort(key=_cost, reverse=True)  # longest first, so the last batch to finish is a short one
-    data = str(data) if data else None
     # counted per result file: a batch killed between two of its writes reruns whole (its jobs share one
     # batched rollout), but only its jobs without a file count as run
-    need = {j.key for b in todo for j in b if not _valid(job_path(out_dir, j))}
+    need = {j.key for b in mine for j in b if not _valid(job_path(out_dir, j))}
+    todo = [b for b in mine if any(j.key in need for j in b)]
+    todo.sort(key=_cost, reverse=True)  # longest first, so the last batch to finish is a short one
+    data = str(data) if data else None
     n_todo = len(need)
     bar = tqdm(total=n_todo, desc="eval", unit="job", disable=not progress)
     if workers <= 1 or len(todo) <= 1:
@@ -198,7 +198,7 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
 
 def _run_pool(todo: list[list[EvalJob]], checkpoint: str, out_dir: str, data: str | None, device: str, seed0: int,
               plugins: tuple[str, ...], workers: int, bar, steps: int | None = None,
-              restarts: int = 3, need: set[str] | None = None) -> dict[str, str]:
+              restarts: int = 3, *, need: set[str]) -> dict[str, str]:
     """Run the batches in spawned workers; returns {job key: error} for the jobs that failed. A batch that
     raises is reported and the others go on. A worker that dies (a simulator's segfault) breaks the pool: a
     new pool takes the batches that have a job without a result, up to ``restarts`` times."""
@@ -229,7 +229,7 @@ def _run_pool(todo: list[list[EvalJob]], checkpoint: str, out_dir: str, data: st
                     print(f"eval: batch of {len(batch)} job(s) ({names}) failed: {type(e).__name__}: {e}",
                           flush=True)
                 bar.set_postfix_str(batch[0].task[-28:])
-                bar.update(len(batch) if need is None else sum(j.key in need for j in batch))
+                bar.update(sum(j.key in need for j in batch))
         if not broken:
             break
         print(f"eval: a worker died (attempt {attempt + 1}); restarting the pool for the jobs without a result",

@@ -282,6 +282,33 @@ def test_independent_query(handmade, ds_all, share):
         assert all(np.array_equal(a[k], b[k]) for k in a if k not in ("task", "group"))
 
 
+def test_late_windows(handmade, ds_all):
+    """late_windows=1: every window starts in the last late_fraction of its history (or at the latest start a
+    window allows), so its query, the window's last transition, is there too; 0 is the default sampler."""
+    frac = 0.2
+    ds = DPTDataset(handmade.root, context_len=L, split=None, samples_per_epoch=200, seed=7, preload=True,
+                    late_windows=1.0, late_fraction=frac)
+    stats = {n: task_stats(h) for n, h in handmade.tasks.items()}
+    rel_late, rel_all = [], []
+    for i in range(len(ds)):
+        it = ds[i]
+        fid, qg, _ = trace(handmade, it, *stats[it["task"]])
+        n = len(handmade.tasks[it["task"]].files[fid]["observation"])
+        assert qg >= min(n - L - 1, int((1 - frac) * n)), (it["task"], fid, qg, n)
+        rel_late.append(qg / n)
+        fid, qg, _ = trace(handmade, ds_all[i], *stats[ds_all[i]["task"]])
+        rel_all.append(qg / len(handmade.tasks[ds_all[i]["task"]].files[fid]["observation"]))
+    assert np.mean(rel_late) > 0.8 > np.mean(rel_all) + 0.1, (np.mean(rel_late), np.mean(rel_all))
+    same = DPTDataset(handmade.root, context_len=L, split=None, samples_per_epoch=600, seed=7, late_windows=0)
+    for i in (0, 17, 599):
+        a, b = same[i], ds_all[i]
+        assert all(np.array_equal(a[k], b[k]) for k in a if k not in ("task", "group"))
+    with pytest.raises(ValueError, match="late_windows.*1.5"):
+        DPTDataset(handmade.root, context_len=L, late_windows=1.5)
+    with pytest.raises(ValueError, match="late_fraction.*0"):
+        DPTDataset(handmade.root, context_len=L, late_fraction=0)
+
+
 def test_several_query_states_per_sample(handmade, ds_all):
     """queries=m: m query states, each a stored transition labelled with the demonstrator's action at that step
     and never in the context; the window is the single-query sampler's (its order differs: the shuffle comes

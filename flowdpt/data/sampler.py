@@ -151,6 +151,9 @@ class DPTDataset(Dataset):
     than the window's last one (DPT's independent query state, Lee et al. 2023). The window's end is what online
     inference sees; a query far from its context is what a fixed offline prompt sees, and the model cannot
     answer it by copying a neighbouring step, only by reading what task the context shows.
+    ``late_windows``: the share of windows that start in the last ``late_fraction`` of their history, where the
+    CND noise is near 0. Their contexts look like the demonstrator prompt of offline evaluation, and copying an
+    action from a context state near the query is right there; uniform windows are mostly noisy early history.
     ``queries``: query states per sample (the cached layout's query copies). With more than one, the query and
     the target are (queries, dim): copy 0 is drawn as above, each further copy anew by the same rule, so one
     window supervises that many states instead of one. The paper layout has a single query slot.
@@ -161,12 +164,17 @@ class DPTDataset(Dataset):
                  obs_norm: str = "task", samples_per_epoch: int | None = None, seed: int = 0,
                  preload: bool | None = None, use_cache: bool = True, permute: bool = True,
                  domain_share: Mapping[str, float] | None = None, independent_query: float = 0.0,
-                 queries: int = 1):
+                 queries: int = 1, late_windows: float = 0.0, late_fraction: float = 0.1):
         if context_len < 1:
             raise ValueError(f"context_len must be >= 1, got {context_len}")
         if not 0.0 <= independent_query <= 1.0:
             raise ValueError(f"independent_query is a share of samples in [0, 1], got {independent_query}")
         self.independent_query = float(independent_query)
+        if not 0.0 <= late_windows <= 1.0:
+            raise ValueError(f"late_windows is a share of windows in [0, 1], got {late_windows}")
+        if not 0.0 < late_fraction <= 1.0:
+            raise ValueError(f"late_fraction is a share of the history in (0, 1], got {late_fraction}")
+        self.late_windows, self.late_fraction = float(late_windows), float(late_fraction)
         if int(queries) < 1:
             raise ValueError(f"queries must be >= 1, got {queries}")
         self.queries = int(queries)
@@ -253,7 +261,11 @@ class DPTDataset(Dataset):
         fi, reader = t.files[fi_idx], self.readers[ti][fi_idx]
         need = self.context_len + 1
         t0_hi = max(1, fi.length - int(np.ceil(need * max(t.episode_sparsity, 1.0))))
-        t0 = int(rng.integers(0, min(t0_hi, fi.length - need + 1)))
+        hi = min(t0_hi, fi.length - need + 1)
+        lo = 0
+        if self.late_windows and rng.random() < self.late_windows:  # no draw at 0: the default stays draw for draw
+            lo = min(hi - 1, int((1.0 - self.late_fraction) * fi.length))
+        t0 = int(rng.integers(lo, hi))
         return t, fi, reader, gather_window(fi, t0, need, t.episode_sparsity, rng)
 
     def sample(self, ti: int, rng: np.random.Generator) -> dict[str, Any]:

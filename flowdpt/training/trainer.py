@@ -121,7 +121,8 @@ class Trainer:
             raise ValueError(f"data.distinct_queries needs model.layout: cached (the {cfg.model.layout!r} layout "
                              f"has one query slot per sequence)")
         common = dict(split="train", weights=d.weights, obs_norm=d.obs_norm, samples_per_epoch=d.samples_per_epoch,
-                      seed=cfg.seed, preload=d.preload, domain_share=d.domain_share)
+                      seed=cfg.seed, preload=d.preload, domain_share=d.domain_share, late_windows=d.late_windows,
+                      late_fraction=d.late_fraction)
         self.collate: Callable[[list[dict[str, Any]]], list] = collate_groups
         if cfg.model.layout == "ad":  # chronological windows, the taken actions as targets (data/windows.py)
             if d.independent_query:

@@ -1,9 +1,9 @@
 # The `cpu` recipe with Kinetix as an eighth suite (a trained demonstrator per level) and near-demonstrator
 # training contexts (late_windows): issue 18's levers of the fifth run. Steps were cut to 4,500 to fit a
-# session whose machine ran 2.4x slower than the fourth run's (docs/REPRODUCE.md, fifth run, has the measured
+# session whose machine ran about 2x slower than the fourth run's (docs/REPRODUCE.md, fifth run, has the measured
 # times); the fourth run (seven suites, 12,000 steps) took 112 min on its machine.
 name: cpu-kinetix
-description: eight suites (cpu + Kinetix), tiny model, near-demonstrator windows; about 2.5 h on 2 CPU cores
+description: eight suites (cpu + Kinetix), tiny model, near-demonstrator windows; about 3 h on the fifth run's 2 CPU cores
 suites:
   industrial_benchmark: {train_episodes: 30, test_episodes: 4, score_episodes: 5, eval_seeds: 3,
                          online_episodes: 3, eval_train_tasks: 8, collect_steps_per_s: 10000, eval_steps_per_s: 80}
@@ -39,8 +39,8 @@ train:
                         citylearn: 1.5, metaworld: 1.5, mujoco: 1.5}}
   optim: {lr: 1.5e-3, weight_decay: 0.01, warmup_ratio: 0.05, min_lr_ratio: 0.05}
   batch_size: 32
-  steps: 4500                      # 0.65 s a step on the fifth run's machine (0.28 s on the fourth's)
+  steps: 4500                      # 0.63 s a step on the fifth run's machine (0.28 s on the fourth's)
   save_every: 500
   log_every: 50
 eval: {workers: 2}
-expect: {train_step_s: 0.65}
+expect: {train_step_s: 0.63}

@@ -173,8 +173,11 @@ def _add_model_commands(sub) -> None:
                    help="retrieval: no model, the nearest prompt state's action (REGENT's Retrieve and Play "
                         "baseline; offline only): what copying the prompt alone scores")
     e.add_argument("--retrieval-lambda", type=float, default=0.0,
-                   help="> 0: mix the model's action with the nearest context state's, weight exp(-lambda d/d_max) "
+                   help="> 0: mix the model's action with the nearest prompt state's, weight exp(-lambda d/d_max) "
                         "(REGENT's interpolation; 0: the model alone)")
+    e.add_argument("--prompt-select", choices=["last", "nearest"], default="last",
+                   help="of a prompt longer than the context, the model sees its last transitions, or at every "
+                        "step the ones nearest the observation (REGENT's retrieved context)")
     e.add_argument("--workers", type=int, default=1, help="batches of tasks evaluated in parallel processes")
     e.add_argument("--batch-tasks", type=int, default=16,
                    help="tasks of one group stepped together through one forward per step (1: one at a time)")
@@ -383,10 +386,11 @@ def cmd_eval(a) -> int:
         jobs = [EvalJob(t, "online", a.episodes, a.seeds, label="online") for t in tasks]
     # the retrieval baseline's results never share a directory with the model's (the job keys are the same)
     suffix = "-retrieval" if a.policy == "retrieval" else f"-mix{a.retrieval_lambda:g}" if a.retrieval_lambda else ""
+    suffix += "-nearest" if a.prompt_select == "nearest" and a.policy == "model" else ""
     out = Path(a.out) if a.out else ck / f"eval-{a.mode}{suffix}"
     done = run_jobs(ck, jobs, out, workers=a.workers, data=a.data, device=a.device, seed0=a.seed,
                     plugins=tuple(a.plugin or ()), steps=a.steps, batch_tasks=a.batch_tasks, shard=a.shard,
-                    policy=a.policy, retrieval_lambda=a.retrieval_lambda)
+                    policy=a.policy, retrieval_lambda=a.retrieval_lambda, prompt_select=a.prompt_select)
     print(f"{done['done']} job(s) run, {done['skipped']} already done -> {out / 'jobs'}")
     if a.shard:
         print(f"shard {a.shard} done; once every shard has run: flowdpt eval merge --mode {a.mode} --out OUT "

@@ -87,11 +87,15 @@ def test_eval_retrieval_policies_have_their_own_directories(run_cli, tiny_run):
               "--device", "cpu"]
     run_cli(common + ["--policy", "retrieval"], check=0)
     run_cli(common + ["--retrieval-lambda", 10], check=0)
+    long = [x if x != 8 else 48 for x in common]  # a prompt longer than the context (32)
+    run_cli(long + ["--retrieval-lambda", 10, "--prompt-select", "nearest"], check=0)
     meta = json.loads((tiny_run.ckpt / "metadata.json").read_text())
-    for d in ("eval-offline-retrieval", "eval-offline-mix10"):
+    for d in ("eval-offline-retrieval", "eval-offline-mix10", "eval-offline-mix10-nearest"):
         _check_records(json.loads((tiny_run.ckpt / d / "results.json").read_text()), meta, "offline")
     p = run_cli(common + ["--policy", "retrieval", "--empty-context"])
     assert p.returncode != 0 and "retrieval policy acts from a prompt" in p.stderr
+    p = run_cli(common + ["--policy", "retrieval", "--retrieval-lambda", 3])
+    assert p.returncode != 0 and "retrieval_lambda=3 mixes it into the model's" in p.stderr
 
 
 def test_eval_offline_with_prompt_size(run_cli, tiny_run, tmp_path):

@@ -49,6 +49,10 @@ def test_recipe_errors_name_the_field(tmp_path):
         Recipe.load(p)
     with pytest.raises(FlowDPTError, match="shipped recipes"):
         Recipe.load("no-such-recipe")
+    for field, value in (("prompt_source", "expert"), ("prompt_select", "first")):
+        p.write_text(f"eval: {{{field}: {value}}}\n")
+        with pytest.raises(FlowDPTError, match=rf"eval\.{field} must be one of .*'{value}'"):
+            Recipe.load(p)
 
 
 def test_recipe_base_merges_key_by_key(tmp_path):
@@ -110,6 +114,9 @@ def test_eval_jobs_have_distinct_keys_and_the_other_prompt_is_another_task():
     assert {j.task for j in empty} == held_out and all(j.prompt_size == 0 for j in empty)
     with pytest.raises(FlowDPTError, match="prompt_size >= 0"):
         EvalJob("point-goal/angle-000.0", "offline", 1, 1, -1)
+    recipe.eval.prompt_source = "demonstrator"  # the recipe's prompt source reaches every prompted job
+    prompted = [j for j in Reproduction(recipe, "unused").jobs() if j.prompt_size]
+    assert prompted and {j.prompt_source for j in prompted} == {"demonstrator"}
 
 
 def test_batches_share_group_and_condition_and_do_not_depend_on_job_order():
@@ -288,3 +295,6 @@ def test_eval_steps_reach_the_agent_of_every_worker(trained):
     assert jobs._AGENT.steps == 3
     jobs._init_worker(str(trained / "train"), "cpu", 0, (), 0)
     assert jobs._AGENT.steps == jobs._AGENT.model.cfg.flow_steps
+    jobs._init_worker(str(trained / "train"), "cpu", 0, (), 0, acting={"retrieval_lambda": 2.0,
+                                                                      "prompt_select": "nearest"})
+    assert (jobs._AGENT.retrieval_lambda, jobs._AGENT.prompt_select) == (2.0, "nearest")

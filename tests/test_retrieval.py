@@ -77,3 +77,61 @@ def test_the_model_mixed_with_retrieval(tiny_run):
     np.testing.assert_array_equal(agents[0.0].act(q), agents[3.0].act(q))
     with pytest.raises(ValueError, match="retrieval_lambda must be >= 0.*-1"):
         Agent.load(tiny_run.ckpt, device="cpu", retrieval_lambda=-1)
+
+
+def _long_prompt(n: int = 80, seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return {"observations": rng.normal(size=(n, 2)).astype(np.float32),
+            "actions": rng.uniform(-1, 1, size=(n, 2)).astype(np.float32),
+            "rewards": rng.normal(size=n).astype(np.float32)}
+
+
+def test_nearest_prompt_selection(tiny_run):
+    """``prompt_select="nearest"``: a prompt longer than the context is kept whole, and at every step the model
+    sees the ``context_len`` prompt transitions nearest the observation, nearest first: its actions are those
+    of an agent given exactly that context as its prompt, draw for draw. A prompt that fits the context, or
+    none, acts as with ``last``. Retrieval (alone or mixed) always searches the whole prompt."""
+    from flowdpt import Agent
+    p, L = _long_prompt(), 32
+    q = np.array([[0.3, -0.2], [-1.0, 0.5]], np.float32)
+    near = Agent.load(tiny_run.ckpt, device="cpu", prompt_select="nearest")
+    near.reset(TASK, prompt=p, num_envs=2, seeds=[1, 2])
+    a = near.act(q)
+    qn = near._norm(q)
+    for i in range(2):
+        pn = near._norm(np.repeat(p["observations"][:, None], 2, 1))[:, i]
+        order = np.argsort(((pn - qn[i]) ** 2).sum(1), kind="stable")[:L]
+        np.testing.assert_allclose(near.context(i)["observations"], pn[order], atol=1e-6)
+        np.testing.assert_array_equal(near.context(i)["actions"], p["actions"][order])
+        last = Agent.load(tiny_run.ckpt, device="cpu")
+        last.reset(TASK, prompt={k: v[order] for k, v in p.items()}, num_envs=2, seeds=[1, 2])
+        np.testing.assert_allclose(a[i], last.act(q)[i], atol=1e-4)
+    near.observe(np.zeros(2))
+    assert len(near.pool_rew[0]) == 80  # offline: the prompt is kept whole and never changes
+    short = {k: v[:L] for k, v in p.items()}
+    for prompt in (short, None):
+        x, y = Agent.load(tiny_run.ckpt, device="cpu"), Agent.load(tiny_run.ckpt, device="cpu", prompt_select="nearest")
+        for ag in (x, y):
+            ag.reset(TASK, prompt=prompt, num_envs=2, seeds=[3, 4])
+        np.testing.assert_array_equal(x.act(q), y.act(q))
+    # retrieval searches the whole prompt: a state outside its last L is found, whatever the model sees
+    r = RetrievalAgent.load(tiny_run.ckpt)
+    r.reset(TASK, prompt=p)
+    np.testing.assert_array_equal(r.act(p["observations"][0]), p["actions"][0])
+    mixed = Agent.load(tiny_run.ckpt, device="cpu", retrieval_lambda=5.0)
+    mixed.reset(TASK, prompt=p, seeds=[0])
+    np.testing.assert_allclose(mixed.act(p["observations"][0]), p["actions"][0], atol=1e-6)  # d = 0: w = 1
+    assert len(mixed.context()["rewards"]) == L  # the model still sees the prompt's last L
+    np.testing.assert_array_equal(mixed.context()["actions"], p["actions"][-L:])
+    with pytest.raises(ValueError, match="prompt_select must be one of last, nearest, got 'first'"):
+        Agent.load(tiny_run.ckpt, device="cpu", prompt_select="first")
+
+
+def test_retrieval_option_errors(tiny_run, tmp_path):
+    jobs = [EvalJob("linear-lqr/sys-000", "offline", 1, 1, 32, "dataset", label="own")]
+    with pytest.raises(FlowDPTError, match=r"retrieval policy plays the nearest.*retrieval_lambda=3.*policy 'model'"):
+        run_jobs(tiny_run.ckpt, jobs, tmp_path, progress=False, policy="retrieval", retrieval_lambda=3)
+    with pytest.raises(FlowDPTError, match="prompt_select must be one of last, nearest, got 'all'"):
+        run_jobs(tiny_run.ckpt, jobs, tmp_path, progress=False, prompt_select="all")
+    with pytest.raises(FlowDPTError, match="retrieval_lambda=2 mixes"):
+        RetrievalAgent.load(tiny_run.ckpt, retrieval_lambda=2)

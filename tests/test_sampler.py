@@ -431,3 +431,54 @@ def test_collected_items_match_stored_rows(collected):
             j = np.flatnonzero(np.all(h["action"] == a, axis=1) & (np.abs(h["observation"] - o).max(1) < 1e-5))
             assert len(j) >= 1, "a context (obs, action) pair is not a stored transition of this task"
             assert np.any(np.abs(h["reward"][j] * scale - r) <= 1e-6 * max(1.0, abs(float(r))))
+
+
+@pytest.mark.parametrize("queries", [1, 6])
+def test_nearest_windows(handmade, ds_all, queries):
+    """nearest_windows=1: the query is a transition of a span of nearest_span windows and the context is the
+    span's L transitions nearest it (normalised), never itself, other episodes first and nearest first, each
+    with its own action and reward; every query copy is that query. 0 is the default sampler, draw for draw."""
+    span = 3
+    ds = DPTDataset(handmade.root, context_len=L, split=None, samples_per_epoch=60, seed=7, preload=True,
+                    nearest_windows=1.0, nearest_span=span, queries=queries)
+    stats = {n: task_stats(h) for n, h in handmade.tasks.items()}
+    same_eps = 0
+    for i in range(len(ds)):
+        it = ds[i]
+        if queries > 1:
+            assert (it["query_observation"] == it["query_observation"][0]).all()
+            assert (it["target_action"] == it["target_action"][0]).all()
+            it = {**it, "query_observation": it["query_observation"][0], "target_action": it["target_action"][0]}
+        fid, qg, steps = trace(handmade, it, *stats[it["task"]])
+        f = handmade.tasks[it["task"]].files[fid]
+        ep = np.cumsum(f["step_num"] == 0) - 1
+        mean, std = stats[it["task"]]
+        _, _, gs = decode(unnorm(it["context_observations"], mean, std))
+        d = ((it["context_observations"] - it["query_observation"]) ** 2).sum(1)
+        same = ep[gs] == ep[qg]
+        assert not np.any(same[:-1] > same[1:]), "an own-episode transition before another episode's"
+        for block in (d[~same], d[same]):
+            assert np.all(np.diff(block) >= -1e-5), "not nearest first"
+        rng = np.random.default_rng([7, 0, i, 0x5A])  # the sample's own draws: its span, as sample() drew it
+        rng.random()
+        _, fi, _, ranges = ds.window(int(ds.plan[i]), rng, need=span * L + 1)
+        assert fi.path.name == f["path"].name
+        sp = np.concatenate([np.arange(a, b) for a, b in ranges])
+        assert len(sp) == span * L + 1 and set(steps.tolist()) <= set(sp.tolist())
+        rest = np.setdiff1d(sp, steps)
+        if (~same).all():  # only other episodes chosen: nothing left of theirs is nearer
+            rest = rest[ep[rest] != ep[qg]]
+            rn = (f["observation"][rest] - mean) / (std + 1e-6)
+            assert ((rn - it["query_observation"]) ** 2).sum(1).min() >= d.max() - 1e-4
+        else:  # the other episodes ran out before the context was full
+            assert (ep[rest] == ep[qg]).all()
+            same_eps += 1
+    assert same_eps < len(ds) / 2, same_eps
+    same = DPTDataset(handmade.root, context_len=L, split=None, samples_per_epoch=600, seed=7, nearest_windows=0)
+    for i in (0, 17, 599):
+        a, b = same[i], ds_all[i]
+        assert all(np.array_equal(a[k], b[k]) for k in a if k not in ("task", "group"))
+    with pytest.raises(ValueError, match=r"nearest_windows.*\[0, 1\].*1.5"):
+        DPTDataset(handmade.root, context_len=L, nearest_windows=1.5)
+    with pytest.raises(ValueError, match=r"nearest_span.*>= 1.*0"):
+        DPTDataset(handmade.root, context_len=L, nearest_windows=0.5, nearest_span=0)

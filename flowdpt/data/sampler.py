@@ -164,6 +164,12 @@ class DPTDataset(Dataset):
     the retrieval a demonstrator prompt on a held-out task asks for (REGENT, Sridhar et al. 2024, acts by
     retrieving the nearest prompt states). ``independent_query + context_query`` is at most 1; the rest of
     the queries are the window's end.
+    ``nearest_windows``: the share of samples with a retrieved context (REGENT's training, Sridhar et al.
+    2024): the query is a random transition of a span of ``nearest_span`` windows, and the context is the
+    ``context_len`` transitions of the span nearest it (normalised observations), those of other episodes
+    first, nearest first and unshuffled. It is what ``Agent(prompt_select="nearest")`` shows the model: the
+    prompt transitions nearest the current observation, from other episodes of the task. Every query copy of
+    such a sample is that query, so copy k learns from its k nearest transitions.
     ``queries``: query states per sample (the cached layout's query copies). With more than one, the query and
     the target are (queries, dim): copy 0 is drawn as above, each further copy anew by the same rule, so one
     window supervises that many states instead of one. The paper layout has a single query slot.
@@ -175,7 +181,7 @@ class DPTDataset(Dataset):
                  preload: bool | None = None, use_cache: bool = True, permute: bool = True,
                  domain_share: Mapping[str, float] | None = None, independent_query: float = 0.0,
                  queries: int = 1, late_windows: float = 0.0, late_fraction: float = 0.1,
-                 context_query: float = 0.0):
+                 context_query: float = 0.0, nearest_windows: float = 0.0, nearest_span: int = 4):
         if context_len < 1:
             raise ValueError(f"context_len must be >= 1, got {context_len}")
         if not 0.0 <= independent_query <= 1.0:
@@ -189,6 +195,11 @@ class DPTDataset(Dataset):
         if not 0.0 < late_fraction <= 1.0:
             raise ValueError(f"late_fraction is a share of the history in (0, 1], got {late_fraction}")
         self.late_windows, self.late_fraction = float(late_windows), float(late_fraction)
+        if not 0.0 <= nearest_windows <= 1.0:
+            raise ValueError(f"nearest_windows is a share of samples in [0, 1], got {nearest_windows}")
+        if int(nearest_span) < 1:
+            raise ValueError(f"nearest_span is a span in windows of context_len, >= 1, got {nearest_span}")
+        self.nearest_windows, self.nearest_span = float(nearest_windows), int(nearest_span)
         if int(queries) < 1:
             raise ValueError(f"queries must be >= 1, got {queries}")
         self.queries = int(queries)
@@ -267,13 +278,14 @@ class DPTDataset(Dataset):
         rng = np.random.default_rng([self.seed, self.epoch, int(i), 0x5A])
         return self.sample(ti, rng)
 
-    def window(self, ti: int, rng: np.random.Generator) -> tuple[TaskData, FileIndex, _FileReader, np.ndarray]:
-        """A window of ``context_len + 1`` transitions of task index ``ti``: (task, file, its reader, the
-        window's chronological [start, stop) ranges)."""
+    def window(self, ti: int, rng: np.random.Generator, need: int | None = None
+               ) -> tuple[TaskData, FileIndex, _FileReader, np.ndarray]:
+        """A window of ``need`` (default ``context_len + 1``; at most the file) transitions of task index
+        ``ti``: (task, file, its reader, the window's chronological [start, stop) ranges)."""
         t = self.tasks[ti]
         fi_idx = int(rng.choice(len(t.files), p=self.file_p[ti]))
         fi, reader = t.files[fi_idx], self.readers[ti][fi_idx]
-        need = self.context_len + 1
+        need = min(need or self.context_len + 1, fi.length)
         t0_hi = max(1, fi.length - int(np.ceil(need * max(t.episode_sparsity, 1.0))))
         hi = min(t0_hi, fi.length - need + 1)
         lo = 0
@@ -284,6 +296,8 @@ class DPTDataset(Dataset):
 
     def sample(self, ti: int, rng: np.random.Generator) -> dict[str, Any]:
         """One sample of task index ``ti``."""
+        if self.nearest_windows and rng.random() < self.nearest_windows:  # no draw at 0: draw for draw as before
+            return self._nearest_sample(ti, rng)
         t, fi, reader, ranges = self.window(ti, rng)
         obs, act = reader.read(OBS_KEY, ranges), reader.read(ACT_KEY, ranges)
         rew = reader.read(REW_KEY, ranges).reshape(-1)
@@ -317,6 +331,28 @@ class DPTDataset(Dataset):
                 "context_actions": act[:-1][perm].astype(np.float32),
                 "context_rewards": (rew[:-1][perm] * t.reward_scale).astype(np.float32)}
 
+
+    def _nearest_sample(self, ti: int, rng: np.random.Generator) -> dict[str, Any]:
+        """A sample with a retrieved context (see ``nearest_windows``)."""
+        L = self.context_len
+        t, fi, reader, ranges = self.window(ti, rng, need=self.nearest_span * L + 1)
+        steps = range_steps(ranges)
+        mean, std = self.norm[t.name]
+        obs = (reader.read(OBS_KEY, ranges) - mean) / std
+        k = int(rng.integers(0, len(steps)))
+        episode = np.searchsorted(fi.ep_starts, steps, side="right")
+        d = ((obs - obs[k]) ** 2).sum(1)
+        order = np.lexsort((d, episode == episode[k]))  # other episodes first, then by distance
+        near = order[order != k][:L]  # the query itself is not its own neighbour
+        act, rew = reader.read(ACT_KEY, ranges)[near], reader.read(REW_KEY, ranges).reshape(-1)[near]
+        target = reader.read("demo", np.array([[steps[k], steps[k] + 1]]))[0]
+        query = obs[k]
+        if self.queries > 1:
+            query, target = np.repeat(query[None], self.queries, 0), np.repeat(target[None], self.queries, 0)
+        return {"task": t.name, "group": t.group,
+                "query_observation": query.astype(np.float32), "target_action": target.astype(np.float32),
+                "context_observations": obs[near].astype(np.float32), "context_actions": act.astype(np.float32),
+                "context_rewards": (rew * t.reward_scale).astype(np.float32)}
 
     @staticmethod
     def _inside(ranges: np.ndarray, rng: np.random.Generator, n: int) -> np.ndarray:

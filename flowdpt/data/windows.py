@@ -28,7 +28,7 @@ class ADDataset(DPTDataset):
 
     def __init__(self, root: str | Path, context_len: int = 256, tasks: str | Sequence[str] | None = None,
                  **kw: Any):
-        for k in ("independent_query", "context_query", "queries", "permute"):
+        for k in ("independent_query", "context_query", "nearest_windows", "queries", "permute"):
             if k in kw:
                 raise ValueError(f"ADDataset has no {k!r}: an AD window is one chronological stream, with no "
                                  f"query and no permutation")

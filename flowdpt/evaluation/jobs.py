@@ -134,7 +134,8 @@ POLICIES = ("model", "retrieval")
 
 
 def _init_worker(checkpoint: str, device: str, seed: int, plugins: tuple[str, ...], threads: int,
-                 steps: int | None = None, policy: str = "model", retrieval_lambda: float = 0.0) -> None:
+                 steps: int | None = None, policy: str = "model", acting: dict | None = None) -> None:
+    """``acting``: the agent's options (``retrieval_lambda``, ``prompt_select``)."""
     global _AGENT
     import torch
     from ..inference import Agent, RetrievalAgent
@@ -143,7 +144,7 @@ def _init_worker(checkpoint: str, device: str, seed: int, plugins: tuple[str, ..
         torch.set_num_threads(threads)
     load_plugins(plugins)
     _AGENT = (RetrievalAgent if policy == "retrieval" else Agent).load(checkpoint, device=device, seed=seed, steps=steps,
-                                                                      retrieval_lambda=retrieval_lambda)
+                                                                      **(acting or {}))
 
 
 def _work(batch: list[EvalJob], out_dir: str, data: str | None, seed0: int, plugins: tuple[str, ...]) -> str:
@@ -164,15 +165,23 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
              data: str | Path | None = None, device: str = "auto", seed0: int = 0,
              plugins: tuple[str, ...] = (), progress: bool = True, steps: int | None = None,
              batch_tasks: int = 16, shard: str | None = None, policy: str = "model",
-             retrieval_lambda: float = 0.0) -> dict[str, int]:
+             retrieval_lambda: float = 0.0, prompt_select: str = "last") -> dict[str, int]:
     """Run every batch of ``jobs`` (see ``batch_jobs``) that has a job without a result file. ``shard``: K/N,
     only the K-th of N slices of the batches. Returns {"done": jobs run, "skipped": jobs already done,
     "batches": batches run}. ``steps``: Heun steps (None: the checkpoint's). ``policy``: ``model`` (the
     checkpoint's FlowDPT) or ``retrieval`` (``RetrievalAgent``: nearest prompt state's action, no model; offline
-    jobs with a prompt only). ``retrieval_lambda`` > 0: the model's actions mixed with the nearest context
-    state's (``Agent``, REGENT's interpolation)."""
+    jobs with a prompt only). ``retrieval_lambda`` > 0: the model's actions mixed with the nearest prompt
+    state's (``Agent``, REGENT's interpolation). ``prompt_select``: which transitions of a prompt longer than
+    the context the model sees (``Agent``: ``last`` or ``nearest``)."""
+    from ..inference.agent import PROMPT_SELECTS
     if policy not in POLICIES:
         raise FlowDPTError(f"policy must be one of {', '.join(POLICIES)}, got {policy!r}")
+    if prompt_select not in PROMPT_SELECTS:
+        raise FlowDPTError(f"prompt_select must be one of {', '.join(PROMPT_SELECTS)}, got {prompt_select!r}")
+    if policy == "retrieval" and retrieval_lambda:
+        raise FlowDPTError(f"the retrieval policy plays the nearest prompt state's action alone; retrieval_lambda="
+                           f"{retrieval_lambda:g} mixes it into the model's: use policy 'model' with it")
+    acting = {"retrieval_lambda": retrieval_lambda, "prompt_select": prompt_select}
     if policy == "retrieval":
         bad = [j.key for j in jobs if j.mode != "offline" or j.prompt_size == 0]
         if bad:
@@ -195,14 +204,13 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
     n_todo = len(need)
     bar = tqdm(total=n_todo, desc="eval", unit="job", disable=not progress)
     if workers <= 1 or len(todo) <= 1:
-        _init_worker(str(checkpoint), device, seed0, plugins, threads=0, steps=steps, policy=policy,
-                     retrieval_lambda=retrieval_lambda)
+        _init_worker(str(checkpoint), device, seed0, plugins, threads=0, steps=steps, policy=policy, acting=acting)
         for b in todo:
             _work(b, str(out_dir), data, seed0, plugins)
             bar.update(sum(j.key in need for j in b))
     else:
         failed = _run_pool(todo, str(checkpoint), str(out_dir), data, device, seed0, plugins, workers, bar, steps,
-                           need=need, policy=policy, retrieval_lambda=retrieval_lambda)
+                           need=need, policy=policy, acting=acting)
         if failed:
             bar.close()
             lines = "; ".join(f"{k}: {e}" for k, e in sorted(failed.items())[:3])
@@ -215,7 +223,7 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
 def _run_pool(todo: list[list[EvalJob]], checkpoint: str, out_dir: str, data: str | None, device: str, seed0: int,
               plugins: tuple[str, ...], workers: int, bar, steps: int | None = None,
               restarts: int = 3, *, need: set[str], policy: str = "model",
-              retrieval_lambda: float = 0.0) -> dict[str, str]:
+              acting: dict | None = None) -> dict[str, str]:
     """Run the batches in spawned workers; returns {job key: error} for the jobs that failed. A batch that
     raises is reported and the others go on. A worker that dies (a simulator's segfault) breaks the pool: a
     new pool takes the batches that have a job without a result, up to ``restarts`` times."""
@@ -230,8 +238,7 @@ def _run_pool(todo: list[list[EvalJob]], checkpoint: str, out_dir: str, data: st
             break
         broken = False
         with ProcessPoolExecutor(min(workers, len(left)), mp_context=ctx, initializer=_init_worker,
-                                 initargs=(checkpoint, device, seed0, plugins, 1, steps, policy,
-                                           retrieval_lambda)) as pool:
+                                 initargs=(checkpoint, device, seed0, plugins, 1, steps, policy, acting)) as pool:
             futs = {pool.submit(_work, b, out_dir, data, seed0, plugins): b for b in left}
             for fut in as_completed(futs):
                 batch = futs[fut]

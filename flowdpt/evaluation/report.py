@@ -186,12 +186,16 @@ def write_report(res: Mapping[str, Any], out: str | Path, timings: Mapping[str, 
     lines = [f"# Reproduction report: recipe `{res['recipe']}`", "",
              "Normalised scores, (raw − random) / (demonstrator − random), with the random and demonstrator "
              "anchors measured at collection; IQM over (task, seed) runs with 95 % stratified-bootstrap CIs "
-             f"(tasks are the strata). Offline: a fixed prompt of {res['prompt_size']} transitions, the end of the "
-             "task's collected history (the demonstrator's last episode); *other task's prompt*: the same from "
-             "another task of the group; *empty context*: no context at all, the query alone. Context gain: own "
-             "prompt − other task's prompt, and own prompt − empty context, mean over tasks. Online: the context "
-             "starts empty and grows FIFO."
-             + (f" Actions mixed with the nearest context state's, weight exp(−{res['retrieval_lambda']:g} d / d_max) "
+             f"(tasks are the strata). Offline: a fixed prompt of {res['prompt_size']} transitions, "
+             + ("rolled by the task's demonstrator (whole episodes, the last one cut)"
+                if res.get("prompt_source") == "demonstrator" else
+                "the end of the task's collected history (mostly the demonstrator's last episode)")
+             + "; *other task's prompt*: the same from another task of the group; *empty context*: no context at "
+             "all, the query alone. Context gain: own prompt − other task's prompt, and own prompt − empty context, "
+             "mean over tasks. Online: the context starts empty and grows FIFO."
+             + (" Of a prompt longer than the context, the model sees at every step the transitions nearest the "
+                "observation (`eval.prompt_select: nearest`)." if res.get("prompt_select") == "nearest" else "")
+             + (f" Actions mixed with the nearest prompt state's, weight exp(−{res['retrieval_lambda']:g} d / d_max) "
                 "(`eval.retrieval_lambda`, REGENT's interpolation)." if res.get("retrieval_lambda") else ""),
              "", _table(rows), ""]
     if timings and timings.get("stages"):

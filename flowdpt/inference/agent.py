@@ -35,17 +35,30 @@ def nearest_context(ctx_obs: np.ndarray, ctx_len: np.ndarray, query: np.ndarray)
     return j, d[np.arange(len(d)), j], np.where(valid, d, -np.inf).max(1)
 
 
+PROMPT_SELECTS = ("last", "nearest")
+
+
 class Agent:
-    """A checkpoint acting. ``retrieval_lambda`` > 0 mixes in the action of the context state nearest the
+    """A checkpoint acting. ``retrieval_lambda`` > 0 mixes in the action of the prompt state nearest the
     query, as REGENT does (Sridhar et al. 2024): ``w * a_nearest + (1 - w) * a_model`` with
-    ``w = exp(-lambda * d / d_max)``, d the nearest context state's distance and d_max the farthest one's
-    (normalised observations). Near a prompt state the prompt's action dominates; far from all, the model's."""
+    ``w = exp(-lambda * d / d_max)``, d the nearest prompt state's distance and d_max the farthest one's
+    (normalised observations). Near a prompt state the prompt's action dominates; far from all, the model's.
+
+    An offline prompt is kept whole (the pool the retrieval searches); ``prompt_select`` says which of its
+    transitions the model sees when it is longer than the context: ``last``, its last ``context_len`` (a
+    training window's span), or ``nearest``, at every step the ``context_len`` prompt transitions nearest the
+    current observation (REGENT's retrieved context; train with ``data.nearest_windows``). Online, the context
+    is the pool and never outgrows the model."""
 
     def __init__(self, model, config: dict[str, Any], metadata: dict[str, dict[str, Any]],
-                 device: torch.device, seed: int = 0, steps: int | None = None, retrieval_lambda: float = 0.0):
+                 device: torch.device, seed: int = 0, steps: int | None = None, retrieval_lambda: float = 0.0,
+                 prompt_select: str = "last"):
         if retrieval_lambda < 0:
             raise ValueError(f"retrieval_lambda must be >= 0 (0: the model alone), got {retrieval_lambda}")
+        if prompt_select not in PROMPT_SELECTS:
+            raise ValueError(f"prompt_select must be one of {', '.join(PROMPT_SELECTS)}, got {prompt_select!r}")
         self.retrieval_lambda = float(retrieval_lambda)
+        self.prompt_select = prompt_select
         self.model, self.config, self.metadata, self.device = model, config, metadata, device
         self.context_len = int(model.cfg.context_len) if model is not None else int(config["model"]["context_len"])
         self.steps = steps or (model.cfg.flow_steps if model is not None else 0)
@@ -59,6 +72,9 @@ class Agent:
         # layout "ad": one chronological stream per env, its keys and values kept (inference/ad.py)
         self.ad = layout == "ad"
         self._stream = None
+        if self.ad and prompt_select != "last":
+            raise ValueError("an AD checkpoint reads its prompt as a chronological stream: prompt_select must "
+                             f"be 'last', got {prompt_select!r}")
         if model is not None:
             model.eval()
         self.autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if device.type == "cuda" \
@@ -66,11 +82,12 @@ class Agent:
 
     @classmethod
     def load(cls, ckpt_dir: str | Path, device: str = "auto", seed: int = 0, steps: int | None = None,
-             retrieval_lambda: float = 0.0) -> "Agent":
+             retrieval_lambda: float = 0.0, prompt_select: str = "last") -> "Agent":
         dev = torch.device("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else torch.device(device)
         model, config, metadata, ck = load_checkpoint(ckpt_dir, dev)
         check_metadata(metadata, model.cfg, ck / META_FILE)  # what reset() reads: fail here, naming the file
-        return cls(model, config, metadata, dev, seed=seed, steps=steps, retrieval_lambda=retrieval_lambda)
+        return cls(model, config, metadata, dev, seed=seed, steps=steps, retrieval_lambda=retrieval_lambda,
+                   prompt_select=prompt_select)
 
     @property
     def tasks(self) -> list[str]:
@@ -150,27 +167,41 @@ class Agent:
         self.obs_std = rows("obs_std") + np.float32(1e-6)
         self.reward_scale = np.repeat(np.array([float(x.get("reward_scale", 1.0)) for x in metas], np.float32), per)
         E, L = self.num_envs, self.context_len
-        self.ctx_obs = np.zeros((E, L, self.obs_dim), np.float32)
-        self.ctx_act = np.zeros((E, L, self.act_dim), np.float32)
-        self.ctx_rew = np.zeros((E, L), np.float32)
-        self.ctx_len = np.zeros(E, np.int64)
-        ctx_start = np.zeros((E, L), bool)  # episode starts of the prompts (layout ad)
         self.offline = prompts[0] is not None
-        for k, (name, pr) in enumerate(zip(names, prompts)):
-            if pr is None:
-                continue
+        ps = []
+        for name, pr in zip(names, prompts):
             self.task = name  # _prompt reads the task's history and names it in its errors
-            p = self._prompt(pr)
-            n = min(len(p["rewards"]), L)
+            ps.append(None if pr is None else self._prompt(pr))
+        self.task = names[0]
+        # the prompts, kept whole: the pool that the retrieval searches and the model's context comes from
+        P = max([L] + [len(p["rewards"]) for p in ps if p is not None])
+        self.retrieving = self.prompt_select == "nearest" and P > L  # the context chosen anew at every act
+        self.pool_obs = np.zeros((E, P, self.obs_dim), np.float32)
+        self.pool_act = np.zeros((E, P, self.act_dim), np.float32)
+        self.pool_rew = np.zeros((E, P), np.float32)
+        self.pool_len = np.zeros(E, np.int64)
+        ctx_start = np.zeros((E, P), bool)  # episode starts of the prompts (layout ad)
+        for k, p in enumerate(ps):
+            if p is None:
+                continue
+            n = min(len(p["rewards"]), P)
             r = slice(k * per, (k + 1) * per)
-            self.ctx_obs[r, :n] = (p["observations"][-n:] - self.obs_mean[r][:, None]) / self.obs_std[r][:, None]
-            self.ctx_act[r, :n] = p["actions"][-n:]
-            self.ctx_rew[r, :n] = p["rewards"][-n:] * self.reward_scale[r][:, None]
+            self.pool_obs[r, :n] = (p["observations"][-n:] - self.obs_mean[r][:, None]) / self.obs_std[r][:, None]
+            self.pool_act[r, :n] = p["actions"][-n:]
+            self.pool_rew[r, :n] = p["rewards"][-n:] * self.reward_scale[r][:, None]
             if "step_nums" in p:
                 ctx_start[r, :n] = p["step_nums"][-n:] == 0
-            self.ctx_len[r] = n
-        self.task = names[0]
-        if self.cached:
+            self.pool_len[r] = n
+        if P > L:  # the model's context: the pool's last L, or its L nearest filled at every act
+            self.ctx_len = np.minimum(self.pool_len, L)
+            last = np.clip(self.pool_len[:, None] - self.ctx_len[:, None] + np.arange(L)[None], 0, P - 1)
+            ix = np.arange(E)[:, None]
+            self.ctx_obs, self.ctx_act = self.pool_obs[ix, last], self.pool_act[ix, last]
+            self.ctx_rew, ctx_start = self.pool_rew[ix, last], ctx_start[ix, last]
+        else:  # the context is the pool: the same arrays, and online they grow FIFO
+            self.ctx_obs, self.ctx_act, self.ctx_rew, self.ctx_len = \
+                self.pool_obs, self.pool_act, self.pool_rew, self.pool_len
+        if self.cached and not self.retrieving:
             with torch.no_grad(), self.autocast():
                 dtype = torch.bfloat16 if self.device.type == "cuda" else torch.float32
                 self._cache = self.model.new_cache(E, self.device, dtype)
@@ -257,9 +288,23 @@ class Agent:
         self._pending = (qn, out, act_mask)
         return out[0] if single else out
 
+    def _retrieve(self, rows: np.ndarray, qn: np.ndarray) -> None:
+        """Fill the context of ``rows`` with the ``context_len`` pool transitions nearest their observations,
+        nearest first (prompt_select ``nearest``; a pool shorter than the context fills its first slots)."""
+        L = self.context_len
+        d = ((self.pool_obs[rows] - qn[rows][:, None]) ** 2).sum(-1)
+        d[np.arange(d.shape[1])[None] >= self.pool_len[rows][:, None]] = np.inf
+        near = np.argpartition(d, L - 1, axis=1)[:, :L]
+        near = np.take_along_axis(near, np.argsort(np.take_along_axis(d, near, 1), 1, kind="stable"), 1)
+        ix = rows[:, None]
+        self.ctx_obs[rows], self.ctx_act[rows], self.ctx_rew[rows] = \
+            self.pool_obs[ix, near], self.pool_act[ix, near], self.pool_rew[ix, near]
+
     def _decide(self, rows: np.ndarray, qn: np.ndarray, noise: np.ndarray | None) -> np.ndarray:
         """Actions of the active ``rows`` (len(rows), act_dim) for normalised observations ``qn``: the flow
-        head's decode, mixed with the nearest context state's action when ``retrieval_lambda`` > 0."""
+        head's decode, mixed with the nearest prompt state's action when ``retrieval_lambda`` > 0."""
+        if self.retrieving:
+            self._retrieve(rows, qn)
         n = int(self.ctx_len[rows].max())
         t = self._t
         if noise is None:
@@ -270,7 +315,7 @@ class Agent:
         with torch.no_grad(), self.autocast():
             if self.ad:  # one token per block over the stream's kept keys and values
                 a = self._stream.act(rows, qn[rows], noise, self.steps)
-            elif self.cached:  # one query token per block over the kept keys and values
+            elif self.cached and not self.retrieving:  # one query token per block over the kept keys and values
                 every = len(rows) == self.num_envs
                 a = self.model.act_cached(self.group, self._cache, None if every else t(rows), t(qn[rows]),
                                           noise=noise, steps=self.steps)
@@ -279,12 +324,12 @@ class Agent:
                                    t(self.ctx_act[rows, :n]), t(self.ctx_rew[rows, :n]),
                                    ctx_len=t(self.ctx_len[rows]), noise=noise, steps=self.steps)
         out = a.float().cpu().numpy()
-        mix = np.flatnonzero(self.ctx_len[rows] > 0) if self.retrieval_lambda else []
+        mix = np.flatnonzero(self.pool_len[rows] > 0) if self.retrieval_lambda else []
         if len(mix):
             r = rows[mix]
-            j, d, dmax = nearest_context(self.ctx_obs[r], self.ctx_len[r], qn[r])
+            j, d, dmax = nearest_context(self.pool_obs[r], self.pool_len[r], qn[r])
             w = np.exp(-self.retrieval_lambda * d / np.maximum(dmax, 1e-8))[:, None]
-            out[mix] = w * self.ctx_act[r, j] + (1.0 - w) * out[mix]
+            out[mix] = w * self.pool_act[r, j] + (1.0 - w) * out[mix]
         return out
 
     def observe(self, rewards, dones=None) -> None:

@@ -26,17 +26,20 @@ class RetrievalAgent(Agent):
 
     @classmethod
     def load(cls, ckpt_dir: str | Path, device: str = "auto", seed: int = 0, steps: int | None = None,
-             retrieval_lambda: float = 0.0) -> "RetrievalAgent":
-        """The checkpoint's metadata and context length only; ``device``, ``steps`` and ``retrieval_lambda``
-        do not apply (this agent is all retrieval)."""
+             retrieval_lambda: float = 0.0, prompt_select: str = "last") -> "RetrievalAgent":
+        """The checkpoint's metadata and context length only; ``device``, ``steps`` and ``prompt_select`` do
+        not apply (it searches the whole prompt, with no model), and a ``retrieval_lambda`` is refused."""
+        if retrieval_lambda:
+            raise FlowDPTError(f"the retrieval policy plays the nearest prompt state's action alone; "
+                               f"retrieval_lambda={retrieval_lambda:g} mixes it into a model's, use the model policy")
         config, metadata, _ = read_checkpoint_info(ckpt_dir)
         return cls(config, metadata, seed=seed)
 
     def _decide(self, rows: np.ndarray, qn: np.ndarray, noise: np.ndarray | None) -> np.ndarray:
-        """The action of the nearest context observation (Euclidean, normalised) for each active row."""
-        empty = sorted({self.row_tasks[i] for i in rows if self.ctx_len[i] == 0})
+        """The action of the nearest prompt observation (Euclidean, normalised) for each active row."""
+        empty = sorted({self.row_tasks[i] for i in rows if self.pool_len[i] == 0})
         if empty:
             raise FlowDPTError(f"the retrieval agent has no context to retrieve from for task(s) "
                                f"{', '.join(map(repr, empty))}: give it a prompt (offline evaluation)")
-        j, _, _ = nearest_context(self.ctx_obs[rows], self.ctx_len[rows], qn[rows])
-        return self.ctx_act[rows, j]
+        j, _, _ = nearest_context(self.pool_obs[rows], self.pool_len[rows], qn[rows])
+        return self.pool_act[rows, j]

@@ -64,6 +64,7 @@ def eval_jobs(recipe: Recipe, suites: Sequence[str], prompt_size: int) -> list[E
     """The recipe's evaluation: training tasks online + offline, held-out tasks offline (own prompt, another
     task's prompt and an empty context, for the context gain) and online."""
     jobs: list[EvalJob] = []
+    src = recipe.eval.prompt_source
     for s in suites:
         b = recipe.suites[s]
         train, test = suite_tasks(s, b, "train"), suite_tasks(s, b, "test")
@@ -72,10 +73,11 @@ def eval_jobs(recipe: Recipe, suites: Sequence[str], prompt_size: int) -> list[E
             for t in tasks:
                 if split == "train" or b.online_test:
                     jobs.append(EvalJob(t.name, "online", b.online_episodes, b.eval_seeds, label="online"))
-                jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, prompt_size, label="own"))
+                jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, prompt_size, src,
+                                    label="own"))
                 other = other_task(t, train + test) if split == "test" and recipe.eval.context_gain else None
                 if other is not None:
-                    jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, prompt_size,
+                    jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, prompt_size, src,
                                         prompt_task=other.name, label="other"))
                 if split == "test" and recipe.eval.context_gain:
                     jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, 0, label="empty"))
@@ -158,7 +160,7 @@ class Reproduction:
         e = self.recipe.eval
         res = run_jobs(ck, jobs, self.eval_dir, workers=workers or e.workers, data=self.data, device=e.device,
                        seed0=e.seed, plugins=self.plugins, progress=self.progress, batch_tasks=e.batch_tasks,
-                       shard=shard, retrieval_lambda=e.retrieval_lambda)
+                       shard=shard, retrieval_lambda=e.retrieval_lambda, prompt_select=e.prompt_select)
         print(f"  evaluate: {res['done']} job(s) run, {res['skipped']} already done ({len(jobs)} in the recipe)")
         if shard:
             print(f"  shard {shard}: merge with `flowdpt reproduce --recipe ... --out {self.out} --stage evaluate` "
@@ -176,6 +178,7 @@ class Reproduction:
             r["suite"] = suite_of.get(r["task"], r["family"])
         res = {"recipe": self.recipe.name, "suites": self.suites, "prompt_size": self.prompt_size,
                "retrieval_lambda": self.recipe.eval.retrieval_lambda,
+               "prompt_source": self.recipe.eval.prompt_source, "prompt_select": self.recipe.eval.prompt_select,
                "budgets": {s: vars(self.recipe.suites[s]) for s in self.suites}, "records": records}
         write_json_atomic(self.out / "results.json", res)
         return res

@@ -52,11 +52,22 @@ class CollectStage:
 class EvalStage:
     workers: int = 2
     prompt_size: int = 0               # transitions in the offline prompt; 0: the model's context length
+    prompt_source: str = "dataset"     # dataset (the end of the task's history) | demonstrator (its rollouts)
+    prompt_select: str = "last"        # a prompt longer than the context: its last transitions | nearest
     seed: int = 0
     device: str = "auto"
     context_gain: bool = True          # held-out tasks also run with another task's prompt and an empty context
     batch_tasks: int = 16              # tasks of one group and condition stepped through one forward per step
-    retrieval_lambda: float = 0.0      # > 0: the model's action mixed with the nearest context state's (REGENT)
+    retrieval_lambda: float = 0.0      # > 0: the model's action mixed with the nearest prompt state's (REGENT)
+
+    def __post_init__(self):
+        for name, value, allowed in (("prompt_source", self.prompt_source, ("dataset", "demonstrator")),
+                                     ("prompt_select", self.prompt_select, ("last", "nearest"))):
+            if value not in allowed:
+                raise FlowDPTError(f"recipe eval.{name} must be one of {', '.join(allowed)}, got {value!r}")
+        if self.retrieval_lambda < 0:
+            raise FlowDPTError(f"recipe eval.retrieval_lambda must be >= 0 (0: the model alone), "
+                               f"got {self.retrieval_lambda}")
 
 
 @dataclass

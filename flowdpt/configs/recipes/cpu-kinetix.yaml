@@ -16,7 +16,9 @@ train:
   # state's action is rewarded; Kinetix weighted like the other hard domains.
   data: {late_windows: 0.3, context_query: 0.25, domain_share: {kinetix: 1.5}}
   steps: 4500                      # 0.63 s a step on the fifth run's machine (0.28 s on the fourth's)
-# REGENT's interpolation with lambda = 10, chosen on training tasks (docs/REPRODUCE.md, sixth run): held-out
-# Kinetix levels 0.00 -> 1.00 with the own prompt.
-eval: {retrieval_lambda: 10}
+# Offline prompts of 512 transitions rolled by each task's demonstrator (whole episodes; the end of a collected
+# history mixes in noisy CND episodes), the model seeing their last 128; actions mixed with the nearest prompt
+# state's, REGENT's interpolation with lambda = 10, chosen on training tasks (docs/REPRODUCE.md, sixth and
+# seventh runs): held-out Kinetix levels 0.00 -> 1.00 and ML45 classes 0.14 -> 0.48 with the own prompt.
+eval: {retrieval_lambda: 10, prompt_source: demonstrator, prompt_size: 512}
 expect: {train_step_s: 0.63}

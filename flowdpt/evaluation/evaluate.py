@@ -43,6 +43,9 @@ def anchors(meta: dict[str, Any], task: str) -> tuple[float, float]:
     return float(r), float(d)
 
 
+PROMPT_SOURCES = ("dataset", "demonstrator")
+
+
 def make_prompt(source: str, task_name: str, size: int, data: str | None, seed: int):
     from ..data.prompts import prompt_from_dataset, prompt_from_demonstrator
     if source == "dataset":
@@ -51,7 +54,7 @@ def make_prompt(source: str, task_name: str, size: int, data: str | None, seed: 
         return prompt_from_dataset(data, task_name, size)
     if source == "demonstrator":
         return prompt_from_demonstrator(get_task(task_name), size, seed=10_000 + seed)
-    raise FlowDPTError(f"unknown prompt source {source!r}; expected 'dataset' or 'demonstrator'")
+    raise FlowDPTError(f"unknown prompt source {source!r}; expected {' or '.join(map(repr, PROMPT_SOURCES))}")
 
 
 def evaluate(agent, tasks: Sequence[str], mode: str = "online", episodes: int = 10, seeds: int = 5,

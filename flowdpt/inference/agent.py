@@ -25,14 +25,20 @@ def _unknown(kind: str, name: str, known: list[str]) -> UnknownTaskError:
                                f" (it knows {len(known)} {kind}s, e.g. {', '.join(known[:3])})"))
 
 
-def nearest_context(ctx_obs: np.ndarray, ctx_len: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray,
-                                                                                          np.ndarray]:
-    """For each row: the index of the context observation nearest the query (Euclidean; ``ctx_len[i]`` > 0
-    slots of row i count), its distance, and the distance to the farthest one. Shapes (R, L, d), (R,), (R, d)."""
-    d = np.sqrt(((ctx_obs - query[:, None]) ** 2).sum(-1))
-    valid = np.arange(ctx_obs.shape[1])[None] < ctx_len[:, None]
-    j = np.where(valid, d, np.inf).argmin(1)
-    return j, d[np.arange(len(d)), j], np.where(valid, d, -np.inf).max(1)
+def square_distances(obs: np.ndarray, length: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """(R, P) squared Euclidean distances from each row's query to its first ``length[i]`` observations, inf
+    past them. Shapes (R, P, d), (R,), (R, d)."""
+    sq = ((obs - query[:, None]) ** 2).sum(-1)
+    sq[np.arange(obs.shape[1])[None] >= length[:, None]] = np.inf
+    return sq
+
+
+def nearest_context(sq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each row of ``square_distances`` (at least one finite): the index of the nearest observation, its
+    distance, and the distance to the farthest one."""
+    j = sq.argmin(1)
+    far = np.where(np.isfinite(sq), sq, -np.inf).max(1)
+    return j, np.sqrt(sq[np.arange(len(sq)), j]), np.sqrt(far)
 
 
 PROMPT_SELECTS = ("last", "nearest")
@@ -288,12 +294,11 @@ class Agent:
         self._pending = (qn, out, act_mask)
         return out[0] if single else out
 
-    def _retrieve(self, rows: np.ndarray, qn: np.ndarray) -> None:
-        """Fill the context of ``rows`` with the ``context_len`` pool transitions nearest their observations,
-        nearest first (prompt_select ``nearest``; a pool shorter than the context fills its first slots)."""
+    def _retrieve(self, rows: np.ndarray, d: np.ndarray) -> None:
+        """Fill the context of ``rows`` with the ``context_len`` pool transitions nearest their observations
+        (``d``: the rows' ``square_distances`` to the pool), nearest first (prompt_select ``nearest``; a pool
+        shorter than the context fills its first slots)."""
         L = self.context_len
-        d = ((self.pool_obs[rows] - qn[rows][:, None]) ** 2).sum(-1)
-        d[np.arange(d.shape[1])[None] >= self.pool_len[rows][:, None]] = np.inf
         near = np.argpartition(d, L - 1, axis=1)[:, :L]
         near = np.take_along_axis(near, np.argsort(np.take_along_axis(d, near, 1), 1, kind="stable"), 1)
         ix = rows[:, None]
@@ -303,8 +308,12 @@ class Agent:
     def _decide(self, rows: np.ndarray, qn: np.ndarray, noise: np.ndarray | None) -> np.ndarray:
         """Actions of the active ``rows`` (len(rows), act_dim) for normalised observations ``qn``: the flow
         head's decode, mixed with the nearest prompt state's action when ``retrieval_lambda`` > 0."""
+        mix = np.flatnonzero(self.pool_len[rows] > 0) if self.retrieval_lambda else []
+        # one distance computation serves both the retrieved context and the mix
+        sq = square_distances(self.pool_obs[rows], self.pool_len[rows], qn[rows]) \
+            if self.retrieving or len(mix) else None
         if self.retrieving:
-            self._retrieve(rows, qn)
+            self._retrieve(rows, sq)
         n = int(self.ctx_len[rows].max())
         t = self._t
         if noise is None:
@@ -324,10 +333,9 @@ class Agent:
                                    t(self.ctx_act[rows, :n]), t(self.ctx_rew[rows, :n]),
                                    ctx_len=t(self.ctx_len[rows]), noise=noise, steps=self.steps)
         out = a.float().cpu().numpy()
-        mix = np.flatnonzero(self.pool_len[rows] > 0) if self.retrieval_lambda else []
         if len(mix):
             r = rows[mix]
-            j, d, dmax = nearest_context(self.pool_obs[r], self.pool_len[r], qn[r])
+            j, d, dmax = nearest_context(sq[mix])
             w = np.exp(-self.retrieval_lambda * d / np.maximum(dmax, 1e-8))[:, None]
             out[mix] = w * self.pool_act[r, j] + (1.0 - w) * out[mix]
         return out

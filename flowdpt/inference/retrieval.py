@@ -15,7 +15,7 @@ import torch
 
 from ..errors import FlowDPTError
 from ..training.checkpoint import read_checkpoint_info
-from .agent import Agent, nearest_context
+from .agent import Agent, nearest_context, square_distances
 
 
 class RetrievalAgent(Agent):
@@ -41,5 +41,5 @@ class RetrievalAgent(Agent):
         if empty:
             raise FlowDPTError(f"the retrieval agent has no context to retrieve from for task(s) "
                                f"{', '.join(map(repr, empty))}: give it a prompt (offline evaluation)")
-        j, _, _ = nearest_context(self.pool_obs[rows], self.pool_len[rows], qn[rows])
+        j, _, _ = nearest_context(square_distances(self.pool_obs[rows], self.pool_len[rows], qn[rows]))
         return self.pool_act[rows, j]

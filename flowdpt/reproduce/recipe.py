@@ -61,8 +61,10 @@ class EvalStage:
     retrieval_lambda: float = 0.0      # > 0: the model's action mixed with the nearest prompt state's (REGENT)
 
     def __post_init__(self):
-        for name, value, allowed in (("prompt_source", self.prompt_source, ("dataset", "demonstrator")),
-                                     ("prompt_select", self.prompt_select, ("last", "nearest"))):
+        from ..evaluation.evaluate import PROMPT_SOURCES
+        from ..inference.agent import PROMPT_SELECTS
+        for name, value, allowed in (("prompt_source", self.prompt_source, PROMPT_SOURCES),
+                                     ("prompt_select", self.prompt_select, PROMPT_SELECTS)):
             if value not in allowed:
                 raise FlowDPTError(f"recipe eval.{name} must be one of {', '.join(allowed)}, got {value!r}")
         if self.retrieval_lambda < 0:

@@ -175,9 +175,10 @@ def _add_model_commands(sub) -> None:
     e.add_argument("--retrieval-lambda", type=float, default=0.0,
                    help="> 0: mix the model's action with the nearest prompt state's, weight exp(-lambda d/d_max) "
                         "(REGENT's interpolation; 0: the model alone)")
-    e.add_argument("--prompt-select", choices=["last", "nearest"], default="last",
+    e.add_argument("--prompt-select", choices=["auto", "last", "nearest"], default="auto",
                    help="of a prompt longer than the context, the model sees its last transitions, or at every "
-                        "step the ones nearest the observation (REGENT's retrieved context)")
+                        "step the ones nearest the observation (REGENT's retrieved context); auto: nearest for "
+                        "the domains the checkpoint was trained on retrieved contexts, last elsewhere")
     e.add_argument("--workers", type=int, default=1, help="batches of tasks evaluated in parallel processes")
     e.add_argument("--batch-tasks", type=int, default=16,
                    help="tasks of one group stepped together through one forward per step (1: one at a time)")
@@ -386,7 +387,7 @@ def cmd_eval(a) -> int:
         jobs = [EvalJob(t, "online", a.episodes, a.seeds, label="online") for t in tasks]
     # the retrieval baseline's results never share a directory with the model's (the job keys are the same)
     suffix = "-retrieval" if a.policy == "retrieval" else f"-mix{a.retrieval_lambda:g}" if a.retrieval_lambda else ""
-    suffix += "-nearest" if a.prompt_select == "nearest" and a.policy == "model" else ""
+    suffix += f"-{a.prompt_select}" if a.prompt_select != "auto" and a.policy == "model" else ""
     out = Path(a.out) if a.out else ck / f"eval-{a.mode}{suffix}"
     done = run_jobs(ck, jobs, out, workers=a.workers, data=a.data, device=a.device, seed0=a.seed,
                     plugins=tuple(a.plugin or ()), steps=a.steps, batch_tasks=a.batch_tasks, shard=a.shard,

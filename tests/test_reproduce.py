@@ -64,8 +64,8 @@ def test_recipe_base_merges_key_by_key(tmp_path):
     assert kin.train.data.domain_share == {**cpu.train.data.domain_share, "kinetix": 1.5}
     assert (kin.train.data.late_windows, kin.train.steps, kin.train.model) == (0.3, 4500, cpu.train.model)
     assert kin.eval.retrieval_lambda == 10 and kin.eval.workers == cpu.eval.workers
-    assert (kin.eval.prompt_source, kin.eval.prompt_select, kin.train.data.nearest_windows) == \
-        ("demonstrator", "nearest", 0.3)
+    assert (kin.eval.prompt_source, kin.eval.prompt_select, kin.train.data.nearest_windows,
+            kin.train.data.nearest_domains) == ("demonstrator", "auto", 0.3, ["metaworld"])
     (tmp_path / "sub").mkdir()
     (tmp_path / "sub" / "a.yaml").write_text("base: cpu\nsuites:\n  mujoco: {eval_seeds: 7}\n"
                                              "train: {steps: 10, model: {n_layers: 2}}\n")

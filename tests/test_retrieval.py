@@ -7,6 +7,7 @@ import pytest
 from flowdpt.errors import FlowDPTError
 from flowdpt.evaluation.jobs import EvalJob, load_records, run_jobs
 from flowdpt.inference import RetrievalAgent
+from flowdpt.inference.agent import trained_nearest
 from flowdpt.tasks import get_task
 
 TASK = "point-goal/angle-004.5"   # held out
@@ -123,15 +124,43 @@ def test_nearest_prompt_selection(tiny_run):
     np.testing.assert_allclose(mixed.act(p["observations"][0]), p["actions"][0], atol=1e-6)  # d = 0: w = 1
     assert len(mixed.context()["rewards"]) == L  # the model still sees the prompt's last L
     np.testing.assert_array_equal(mixed.context()["actions"], p["actions"][-L:])
-    with pytest.raises(ValueError, match="prompt_select must be one of last, nearest, got 'first'"):
+    with pytest.raises(ValueError, match="prompt_select must be one of auto, last, nearest, got 'first'"):
         Agent.load(tiny_run.ckpt, device="cpu", prompt_select="first")
+
+
+def test_prompt_select_auto(tiny_run):
+    """``prompt_select="auto"`` (the default) reads a long prompt as the checkpoint was trained for the task's
+    domain: the nearest transitions where ``data.nearest_windows`` reached it (every domain, or those of
+    ``data.nearest_domains``), the last ones elsewhere, draw for draw."""
+    from flowdpt import Agent
+    base = Agent.load(tiny_run.ckpt, device="cpu")
+    domain = base.metadata[TASK]["domain"]
+    assert not trained_nearest(base.config, domain)  # the tiny run had no retrieved contexts
+    p, q = _long_prompt(), np.array([[0.3, -0.2], [-1.0, 0.5]], np.float32)
+
+    def acts(select, **data):
+        config = {**base.config, "data": {**base.config["data"], **data}}
+        ag = Agent(base.model, config, base.metadata, base.device, prompt_select=select)
+        ag.reset(TASK, prompt=p, num_envs=2, seeds=[1, 2])
+        return ag.act(q), ag.context(0)["actions"]
+
+    near, last = acts("nearest"), acts("last")
+    assert not np.array_equal(near[1], last[1])
+    for data, want in (({}, last), ({"nearest_windows": 0.3}, near),
+                       ({"nearest_windows": 0.3, "nearest_domains": [domain]}, near),
+                       ({"nearest_windows": 0.3, "nearest_domains": ["another-domain"]}, last),
+                       ({"nearest_windows": 0.0, "nearest_domains": [domain]}, last)):
+        got = acts("auto", **data)
+        np.testing.assert_array_equal(got[1], want[1])
+        np.testing.assert_array_equal(got[0], want[0])
+    assert acts("last", nearest_windows=0.3)[1].tolist() == last[1].tolist()  # an explicit choice wins
 
 
 def test_retrieval_option_errors(tiny_run, tmp_path):
     jobs = [EvalJob("linear-lqr/sys-000", "offline", 1, 1, 32, "dataset", label="own")]
     with pytest.raises(FlowDPTError, match=r"retrieval policy plays the nearest.*retrieval_lambda=3.*policy 'model'"):
         run_jobs(tiny_run.ckpt, jobs, tmp_path, progress=False, policy="retrieval", retrieval_lambda=3)
-    with pytest.raises(FlowDPTError, match="prompt_select must be one of last, nearest, got 'all'"):
+    with pytest.raises(FlowDPTError, match="prompt_select must be one of auto, last, nearest, got 'all'"):
         run_jobs(tiny_run.ckpt, jobs, tmp_path, progress=False, prompt_select="all")
     with pytest.raises(FlowDPTError, match="retrieval_lambda=2 mixes"):
         RetrievalAgent.load(tiny_run.ckpt, retrieval_lambda=2)

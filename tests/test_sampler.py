@@ -482,3 +482,23 @@ def test_nearest_windows(handmade, ds_all, queries):
         DPTDataset(handmade.root, context_len=L, nearest_windows=1.5)
     with pytest.raises(ValueError, match=r"nearest_span.*>= 1.*0"):
         DPTDataset(handmade.root, context_len=L, nearest_windows=0.5, nearest_span=0)
+
+
+def test_nearest_domains(handmade, ds_all):
+    """nearest_domains: a task of a listed domain samples as with nearest_windows alone, any other task as with
+    nearest_windows=0, draw for draw; unknown domains, or domains without a share, are errors that name them."""
+    kw = dict(context_len=L, split=None, samples_per_epoch=600, seed=7, preload=True)
+    near = DPTDataset(handmade.root, nearest_windows=1.0, **kw)
+    only = DPTDataset(handmade.root, nearest_windows=1.0, nearest_domains=["handmade"], **kw)
+    seen = set()
+    for i in range(0, 600, 7):
+        a = only[i]
+        dom = next(t.domain for t in only.tasks if t.name == a["task"])
+        b = (near if dom == "handmade" else ds_all)[i]
+        assert all(np.array_equal(a[k], b[k]) for k in a if k not in ("task", "group")), (i, dom)
+        seen.add(dom)
+    assert seen == {"handmade", "mujoco"}
+    with pytest.raises(ValueError, match=r"nearest_domains.*\['atari'\].*'handmade', 'mujoco'"):
+        DPTDataset(handmade.root, context_len=L, nearest_windows=0.3, nearest_domains=["atari"])
+    with pytest.raises(ValueError, match=r"nearest_domains=\['mujoco'\] needs nearest_windows > 0"):
+        DPTDataset(handmade.root, context_len=L, nearest_domains=["mujoco"])

@@ -170,6 +170,10 @@ class DPTDataset(Dataset):
     first, nearest first and unshuffled. It is what ``Agent(prompt_select="nearest")`` shows the model: the
     prompt transitions nearest the current observation, from other episodes of the task. Every query copy of
     such a sample is that query, so copy k learns from its k nearest transitions.
+    ``nearest_domains``: the domains whose samples may have a retrieved context (None: every domain). A task of
+    another domain samples exactly as with ``nearest_windows=0``: retrieval can name a task by where its states
+    lie (Meta-World's goals) but not by how it moves (MuJoCo's physics), and a retrieved sample supervises one
+    query state where a distinct-query window supervises ``queries``.
     ``queries``: query states per sample (the cached layout's query copies). With more than one, the query and
     the target are (queries, dim): copy 0 is drawn as above, each further copy anew by the same rule, so one
     window supervises that many states instead of one. The paper layout has a single query slot.
@@ -181,7 +185,8 @@ class DPTDataset(Dataset):
                  preload: bool | None = None, use_cache: bool = True, permute: bool = True,
                  domain_share: Mapping[str, float] | None = None, independent_query: float = 0.0,
                  queries: int = 1, late_windows: float = 0.0, late_fraction: float = 0.1,
-                 context_query: float = 0.0, nearest_windows: float = 0.0, nearest_span: int = 4):
+                 context_query: float = 0.0, nearest_windows: float = 0.0, nearest_span: int = 4,
+                 nearest_domains: Sequence[str] | None = None):
         if context_len < 1:
             raise ValueError(f"context_len must be >= 1, got {context_len}")
         if not 0.0 <= independent_query <= 1.0:
@@ -223,6 +228,15 @@ class DPTDataset(Dataset):
                          "none": (np.zeros(t.obs_dim), np.ones(t.obs_dim))}[obs_norm]
             self.norm[t.name] = (np.asarray(mean, np.float32), (np.asarray(std) + 1e-6).astype(np.float32))
         self.weights = self._weights(weights, domain_share)
+        if nearest_domains is not None and not nearest_windows:
+            raise ValueError(f"nearest_domains={list(nearest_domains)} needs nearest_windows > 0 (the share of "
+                             f"those domains' samples with a retrieved context), got {nearest_windows}")
+        doms = sorted({t.domain for t in self.tasks})
+        unknown = sorted(set(nearest_domains or ()) - set(doms))
+        if unknown:
+            raise ValueError(f"nearest_domains names domains with no {split or 'selected'} task: {unknown}; "
+                             f"the domains are {doms}")
+        self.nearest_task = [nearest_domains is None or t.domain in nearest_domains for t in self.tasks]
         total_bytes = sum(f.path.stat().st_size for t in self.tasks for f in t.files)
         preload = total_bytes <= PRELOAD_LIMIT_BYTES if preload is None else preload
         self.readers = [[_FileReader(f, preload) for f in t.files] for t in self.tasks]
@@ -296,7 +310,8 @@ class DPTDataset(Dataset):
 
     def sample(self, ti: int, rng: np.random.Generator) -> dict[str, Any]:
         """One sample of task index ``ti``."""
-        if self.nearest_windows and rng.random() < self.nearest_windows:  # no draw at 0: draw for draw as before
+        # no draw at 0 or outside nearest_domains: draw for draw as before
+        if self.nearest_windows and self.nearest_task[ti] and rng.random() < self.nearest_windows:
             return self._nearest_sample(ti, rng)
         t, fi, reader, ranges = self.window(ti, rng)
         obs, act = reader.read(OBS_KEY, ranges), reader.read(ACT_KEY, ranges)

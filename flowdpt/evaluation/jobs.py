@@ -165,7 +165,7 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
              data: str | Path | None = None, device: str = "auto", seed0: int = 0,
              plugins: tuple[str, ...] = (), progress: bool = True, steps: int | None = None,
              batch_tasks: int = 16, shard: str | None = None, policy: str = "model",
-             retrieval_lambda: float = 0.0, prompt_select: str = "last") -> dict[str, int]:
+             retrieval_lambda: float = 0.0, prompt_select: str = "auto") -> dict[str, int]:
     """Run every batch of ``jobs`` (see ``batch_jobs``) that has a job without a result file. ``shard``: K/N,
     only the K-th of N slices of the batches. Returns {"done": jobs run, "skipped": jobs already done,
     "batches": batches run}. ``steps``: Heun steps (None: the checkpoint's). ``policy``: ``model`` (the

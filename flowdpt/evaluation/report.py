@@ -193,8 +193,11 @@ def write_report(res: Mapping[str, Any], out: str | Path, timings: Mapping[str, 
              + "; *other task's prompt*: the same from another task of the group; *empty context*: no context at "
              "all, the query alone. Context gain: own prompt − other task's prompt, and own prompt − empty context, "
              "mean over tasks. Online: the context starts empty and grows FIFO."
-             + (" Of a prompt longer than the context, the model sees at every step the transitions nearest the "
-                "observation (`eval.prompt_select: nearest`)." if res.get("prompt_select") == "nearest" else "")
+             + {"nearest": " Of a prompt longer than the context, the model sees at every step the transitions "
+                           "nearest the observation (`eval.prompt_select: nearest`).",
+                "auto": " Of a prompt longer than the context, the model sees at every step the transitions nearest "
+                        "the observation in the domains it was trained on retrieved contexts (`data.nearest_domains`), "
+                        "its last transitions elsewhere (`eval.prompt_select: auto`)."}.get(res.get("prompt_select"), "")
              + (f" Actions mixed with the nearest prompt state's, weight exp(−{res['retrieval_lambda']:g} d / d_max) "
                 "(`eval.retrieval_lambda`, REGENT's interpolation)." if res.get("retrieval_lambda") else ""),
              "", _table(rows), ""]

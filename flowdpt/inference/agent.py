@@ -41,7 +41,15 @@ def nearest_context(sq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return j, np.sqrt(sq[np.arange(len(sq)), j]), np.sqrt(far)
 
 
-PROMPT_SELECTS = ("last", "nearest")
+PROMPT_SELECTS = ("auto", "last", "nearest")
+
+
+def trained_nearest(config: Mapping[str, Any], domain: str | None) -> bool:
+    """Whether a checkpoint's training gave tasks of ``domain`` retrieved contexts (``data.nearest_windows``
+    and ``data.nearest_domains``): what ``prompt_select="auto"`` reads a long prompt as."""
+    data = config.get("data") or {}
+    chosen = data.get("nearest_domains")
+    return bool(data.get("nearest_windows")) and (chosen is None or domain in chosen)
 
 
 class Agent:
@@ -53,12 +61,13 @@ class Agent:
     An offline prompt is kept whole (the pool the retrieval searches); ``prompt_select`` says which of its
     transitions the model sees when it is longer than the context: ``last``, its last ``context_len`` (a
     training window's span), or ``nearest``, at every step the ``context_len`` prompt transitions nearest the
-    current observation (REGENT's retrieved context; train with ``data.nearest_windows``). Online, the context
-    is the pool and never outgrows the model."""
+    current observation (REGENT's retrieved context; train with ``data.nearest_windows``), or ``auto`` (the
+    default), ``nearest`` for the domains whose training had retrieved contexts and ``last`` elsewhere, as
+    each was trained. Online, the context is the pool and never outgrows the model."""
 
     def __init__(self, model, config: dict[str, Any], metadata: dict[str, dict[str, Any]],
                  device: torch.device, seed: int = 0, steps: int | None = None, retrieval_lambda: float = 0.0,
-                 prompt_select: str = "last"):
+                 prompt_select: str = "auto"):
         if retrieval_lambda < 0:
             raise ValueError(f"retrieval_lambda must be >= 0 (0: the model alone), got {retrieval_lambda}")
         if prompt_select not in PROMPT_SELECTS:
@@ -78,9 +87,9 @@ class Agent:
         # layout "ad": one chronological stream per env, its keys and values kept (inference/ad.py)
         self.ad = layout == "ad"
         self._stream = None
-        if self.ad and prompt_select != "last":
+        if self.ad and prompt_select == "nearest":
             raise ValueError("an AD checkpoint reads its prompt as a chronological stream: prompt_select must "
-                             f"be 'last', got {prompt_select!r}")
+                             f"be 'last' or 'auto', got {prompt_select!r}")
         if model is not None:
             model.eval()
         self.autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if device.type == "cuda" \
@@ -88,12 +97,18 @@ class Agent:
 
     @classmethod
     def load(cls, ckpt_dir: str | Path, device: str = "auto", seed: int = 0, steps: int | None = None,
-             retrieval_lambda: float = 0.0, prompt_select: str = "last") -> "Agent":
+             retrieval_lambda: float = 0.0, prompt_select: str = "auto") -> "Agent":
         dev = torch.device("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else torch.device(device)
         model, config, metadata, ck = load_checkpoint(ckpt_dir, dev)
         check_metadata(metadata, model.cfg, ck / META_FILE)  # what reset() reads: fail here, naming the file
         return cls(model, config, metadata, dev, seed=seed, steps=steps, retrieval_lambda=retrieval_lambda,
                    prompt_select=prompt_select)
+
+    def selects_nearest(self, domain: str | None) -> bool:
+        """Whether the model reads the nearest prompt transitions of a task of ``domain`` (``prompt_select``)."""
+        if self.prompt_select == "auto":
+            return not self.ad and trained_nearest(self.config, domain)
+        return self.prompt_select == "nearest"
 
     @property
     def tasks(self) -> list[str]:
@@ -123,7 +138,7 @@ class Agent:
                 raise ValueError(f"{name} for {task_name!r} has shape {np.asarray(v).shape}; group {group!r} "
                                  f"has {obs_dim}-dimensional observations")
         self.metadata[task_name] = {
-            "group_name": group, "observation_shape": {"proprio": [obs_dim]},
+            "group_name": group, "domain": members[0].get("domain"), "observation_shape": {"proprio": [obs_dim]},
             "action_dim": int(members[0]["action_dim"]), "reward_scale": float(reward_scale),
             "obs_mean": np.asarray(obs_mean, np.float64).tolist(), "obs_std": np.asarray(obs_std, np.float64).tolist(),
             "split": "new", "random_score": random_score, "demonstrator_score": demonstrator_score}
@@ -181,7 +196,7 @@ class Agent:
         self.task = names[0]
         # the prompts, kept whole: the pool that the retrieval searches and the model's context comes from
         P = max([L] + [len(p["rewards"]) for p in ps if p is not None])
-        self.retrieving = self.prompt_select == "nearest" and P > L  # the context chosen anew at every act
+        self.retrieving = self.selects_nearest(m.get("domain")) and P > L  # the context chosen anew at every act
         self.pool_obs = np.zeros((E, P, self.obs_dim), np.float32)
         self.pool_act = np.zeros((E, P, self.act_dim), np.float32)
         self.pool_rew = np.zeros((E, P), np.float32)

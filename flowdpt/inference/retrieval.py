@@ -22,11 +22,11 @@ class RetrievalAgent(Agent):
     """Nearest-neighbour actions from the context, with a checkpoint's task metadata (statistics, anchors)."""
 
     def __init__(self, config: dict, metadata: dict[str, dict], seed: int = 0):
-        super().__init__(None, config, metadata, torch.device("cpu"), seed=seed)
+        super().__init__(None, config, metadata, torch.device("cpu"), seed=seed, prompt_select="last")  # no model reads
 
     @classmethod
     def load(cls, ckpt_dir: str | Path, device: str = "auto", seed: int = 0, steps: int | None = None,
-             retrieval_lambda: float = 0.0, prompt_select: str = "last") -> "RetrievalAgent":
+             retrieval_lambda: float = 0.0, prompt_select: str = "auto") -> "RetrievalAgent":
         """The checkpoint's metadata and context length only; ``device``, ``steps`` and ``prompt_select`` do
         not apply (it searches the whole prompt, with no model), and a ``retrieval_lambda`` is refused."""
         if retrieval_lambda:

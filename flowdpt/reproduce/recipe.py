@@ -53,7 +53,7 @@ class EvalStage:
     workers: int = 2
     prompt_size: int = 0               # transitions in the offline prompt; 0: the model's context length
     prompt_source: str = "dataset"     # dataset (the end of the task's history) | demonstrator (its rollouts)
-    prompt_select: str = "last"        # a prompt longer than the context: its last transitions | nearest
+    prompt_select: str = "auto"        # a prompt longer than the context: last | nearest | auto (as trained)
     seed: int = 0
     device: str = "auto"
     context_gain: bool = True          # held-out tasks also run with another task's prompt and an empty context

@@ -20,6 +20,7 @@ class DataConfig:
     context_query: float = 0.0        # share of queries drawn from the window's own context (retrieval)
     nearest_windows: float = 0.0      # share of samples whose context is the query's nearest span transitions
     nearest_span: int = 4             # ... retrieved from a span of this many windows (context_len each)
+    nearest_domains: list[str] | None = None  # ... only for tasks of these domains (None: every domain)
     late_windows: float = 0.0         # share of windows from the last late_fraction of the history (near-demonstrator)
     late_fraction: float = 0.1
     distinct_queries: bool = False    # layout cached: each query copy its own query state and target

@@ -125,7 +125,7 @@ class Trainer:
                       late_fraction=d.late_fraction)
         self.collate: Callable[[list[dict[str, Any]]], list] = collate_groups
         if cfg.model.layout == "ad":  # chronological windows, the taken actions as targets (data/windows.py)
-            for k in ("independent_query", "context_query", "nearest_windows"):
+            for k in ("independent_query", "context_query", "nearest_windows", "nearest_domains"):
                 if getattr(d, k):
                     raise ValueError(f"data.{k} has no meaning for model.layout: ad (an AD window has no query); "
                                      f"set it to 0")
@@ -135,7 +135,8 @@ class Trainer:
             queries = len(prefix_sizes(cfg.model.cached_queries, cfg.model.context_len)) if d.distinct_queries else 1
             self.dataset = DPTDataset(d.root, cfg.model.context_len, d.tasks, independent_query=d.independent_query,
                                       context_query=d.context_query, nearest_windows=d.nearest_windows,
-                                      nearest_span=d.nearest_span, queries=queries, **common)
+                                      nearest_span=d.nearest_span, nearest_domains=d.nearest_domains,
+                                      queries=queries, **common)
         self.metadata = metadata_for_checkpoint(self.dataset.all_tasks, d.obs_norm)
         groups = {t.group: [t.obs_dim, t.action_dim] for t in self.dataset.all_tasks}
         if cfg.model.groups and cfg.model.groups != groups:

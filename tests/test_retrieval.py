@@ -130,17 +130,18 @@ def test_nearest_prompt_selection(tiny_run):
 
 def test_prompt_select_auto(tiny_run):
     """``prompt_select="auto"`` (the default) reads a long prompt as the checkpoint was trained for the task's
-    domain: the nearest transitions where ``data.nearest_windows`` reached it (every domain, or those of
-    ``data.nearest_domains``), the last ones elsewhere, draw for draw."""
+    group: the nearest transitions where ``data.nearest_windows`` reached its training tasks (every domain, or
+    those of ``data.nearest_domains``), the last ones elsewhere, draw for draw. A held-out task of a domain
+    with no training task (Meta-World's ML1 goals) reads as its group's training tasks were trained."""
     from flowdpt import Agent
     base = Agent.load(tiny_run.ckpt, device="cpu")
     domain = base.metadata[TASK]["domain"]
     assert not trained_nearest(base.config, domain)  # the tiny run had no retrieved contexts
     p, q = _long_prompt(), np.array([[0.3, -0.2], [-1.0, 0.5]], np.float32)
 
-    def acts(select, **data):
+    def acts(select, metadata=base.metadata, **data):
         config = {**base.config, "data": {**base.config["data"], **data}}
-        ag = Agent(base.model, config, base.metadata, base.device, prompt_select=select)
+        ag = Agent(base.model, config, metadata, base.device, prompt_select=select)
         ag.reset(TASK, prompt=p, num_envs=2, seeds=[1, 2])
         return ag.act(q), ag.context(0)["actions"]
 
@@ -154,6 +155,9 @@ def test_prompt_select_auto(tiny_run):
         np.testing.assert_array_equal(got[1], want[1])
         np.testing.assert_array_equal(got[0], want[0])
     assert acts("last", nearest_windows=0.3)[1].tolist() == last[1].tolist()  # an explicit choice wins
+    held_out = {**base.metadata, TASK: {**base.metadata[TASK], "domain": "held-out-goals"}}
+    got = acts("auto", held_out, nearest_windows=0.3, nearest_domains=[domain])
+    np.testing.assert_array_equal(got[1], near[1])
 
 
 def test_retrieval_option_errors(tiny_run, tmp_path):

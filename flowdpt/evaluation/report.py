@@ -196,7 +196,7 @@ def write_report(res: Mapping[str, Any], out: str | Path, timings: Mapping[str, 
              + {"nearest": " Of a prompt longer than the context, the model sees at every step the transitions "
                            "nearest the observation (`eval.prompt_select: nearest`).",
                 "auto": " Of a prompt longer than the context, the model sees at every step the transitions nearest "
-                        "the observation in the domains it was trained on retrieved contexts (`data.nearest_domains`), "
+                        "the observation for the groups trained on retrieved contexts (`data.nearest_domains`), "
                         "its last transitions elsewhere (`eval.prompt_select: auto`)."}.get(res.get("prompt_select"), "")
              + (f" Actions mixed with the nearest prompt state's, weight exp(−{res['retrieval_lambda']:g} d / d_max) "
                 "(`eval.retrieval_lambda`, REGENT's interpolation)." if res.get("retrieval_lambda") else ""),

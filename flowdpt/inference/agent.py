@@ -46,10 +46,18 @@ PROMPT_SELECTS = ("auto", "last", "nearest")
 
 def trained_nearest(config: Mapping[str, Any], domain: str | None) -> bool:
     """Whether a checkpoint's training gave tasks of ``domain`` retrieved contexts (``data.nearest_windows``
-    and ``data.nearest_domains``): what ``prompt_select="auto"`` reads a long prompt as."""
+    and ``data.nearest_domains``)."""
     data = config.get("data") or {}
     chosen = data.get("nearest_domains")
     return bool(data.get("nearest_windows")) and (chosen is None or domain in chosen)
+
+
+def nearest_groups(config: Mapping[str, Any], metadata: Mapping[str, Mapping[str, Any]]) -> set[str]:
+    """The groups with a training task that had retrieved contexts: what ``prompt_select="auto"`` reads the
+    nearest prompt transitions for. By group, because the encoders and the head are the group's: Meta-World's
+    held-out ML1 goals are a domain of their own with no training task, in groups trained on ML45 classes."""
+    return {m["group_name"] for m in metadata.values()
+            if m.get("split") == "train" and trained_nearest(config, m.get("domain"))}
 
 
 class Agent:
@@ -62,7 +70,7 @@ class Agent:
     transitions the model sees when it is longer than the context: ``last``, its last ``context_len`` (a
     training window's span), or ``nearest``, at every step the ``context_len`` prompt transitions nearest the
     current observation (REGENT's retrieved context; train with ``data.nearest_windows``), or ``auto`` (the
-    default), ``nearest`` for the domains whose training had retrieved contexts and ``last`` elsewhere, as
+    default), ``nearest`` for the groups whose training had retrieved contexts and ``last`` elsewhere, as
     each was trained. Online, the context is the pool and never outgrows the model."""
 
     def __init__(self, model, config: dict[str, Any], metadata: dict[str, dict[str, Any]],
@@ -104,10 +112,10 @@ class Agent:
         return cls(model, config, metadata, dev, seed=seed, steps=steps, retrieval_lambda=retrieval_lambda,
                    prompt_select=prompt_select)
 
-    def selects_nearest(self, domain: str | None) -> bool:
-        """Whether the model reads the nearest prompt transitions of a task of ``domain`` (``prompt_select``)."""
+    def selects_nearest(self, group: str) -> bool:
+        """Whether the model reads the nearest prompt transitions for a task of ``group`` (``prompt_select``)."""
         if self.prompt_select == "auto":
-            return not self.ad and trained_nearest(self.config, domain)
+            return not self.ad and group in nearest_groups(self.config, self.metadata)
         return self.prompt_select == "nearest"
 
     @property
@@ -196,7 +204,7 @@ class Agent:
         self.task = names[0]
         # the prompts, kept whole: the pool that the retrieval searches and the model's context comes from
         P = max([L] + [len(p["rewards"]) for p in ps if p is not None])
-        self.retrieving = self.selects_nearest(m.get("domain")) and P > L  # the context chosen anew at every act
+        self.retrieving = self.selects_nearest(self.group) and P > L  # the context chosen anew at every act
         self.pool_obs = np.zeros((E, P, self.obs_dim), np.float32)
         self.pool_act = np.zeros((E, P, self.act_dim), np.float32)
         self.pool_rew = np.zeros((E, P), np.float32)

@@ -1,7 +1,7 @@
 # The `cpu` recipe with Kinetix as an eighth suite (a trained demonstrator per level), and issue 18's levers of
 # the fifth to eighth runs: near-demonstrator training contexts (late_windows), queries drawn from the context
 # (context_query), retrieved training contexts for Meta-World (nearest_windows, nearest_domains), demonstrator
-# prompts read as each domain was trained (eval.prompt_select: auto) and actions mixed with the nearest prompt
+# prompts read as each group was trained (eval.prompt_select: auto) and actions mixed with the nearest prompt
 # state's (eval.retrieval_lambda). Steps were cut to 4,500 to fit a session whose machine ran about 2x slower
 # than the fourth run's (docs/REPRODUCE.md has the measured times); the fourth run (seven suites, 12,000 steps)
 # took 112 min on its machine. Everything not named here is the `cpu` recipe's (`base`, merged key by key).
@@ -23,7 +23,7 @@ train:
   steps: 4500                      # 0.43 s a step in the eighth run (0.63 s in the fifth's session, 0.28 s in the fourth's)
 # Offline prompts of 512 transitions rolled by each task's demonstrator (whole episodes; the end of a collected
 # history mixes in noisy CND episodes); on Meta-World the model reads the 128 prompt transitions nearest each
-# observation, elsewhere the last 128 (auto: as each domain was trained), and its action is mixed with the
+# observation, elsewhere the last 128 (auto: as each group was trained), and its action is mixed with the
 # nearest prompt state's, REGENT's interpolation with lambda = 10, chosen on training tasks (docs/REPRODUCE.md,
 # sixth to eighth runs).
 eval: {retrieval_lambda: 10, prompt_source: demonstrator, prompt_size: 512, prompt_select: auto}

@@ -178,7 +178,7 @@ def _add_model_commands(sub) -> None:
     e.add_argument("--prompt-select", choices=["auto", "last", "nearest"], default="auto",
                    help="of a prompt longer than the context, the model sees its last transitions, or at every "
                         "step the ones nearest the observation (REGENT's retrieved context); auto: nearest for "
-                        "the domains the checkpoint was trained on retrieved contexts, last elsewhere")
+                        "the groups the checkpoint was trained on retrieved contexts, last elsewhere")
     e.add_argument("--workers", type=int, default=1, help="batches of tasks evaluated in parallel processes")
     e.add_argument("--batch-tasks", type=int, default=16,
                    help="tasks of one group stepped together through one forward per step (1: one at a time)")

@@ -61,7 +61,8 @@ def test_recipe_base_merges_key_by_key(tmp_path):
     cpu, kin = Recipe.load("cpu"), Recipe.load("cpu-kinetix")
     assert set(kin.suites) == set(cpu.suites) | {"kinetix"}
     assert all(kin.suites[s] == cpu.suites[s] for s in cpu.suites)
-    assert kin.train.data.domain_share == {**cpu.train.data.domain_share, "kinetix": 1.5}
+    assert kin.train.data.domain_share == {**cpu.train.data.domain_share, "kinetix": 1.25, "mujoco": 3.0,
+                                           "controlgym": 0.5, "sinergym": 0.25}
     assert (kin.train.data.late_windows, kin.train.steps, kin.train.model) == (0.3, 4500, cpu.train.model)
     assert kin.eval.retrieval_lambda == 10 and kin.eval.workers == cpu.eval.workers
     assert (kin.eval.prompt_source, kin.eval.prompt_select, kin.train.data.nearest_windows,

@@ -1,5 +1,5 @@
 # The `cpu` recipe with Kinetix as an eighth suite (a trained demonstrator per level), and issue 18's levers of
-# the fifth to eighth runs: near-demonstrator training contexts (late_windows), queries drawn from the context
+# the fifth to tenth runs: near-demonstrator training contexts (late_windows), queries drawn from the context
 # (context_query), retrieved training contexts for Meta-World (nearest_windows, nearest_domains), demonstrator
 # prompts read as each group was trained (eval.prompt_select: auto) and actions mixed with the nearest prompt
 # state's (eval.retrieval_lambda). Steps were cut to 4,500 to fit a session whose machine ran about 2x slower
@@ -7,7 +7,7 @@
 # took 112 min on its machine. Everything not named here is the `cpu` recipe's (`base`, merged key by key).
 base: cpu
 name: cpu-kinetix
-description: eight suites (cpu + Kinetix), tiny model, retrieved contexts, retrieval-mixed acting; train 33 min + evaluate 36 min + collect (65 min in the fifth run) on 2 CPU cores
+description: eight suites (cpu + Kinetix), tiny model, retrieved contexts, retrieval-mixed acting; collect 38 + train 28-35 + evaluate 26-30 min on 2 CPU cores (measured, docs/REPRODUCE.md)
 suites:
   kinetix: {train_episodes: 50, test_episodes: 10, score_episodes: 5, eval_seeds: 2, online_episodes: 2,
             eval_train_tasks: 6, collect_steps_per_s: 400, eval_steps_per_s: 60}
@@ -17,10 +17,12 @@ train:
   # state's action is rewarded; 30 % of the Meta-World samples with the query's 128 nearest transitions of a
   # 4-window span as the context (REGENT's retrieved context, what eval.prompt_select reads there). Only
   # Meta-World: retrieval names its tasks by their goals, while elsewhere a retrieved sample, one labelled state
-  # instead of 32, cost imitation (MuJoCo 0.51 -> 0.45 in the seventh run). Kinetix weighted like the other hard domains.
+  # instead of 32, cost imitation (MuJoCo 0.51 -> 0.45 in the seventh run). MuJoCo's share doubled, taken from
+  # the domains that were at their demonstrators (ControlGym, SinerGym, Kinetix's training levels): its 21 groups
+  # were still learning at 4,500 steps, and the tenth run raised its held-out score 0.47 -> 0.55 this way.
   data: {late_windows: 0.3, context_query: 0.25, nearest_windows: 0.3, nearest_span: 4, nearest_domains: [metaworld],
-         domain_share: {kinetix: 1.5}}
-  steps: 4500                      # 0.43 s a step in the eighth run (0.63 s in the fifth's session, 0.28 s in the fourth's)
+         domain_share: {kinetix: 1.25, mujoco: 3.0, controlgym: 0.5, sinergym: 0.25}}
+  steps: 4500                      # 0.37 s a step in the tenth run, 0.43-0.46 in the eighth and ninth, 0.63 in the fifth
 # Offline prompts of 512 transitions rolled by each task's demonstrator (whole episodes; the end of a collected
 # history mixes in noisy CND episodes); on Meta-World the model reads the 128 prompt transitions nearest each
 # observation, elsewhere the last 128 (auto: as each group was trained), and its action is mixed with the

@@ -79,7 +79,7 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | No
     agent = Agent.load(ckpt, device="cpu", seed=seed)
     held = {f: [x.name for x in select_tasks(f"{f}/*", split="test")] for f in FAMILIES}
     # Online gets 4x the seeds: its episodes 8-10 check sat inside its own CI at 5 seeds (0.79 [0.75, 0.84] on one
-    # machine, 0.83 on another, same commit); 20 seeds cost about a minute more.
+    # machine, 0.83 on another, same commit); 20 seeds cost about 100 s more.
     seeds, online_seeds, episodes = (2, 2, 4) if quick else (5, 20, 10)
     L = agent.context_len
     online = evaluate(agent, held["point-goal"] + held["linear-lqr"], "online", episodes, online_seeds,

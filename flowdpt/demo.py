@@ -78,18 +78,17 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | No
     t = time.perf_counter()
     agent = Agent.load(ckpt, device="cpu", seed=seed)
     held = {f: [x.name for x in select_tasks(f"{f}/*", split="test")] for f in FAMILIES}
+    tasks = [t for f in FAMILIES for t in held[f]]
     # Online gets 4x the seeds: its episodes 8-10 check sat inside its own CI at 5 seeds (0.79 [0.75, 0.84] on one
     # machine, 0.83 on another, same commit); 20 seeds cost about 100 s more.
     seeds, online_seeds, episodes = (2, 2, 4) if quick else (5, 20, 10)
     L = agent.context_len
-    online = evaluate(agent, held["point-goal"] + held["linear-lqr"], "online", episodes, online_seeds,
-                      progress=False)
-    offline = evaluate(agent, held["point-goal"] + held["linear-lqr"], "offline", 3, seeds, [L],
-                       prompt_source="demonstrator", progress=False)
+    online = evaluate(agent, tasks, "online", episodes, online_seeds, progress=False)
+    offline = evaluate(agent, tasks, "offline", 3, seeds, [L], prompt_source="demonstrator", progress=False)
     wrong_map = {n: _wrong_task(n, held[f]) for f in FAMILIES for n in held[f]}
-    wrong = evaluate(agent, held["point-goal"] + held["linear-lqr"], "offline", 3, seeds, [L],
+    wrong = evaluate(agent, tasks, "offline", 3, seeds, [L],
                      prompt_source="demonstrator", prompt_task=wrong_map, progress=False)
-    empty = evaluate(agent, held["point-goal"] + held["linear-lqr"], "offline", 3, seeds, [0], progress=False)
+    empty = evaluate(agent, tasks, "offline", 3, seeds, [0], progress=False)
     timings["eval_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t_start
 

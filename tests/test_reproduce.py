@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +61,8 @@ def test_recipe_base_merges_key_by_key(tmp_path):
     anything else replaced; relative paths are the file's; a loop is an error that shows the chain."""
     cpu, kin = Recipe.load("cpu"), Recipe.load("cpu-kinetix")
     assert set(kin.suites) == set(cpu.suites) | {"kinetix"}
-    assert all(kin.suites[s] == cpu.suites[s] for s in cpu.suites)
+    assert all(kin.suites[s] == cpu.suites[s] for s in cpu.suites if s != "citylearn")
+    assert kin.suites["citylearn"] == replace(cpu.suites["citylearn"], prompt_size=729)  # one key over the base's
     assert kin.train.data.domain_share == {**cpu.train.data.domain_share, "kinetix": 1.25, "mujoco": 3.0,
                                            "controlgym": 0.5, "sinergym": 0.25}
     assert (kin.train.data.late_windows, kin.train.steps, kin.train.model) == (0.3, 4500, cpu.train.model)
@@ -120,6 +122,20 @@ def test_eval_jobs_have_distinct_keys_and_the_other_prompt_is_another_task():
     recipe.eval.prompt_source = "demonstrator"  # the recipe's prompt source reaches every prompted job
     prompted = [j for j in Reproduction(recipe, "unused").jobs() if j.prompt_size]
     assert prompted and {j.prompt_source for j in prompted} == {"demonstrator"}
+
+
+def test_a_suite_prompt_size_overrides_the_recipe_one_for_its_prompted_jobs():
+    recipe = Recipe.from_dict({"suites": {"point-goal": {"tasks": "point-goal/angle-00*", "prompt_size": 40},
+                                          "linear-lqr": {"tasks": "linear-lqr/*"}},
+                               "eval": {"prompt_size": 16}})
+    jobs = Reproduction(recipe, "unused").jobs()
+    sizes = {(j.task.split("/")[0], j.label, j.prompt_size) for j in jobs if j.mode == "offline"}
+    assert {k for s, lab, k in sizes if s == "point-goal" and lab != "empty"} == {40}
+    assert {k for s, lab, k in sizes if s == "linear-lqr" and lab != "empty"} == {16}
+    assert {k for s, lab, k in sizes if lab == "empty"} == {0}
+    assert {lab for s, lab, k in sizes if s == "point-goal"} == {"own", "other", "empty"}
+    with pytest.raises(FlowDPTError, match="suite prompt_size must be >= 0.*got -5"):
+        Recipe.from_dict({"suites": {"point-goal": {"prompt_size": -5}}})
 
 
 def test_batches_share_group_and_condition_and_do_not_depend_on_job_order():

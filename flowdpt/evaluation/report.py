@@ -183,10 +183,12 @@ def write_report(res: Mapping[str, Any], out: str | Path, timings: Mapping[str, 
         _curve_plot(context_curves, out / "context_curve.png")
         figs.append("context_curve.png")
     b = res.get("budgets", {})
+    own_size = ", ".join(f"{s}: {v['prompt_size']}" for s, v in b.items() if v.get("prompt_size"))
     lines = [f"# Reproduction report: recipe `{res['recipe']}`", "",
              "Normalised scores, (raw − random) / (demonstrator − random), with the random and demonstrator "
              "anchors measured at collection; IQM over (task, seed) runs with 95 % stratified-bootstrap CIs "
-             f"(tasks are the strata). Offline: a fixed prompt of {res['prompt_size']} transitions, "
+             f"(tasks are the strata). Offline: a fixed prompt of {res['prompt_size']} transitions"
+             + (f" ({own_size})" if own_size else "") + ", "
              + ("rolled by the task's demonstrator (whole episodes, the last one cut)"
                 if res.get("prompt_source") == "demonstrator" else
                 "the end of the task's collected history (mostly the demonstrator's last episode)")

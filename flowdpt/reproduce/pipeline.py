@@ -62,22 +62,24 @@ def evenly_spaced(tasks: Sequence[Task], k: int) -> list[Task]:
 
 def eval_jobs(recipe: Recipe, suites: Sequence[str], prompt_size: int) -> list[EvalJob]:
     """The recipe's evaluation: training tasks online + offline, held-out tasks offline (own prompt, another
-    task's prompt and an empty context, for the context gain) and online."""
+    task's prompt and an empty context, for the context gain) and online. A suite's ``prompt_size`` overrides
+    ``prompt_size`` for its tasks."""
     jobs: list[EvalJob] = []
     src = recipe.eval.prompt_source
     for s in suites:
         b = recipe.suites[s]
+        size = b.prompt_size or prompt_size
         train, test = suite_tasks(s, b, "train"), suite_tasks(s, b, "test")
         for split, tasks in (("train", evenly_spaced(train, b.eval_train_tasks)),
                              ("test", evenly_spaced(test, b.eval_test_tasks))):
             for t in tasks:
                 if split == "train" or b.online_test:
                     jobs.append(EvalJob(t.name, "online", b.online_episodes, b.eval_seeds, label="online"))
-                jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, prompt_size, src,
+                jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, size, src,
                                     label="own"))
                 other = other_task(t, train + test) if split == "test" and recipe.eval.context_gain else None
                 if other is not None:
-                    jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, prompt_size, src,
+                    jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, size, src,
                                         prompt_task=other.name, label="other"))
                 if split == "test" and recipe.eval.context_gain:
                     jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, 0, label="empty"))

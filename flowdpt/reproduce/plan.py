@@ -55,7 +55,9 @@ def plan(recipe: Recipe) -> dict[str, Any]:
     train_s = tc.steps * recipe.expect.train_step_s
     out = {"recipe": recipe.name, "suites": rows, "groups": len(groups), "model_params": model_params(recipe, groups),
            "context_len": tc.model.context_len, "batch_size": tc.batch_size, "steps": tc.steps,
-           "prompt_size": prompt, "eval_jobs": len(jobs), "device": recipe.expect.device,
+           "prompt_size": prompt, "suite_prompt_sizes": {s: recipe.suites[s].prompt_size for s in suites
+                                                         if recipe.suites[s].prompt_size},
+           "eval_jobs": len(jobs), "device": recipe.expect.device,
            "expected_s": {"collect": collect_s, "train": train_s, "evaluate": eval_s}}
     if recipe.expect.gpu_count:
         out["train_gpu_hours"] = train_s * recipe.expect.gpu_count / 3600
@@ -68,7 +70,8 @@ def print_plan(p: dict[str, Any]) -> None:
     print_table(p["suites"], ["suite", "installed", "train_tasks", "test_tasks", "train_episodes", "test_episodes",
                               "transitions", "collect_min", "eval_jobs", "eval_min"])
     print(f"model: {p['model_params']:,} parameters over {p['groups']} groups; context {p['context_len']}, "
-          f"batch {p['batch_size']} per process, {p['steps']:,} steps; offline prompt {p['prompt_size']}; "
+          f"batch {p['batch_size']} per process, {p['steps']:,} steps; offline prompt {p['prompt_size']}"
+          + "".join(f", {s}: {k}" for s, k in p.get("suite_prompt_sizes", {}).items()) + "; "
           f"{p['eval_jobs']} evaluation jobs")
     e = p["expected_s"]
     total = sum(e.values())

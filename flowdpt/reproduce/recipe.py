@@ -34,9 +34,14 @@ class SuiteBudget:
     eval_train_tasks: int = 0          # training tasks evaluated per domain (evenly spaced by name); 0: all
     eval_test_tasks: int = 0           # held-out tasks evaluated per domain (evenly spaced by name); 0: all
     online_test: bool = True           # evaluate held-out tasks online too
+    prompt_size: int = 0               # this suite's offline prompt (e.g. a whole episode); 0: eval.prompt_size
     # measured costs for --dry-run (this machine, 2 cores): environment steps per second
     collect_steps_per_s: float = 2000.0  # collection, both cores
     eval_steps_per_s: float = 150.0    # evaluation of one task (agent + env, one core), seeds batched
+
+    def __post_init__(self):
+        if self.prompt_size < 0:
+            raise FlowDPTError(f"recipe suite prompt_size must be >= 0 (0: eval.prompt_size), got {self.prompt_size}")
 
     def patterns(self, suite: str) -> str:
         return self.tasks or f"{suite}/*"

@@ -11,6 +11,9 @@ description: eight suites (cpu + Kinetix), tiny model, retrieved contexts, retri
 suites:
   kinetix: {train_episodes: 50, test_episodes: 10, score_episodes: 5, eval_seeds: 2, online_episodes: 2,
             eval_train_tasks: 6, collect_steps_per_s: 400, eval_steps_per_s: 60}
+  # a whole 729-hour window as the offline prompt (eval.prompt_size 512 covered 70 % of it; the paper's prompt
+  # is 2,500 transitions): the window's data is the task, so the last 30 % of the month had nothing to read
+  citylearn: {prompt_size: 729}
 train:
   # 30 % of the windows from the last tenth of the history, where the context looks like the demonstrator
   # prompt; a quarter of the query states taken from the context itself, so that copying a matching context

@@ -1,5 +1,5 @@
 # The `cpu` recipe with Kinetix as an eighth suite (a trained demonstrator per level), and issue 18's levers of
-# the fifth to tenth runs: near-demonstrator training contexts (late_windows), queries drawn from the context
+# the fifth to eleventh runs: near-demonstrator training contexts (late_windows), queries drawn from the context
 # (context_query), retrieved training contexts for Meta-World (nearest_windows, nearest_domains), demonstrator
 # prompts read as each group was trained (eval.prompt_select: auto) and actions mixed with the nearest prompt
 # state's (eval.retrieval_lambda). Steps were cut to 4,500 to fit a session whose machine ran about 2x slower
@@ -7,7 +7,7 @@
 # took 112 min on its machine. Everything not named here is the `cpu` recipe's (`base`, merged key by key).
 base: cpu
 name: cpu-kinetix
-description: eight suites (cpu + Kinetix), tiny model, retrieved contexts, retrieval-mixed acting; collect 38 + train 28-35 + evaluate 26-30 min on 2 CPU cores (measured, docs/REPRODUCE.md)
+description: eight suites (cpu + Kinetix), tiny model, retrieved contexts, retrieval-mixed acting; collect 34-38 + train 28-35 + evaluate 26-31 min on 2 CPU cores (measured; 95.5 min from a clean clone, docs/REPRODUCE.md)
 suites:
   kinetix: {train_episodes: 50, test_episodes: 10, score_episodes: 5, eval_seeds: 2, online_episodes: 2,
             eval_train_tasks: 6, collect_steps_per_s: 400, eval_steps_per_s: 60}

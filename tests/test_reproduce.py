@@ -134,7 +134,7 @@ def test_a_suite_prompt_size_overrides_the_recipe_one_for_its_prompted_jobs():
     assert {k for s, lab, k in sizes if s == "linear-lqr" and lab != "empty"} == {16}
     assert {k for s, lab, k in sizes if lab == "empty"} == {0}
     assert {lab for s, lab, k in sizes if s == "point-goal"} == {"own", "other", "empty"}
-    with pytest.raises(FlowDPTError, match="suite prompt_size must be >= 0.*got -5"):
+    with pytest.raises(FlowDPTError, match="suites.point-goal: .*suite prompt_size must be >= 0.*got -5"):
         Recipe.from_dict({"suites": {"point-goal": {"prompt_size": -5}}})
 
 

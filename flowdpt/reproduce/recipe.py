@@ -106,7 +106,10 @@ class Recipe:
         for name, s in (d.pop("suites", None) or {}).items():
             s = dict(s or {})
             _check_keys(SuiteBudget, s, f"suites.{name}")
-            suites[name] = SuiteBudget(**s)
+            try:
+                suites[name] = SuiteBudget(**s)
+            except FlowDPTError as e:  # the budget does not know its suite's name; say which one
+                raise FlowDPTError(f"suites.{name}: {e}") from None
         out = cls(suites=suites, **{k: v for k, v in d.items() if k in ("name", "description")})
         for key, kind in (("collect", CollectStage), ("eval", EvalStage), ("expect", Expect)):
             if key in d:

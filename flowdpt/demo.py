@@ -78,7 +78,7 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | No
     t = time.perf_counter()
     agent = Agent.load(ckpt, device="cpu", seed=seed)
     held = {f: [x.name for x in select_tasks(f"{f}/*", split="test")] for f in FAMILIES}
-    tasks = [t for f in FAMILIES for t in held[f]]
+    tasks = [name for f in FAMILIES for name in held[f]]
     # Online gets 4x the seeds: its episodes 8-10 check sat inside its own CI at 5 seeds (0.79 [0.75, 0.84] on one
     # machine, 0.83 on another, same commit); 20 seeds cost about 100 s more.
     seeds, online_seeds, episodes = (2, 2, 4) if quick else (5, 20, 10)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -33,6 +34,19 @@ def test_every_shipped_recipe_dry_runs(name, capsys):
     recipe = Recipe.load(name)
     for suite in recipe.suites:  # every suite of the recipe has a row
         assert suite in out
+    if name == "cpu-kinetix":  # the suites' own prompt sizes and action mixes are named
+        assert "offline prompt 512, citylearn: 729; action mix λ 10, industrial_benchmark: 0, controlgym: 0.1" in out
+
+
+def test_the_report_header_names_the_suites_own_prompt_sizes_and_action_mixes():
+    from flowdpt.evaluation.report import _mix_sentence, suite_overrides
+    budgets = {"a": {"prompt_size": 0, "retrieval_lambda": None}, "b": {"prompt_size": 729, "retrieval_lambda": 0.0},
+               "c": {"prompt_size": 0, "retrieval_lambda": 0.1}, "d": {"prompt_size": 64}}  # d: an older results.json
+    assert suite_overrides(budgets, "prompt_size") == "b: 729, d: 64"
+    assert suite_overrides(budgets, "retrieval_lambda") == "b: 0, c: 0.1"  # 0 is a choice, None is unset
+    assert "λ = 10 (b: 0, c: 0.1 for their own and other prompts)" in _mix_sentence(10.0, "b: 0, c: 0.1")
+    assert "λ = 0 (c: 0.1 for" in _mix_sentence(0.0, "c: 0.1")  # mixing in one suite only
+    assert _mix_sentence(0.0, "") == ""  # no mix anywhere: no sentence
 
 
 def test_shipped_recipes_are_the_documented_ones():
@@ -61,8 +75,10 @@ def test_recipe_base_merges_key_by_key(tmp_path):
     anything else replaced; relative paths are the file's; a loop is an error that shows the chain."""
     cpu, kin = Recipe.load("cpu"), Recipe.load("cpu-kinetix")
     assert set(kin.suites) == set(cpu.suites) | {"kinetix"}
-    assert all(kin.suites[s] == cpu.suites[s] for s in cpu.suites if s != "citylearn")
-    assert kin.suites["citylearn"] == replace(cpu.suites["citylearn"], prompt_size=729)  # one key over the base's
+    own = {"citylearn": {"prompt_size": 729}, "industrial_benchmark": {"retrieval_lambda": 0.0},
+           "controlgym": {"retrieval_lambda": 0.1}, "sinergym": {"retrieval_lambda": 0.1}}
+    assert all(kin.suites[s] == replace(cpu.suites[s], **own.get(s, {})) for s in cpu.suites)  # one key each
+    assert kin.suites["industrial_benchmark"].retrieval_lambda == 0.0  # 0 set, the model alone; not unset
     assert kin.train.data.domain_share == {**cpu.train.data.domain_share, "kinetix": 1.25, "mujoco": 3.0,
                                            "controlgym": 0.5, "sinergym": 0.25}
     assert (kin.train.data.late_windows, kin.train.steps, kin.train.model) == (0.3, 4500, cpu.train.model)
@@ -136,6 +152,26 @@ def test_a_suite_prompt_size_overrides_the_recipe_one_for_its_prompted_jobs():
     assert {lab for s, lab, k in sizes if s == "point-goal"} == {"own", "other", "empty"}
     with pytest.raises(FlowDPTError, match="suites.point-goal: .*suite prompt_size must be >= 0.*got -5"):
         Recipe.from_dict({"suites": {"point-goal": {"prompt_size": -5}}})
+
+
+def test_a_suite_retrieval_lambda_overrides_the_recipe_one_for_its_prompted_jobs():
+    """A suite's ``retrieval_lambda`` reaches its own- and other-prompt jobs (and their keys: a new condition,
+    a new result file); its online and empty jobs, and every job of a suite without one, keep the recipe's
+    (None), with the keys they had. 0 is a value (the model alone), not "unset"."""
+    recipe = Recipe.from_dict({"suites": {"point-goal": {"tasks": "point-goal/angle-00*", "retrieval_lambda": 0},
+                                          "linear-lqr": {"tasks": "linear-lqr/*"}},
+                               "eval": {"prompt_size": 16, "retrieval_lambda": 10}})
+    jobs = Reproduction(recipe, "unused").jobs()
+    lams = {(j.task.split("/")[0], j.label, j.retrieval_lambda) for j in jobs}
+    assert {lam for s, lab, lam in lams if s == "point-goal" and lab in ("own", "other")} == {0.0}
+    assert {lam for s, lab, lam in lams if s == "linear-lqr" or lab in ("online", "empty")} == {None}
+    own = next(j for j in jobs if j.label == "own" and j.task.startswith("point-goal"))
+    assert "__l0__" in own.key and replace(own, retrieval_lambda=None).key == own.key.replace("__l0", "")
+    assert not [j.key for j in jobs if j.retrieval_lambda is None and re.search(r"__l[0-9]", j.key)]
+    with pytest.raises(FlowDPTError, match="suites.point-goal: .*suite retrieval_lambda must be >= 0.*got -1"):
+        Recipe.from_dict({"suites": {"point-goal": {"retrieval_lambda": -1}}})
+    with pytest.raises(FlowDPTError, match="job for 'point-goal/angle-000.0': retrieval_lambda must be >= 0"):
+        replace(own, retrieval_lambda=-0.5)
 
 
 def test_batches_share_group_and_condition_and_do_not_depend_on_job_order():

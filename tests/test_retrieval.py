@@ -128,6 +128,21 @@ def test_nearest_prompt_selection(tiny_run):
         Agent.load(tiny_run.ckpt, device="cpu", prompt_select="first")
 
 
+def test_a_jobs_retrieval_lambda_is_the_one_its_batch_acts_with(tiny_run):
+    """A job's ``retrieval_lambda`` (a suite's own mix) replaces the agent's for its batch, and the agent's is
+    back after it: the records equal those of an agent loaded with that lambda, draw for draw."""
+    from dataclasses import replace
+    from flowdpt import Agent
+    from flowdpt.evaluation.jobs import run_batch_jobs
+    job = EvalJob("linear-lqr/sys-000", "offline", 1, 2, 32, "dataset", label="own")
+    plain, mixed = (Agent.load(tiny_run.ckpt, device="cpu", retrieval_lambda=lam) for lam in (0.0, 5.0))
+    raw = lambda agent, j: [r["raw"] for r in run_batch_jobs(agent, [j], str(tiny_run.data))[0]]  # noqa: E731
+    want_mixed, want_plain = raw(mixed, job), raw(plain, job)
+    assert want_mixed != want_plain  # the mix changes the episodes, so the next lines can fail
+    assert raw(plain, replace(job, retrieval_lambda=5.0)) == want_mixed and plain.retrieval_lambda == 0.0
+    assert raw(mixed, replace(job, retrieval_lambda=0.0)) == want_plain and mixed.retrieval_lambda == 5.0
+
+
 def test_prompt_select_auto(tiny_run):
     """``prompt_select="auto"`` (the default) reads a long prompt as the checkpoint was trained for the task's
     group: the nearest transitions where ``data.nearest_windows`` reached its training tasks (every domain, or
@@ -168,3 +183,7 @@ def test_retrieval_option_errors(tiny_run, tmp_path):
         run_jobs(tiny_run.ckpt, jobs, tmp_path, progress=False, prompt_select="all")
     with pytest.raises(FlowDPTError, match="retrieval_lambda=2 mixes"):
         RetrievalAgent.load(tiny_run.ckpt, retrieval_lambda=2)
+    from dataclasses import replace
+    with pytest.raises(FlowDPTError, match=r"retrieval policy plays the nearest.*retrieval_lambda=0\.5"):
+        run_jobs(tiny_run.ckpt, [replace(jobs[0], retrieval_lambda=0.5)], tmp_path, progress=False,
+                 policy="retrieval")

@@ -325,3 +325,15 @@ def test_group_records():
     assert set(held_out.per_task) == {"task1", "task3"}
     with pytest.raises(ScoreError, match="no 'domain' field"):
         group_records(recs, "domain")
+
+
+def test_beats_needs_a_mean_gain_that_is_not_one_tasks_noise():
+    from flowdpt.evaluation.scores import beats
+    base = {"a": 0.5, "b": 0.5, "c": 0.5, "d": 0.5}
+    assert beats({"a": 0.6, "b": 0.62, "c": 0.58, "d": 0.61}, base)      # every task up: paired t far above 2
+    assert beats({"a": 1.4, "b": 0.5, "c": 0.51, "d": 0.5}, base)        # one task up, none down: dominance
+    assert not beats({"a": 1.4, "b": 0.4, "c": 0.5, "d": 0.5}, base)     # one up, one down 0.1: noise
+    assert not beats({"a": 0.51, "b": 0.51, "c": 0.51, "d": 0.51}, base)  # within the tie
+    assert not beats(base, base)
+    with pytest.raises(ValueError, match=r"same tasks.*\['e'\]"):
+        beats({**base, "e": 1.0}, base)

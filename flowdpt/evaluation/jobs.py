@@ -30,7 +30,8 @@ from ..tasks import Task
 class EvalJob:
     """``prompt_task`` is the task whose data builds an offline prompt (itself by default; another task of the
     same group measures how much the model reads its context). An offline job with ``prompt_size=0`` keeps the
-    context empty: the model acts from the query alone, the context-free baseline of the context gain."""
+    context empty: the model acts from the query alone, the context-free baseline of the context gain.
+    ``retrieval_lambda``: this job's action mix (a suite's own, chosen on its training tasks); None: the run's."""
 
     task: str
     mode: str                       # online | offline
@@ -40,6 +41,7 @@ class EvalJob:
     prompt_source: str = "dataset"  # dataset (the history's last, demonstrator, transitions) | demonstrator
     prompt_task: str = ""           # "" : the task itself
     label: str = ""                 # a name for the condition, e.g. "own" / "other" / "empty"
+    retrieval_lambda: float | None = None  # the nearest prompt state's action mixed in (REGENT); None: the run's
 
     def __post_init__(self):
         if self.mode not in ("online", "offline"):
@@ -47,6 +49,9 @@ class EvalJob:
         if self.mode == "offline" and self.prompt_size < 0:
             raise FlowDPTError(f"offline job for {self.task!r} needs prompt_size >= 0 (0: empty context), "
                                f"got {self.prompt_size}")
+        if self.retrieval_lambda is not None and self.retrieval_lambda < 0:
+            raise FlowDPTError(f"job for {self.task!r}: retrieval_lambda must be >= 0 (0: the model alone) or "
+                               f"None (the run's), got {self.retrieval_lambda}")
 
     @property
     def key(self) -> str:
@@ -56,6 +61,8 @@ class EvalJob:
             parts += ["p0"]
         elif self.mode == "offline":
             parts += [f"p{self.prompt_size}", self.prompt_source, self.prompt_task or "self"]
+        if self.retrieval_lambda is not None:  # a job of the run's own mix keeps the key it always had
+            parts += [f"l{self.retrieval_lambda:g}"]
         parts += [f"e{self.episodes}", f"s{self.seeds}"]
         return re.sub(r"[^A-Za-z0-9._=-]+", "_", "__".join(parts))
 
@@ -80,7 +87,7 @@ def _batch_key(job: EvalJob) -> tuple:
     t = get_task(job.task)
     alone = job.key if t.params.get("env_per_process") else ""  # one simulator per process: no batching
     return (t.group, t.obs_dim, t.action_dim, job.mode, job.episodes, job.seeds, job.prompt_size,
-            job.prompt_source, job.label, alone)
+            job.prompt_source, job.label, job.retrieval_lambda, alone)
 
 
 def batch_jobs(jobs: Sequence[EvalJob], max_tasks: int = 16) -> list[list[EvalJob]]:
@@ -96,7 +103,8 @@ def batch_jobs(jobs: Sequence[EvalJob], max_tasks: int = 16) -> list[list[EvalJo
 
 def run_batch_jobs(agent, jobs: Sequence[EvalJob], data: str | None, seed0: int = 0,
                    plugins: tuple[str, ...] = ()) -> list[list[dict]]:
-    """The per-episode records of each job of one batch (see ``batch_jobs``), in order."""
+    """The per-episode records of each job of one batch (see ``batch_jobs``), in order. A batch whose jobs
+    carry a ``retrieval_lambda`` acts with it, and the agent's own is restored after."""
     from ..tasks import get_task
     from .evaluate import anchors, make_prompt
     from .rollout import records_from_returns, run_batch
@@ -115,8 +123,15 @@ def run_batch_jobs(agent, jobs: Sequence[EvalJob], data: str | None, seed0: int 
             prompts.append(make_prompt(job.prompt_source, src, job.prompt_size, data, seed0))
             extra.update(prompt_size=job.prompt_size, prompt_task=src)
         extras.append(extra)
-    returns = run_batch(agent, tasks, j0.episodes, j0.seeds, prompts if j0.mode == "offline" else None,
-                        seed0=seed0, plugins=plugins)
+    own = agent.retrieval_lambda if j0.retrieval_lambda is not None else None
+    if own is not None:
+        agent.retrieval_lambda = float(j0.retrieval_lambda)
+    try:
+        returns = run_batch(agent, tasks, j0.episodes, j0.seeds, prompts if j0.mode == "offline" else None,
+                            seed0=seed0, plugins=plugins)
+    finally:
+        if own is not None:
+            agent.retrieval_lambda = own
     return [records_from_returns(task, ret, *anchors(agent.metadata[task.name], task.name), **extra)
             for task, ret, extra in zip(tasks, returns, extras)]
 
@@ -178,9 +193,10 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
         raise FlowDPTError(f"policy must be one of {', '.join(POLICIES)}, got {policy!r}")
     if prompt_select not in PROMPT_SELECTS:
         raise FlowDPTError(f"prompt_select must be one of {', '.join(PROMPT_SELECTS)}, got {prompt_select!r}")
-    if policy == "retrieval" and retrieval_lambda:
+    if policy == "retrieval" and (retrieval_lambda or any(j.retrieval_lambda for j in jobs)):
+        lam = retrieval_lambda or next(j.retrieval_lambda for j in jobs if j.retrieval_lambda)
         raise FlowDPTError(f"the retrieval policy plays the nearest prompt state's action alone; retrieval_lambda="
-                           f"{retrieval_lambda:g} mixes it into the model's: use policy 'model' with it")
+                           f"{lam:g} mixes it into the model's: use policy 'model' with it")
     acting = {"retrieval_lambda": retrieval_lambda, "prompt_select": prompt_select}
     if policy == "retrieval":
         bad = [j.key for j in jobs if j.mode != "offline" or j.prompt_size == 0]

@@ -171,6 +171,22 @@ def _curve_plot(curves: Mapping[str, Mapping[str, float]], path: Path) -> None:
     plt.close(fig)
 
 
+def suite_overrides(budgets: dict[str, dict[str, Any]], key: str) -> str:
+    """"suite: value, ..." for the suites whose budget sets ``key`` (a prompt size > 0, a mix not None)."""
+    return ", ".join(f"{s}: {v[key]:g}" for s, v in budgets.items()
+                     if v.get(key) is not None and (key != "prompt_size" or v[key]))
+
+
+def _mix_sentence(lam: float, per_suite: str) -> str:
+    """The report's line on REGENT's action mix: the recipe's lambda and the suites' own."""
+    if not lam and not per_suite:
+        return ""
+    return (f" Actions mixed with the nearest prompt state's, weight exp(−λ d / d_max), λ = {lam:g}"
+            + (f" ({per_suite} for their own and other prompts)" if per_suite else "")
+            + "; λ = 0: the model alone (`eval.retrieval_lambda`, `suites.<s>.retrieval_lambda`, REGENT's "
+            "interpolation).")
+
+
 def write_report(res: Mapping[str, Any], out: str | Path, timings: Mapping[str, Any] | None = None,
                  context_curves: Mapping[str, Mapping[str, float]] | None = None) -> Path:
     """report.md and its PNGs in ``out``. ``context_curves``: per suite, the training loss at each
@@ -183,7 +199,7 @@ def write_report(res: Mapping[str, Any], out: str | Path, timings: Mapping[str, 
         _curve_plot(context_curves, out / "context_curve.png")
         figs.append("context_curve.png")
     b = res.get("budgets", {})
-    own_size = ", ".join(f"{s}: {v['prompt_size']}" for s, v in b.items() if v.get("prompt_size"))
+    own_size = suite_overrides(b, "prompt_size")
     lines = [f"# Reproduction report: recipe `{res['recipe']}`", "",
              "Normalised scores, (raw − random) / (demonstrator − random), with the random and demonstrator "
              "anchors measured at collection; IQM over (task, seed) runs with 95 % stratified-bootstrap CIs "
@@ -200,8 +216,7 @@ def write_report(res: Mapping[str, Any], out: str | Path, timings: Mapping[str, 
                 "auto": " Of a prompt longer than the context, the model sees at every step the transitions nearest "
                         "the observation for the groups trained on retrieved contexts (`data.nearest_domains`), "
                         "its last transitions elsewhere (`eval.prompt_select: auto`)."}.get(res.get("prompt_select"), "")
-             + (f" Actions mixed with the nearest prompt state's, weight exp(−{res['retrieval_lambda']:g} d / d_max) "
-                "(`eval.retrieval_lambda`, REGENT's interpolation)." if res.get("retrieval_lambda") else ""),
+             + _mix_sentence(res.get("retrieval_lambda") or 0.0, suite_overrides(b, "retrieval_lambda")),
              "", _table(rows), ""]
     if timings and timings.get("stages"):
         st = timings["stages"]

@@ -439,3 +439,17 @@ def run_matrix(records: Iterable[Mapping[str, Any]], key: str = "normalized") ->
     for (t, s), v in acc.items():
         m[seeds.index(s), tasks.index(t)] = np.mean(v)
     return m
+
+
+def beats(candidate: Mapping[str, float], baseline: Mapping[str, float], tie: float = 0.02) -> bool:
+    """Whether per-task mean scores ``candidate`` beat ``baseline`` (same tasks) by more than ``tie`` on the mean,
+    and not by one task's noise: either beyond chance task by task (paired t > 2), or no task worse by more
+    than ``tie``. The rule that picks a suite's action mix on its training tasks."""
+    missing = sorted(set(baseline) ^ set(candidate))
+    if missing:
+        raise ValueError(f"candidate and baseline must score the same tasks; not in both: {missing[:3]}")
+    d = np.array([candidate[t] - baseline[t] for t in sorted(baseline)])
+    if not len(d) or d.mean() <= tie:
+        return False
+    se = d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else np.inf
+    return bool(d.mean() > 2 * se or d.min() >= -tie)

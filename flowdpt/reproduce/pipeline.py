@@ -63,12 +63,13 @@ def evenly_spaced(tasks: Sequence[Task], k: int) -> list[Task]:
 def eval_jobs(recipe: Recipe, suites: Sequence[str], prompt_size: int) -> list[EvalJob]:
     """The recipe's evaluation: training tasks online + offline, held-out tasks offline (own prompt, another
     task's prompt and an empty context, for the context gain) and online. A suite's ``prompt_size`` overrides
-    ``prompt_size`` for its tasks."""
+    ``prompt_size`` for its tasks. Its ``retrieval_lambda`` overrides the recipe's for its prompted jobs (own
+    and other prompt), the condition it is chosen in; its online and empty-context jobs keep the recipe's."""
     jobs: list[EvalJob] = []
     src = recipe.eval.prompt_source
     for s in suites:
         b = recipe.suites[s]
-        size = b.prompt_size or prompt_size
+        size, lam = b.prompt_size or prompt_size, b.retrieval_lambda
         train, test = suite_tasks(s, b, "train"), suite_tasks(s, b, "test")
         for split, tasks in (("train", evenly_spaced(train, b.eval_train_tasks)),
                              ("test", evenly_spaced(test, b.eval_test_tasks))):
@@ -76,11 +77,11 @@ def eval_jobs(recipe: Recipe, suites: Sequence[str], prompt_size: int) -> list[E
                 if split == "train" or b.online_test:
                     jobs.append(EvalJob(t.name, "online", b.online_episodes, b.eval_seeds, label="online"))
                 jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, size, src,
-                                    label="own"))
+                                    label="own", retrieval_lambda=lam))
                 other = other_task(t, train + test) if split == "test" and recipe.eval.context_gain else None
                 if other is not None:
                     jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, size, src,
-                                        prompt_task=other.name, label="other"))
+                                        prompt_task=other.name, label="other", retrieval_lambda=lam))
                 if split == "test" and recipe.eval.context_gain:
                     jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, 0, label="empty"))
     return jobs

@@ -55,8 +55,8 @@ def plan(recipe: Recipe) -> dict[str, Any]:
     train_s = tc.steps * recipe.expect.train_step_s
     out = {"recipe": recipe.name, "suites": rows, "groups": len(groups), "model_params": model_params(recipe, groups),
            "context_len": tc.model.context_len, "batch_size": tc.batch_size, "steps": tc.steps,
-           "prompt_size": prompt, "suite_prompt_sizes": {s: recipe.suites[s].prompt_size for s in suites
-                                                         if recipe.suites[s].prompt_size},
+           "prompt_size": prompt, "retrieval_lambda": recipe.eval.retrieval_lambda,
+           "budgets": {s: vars(recipe.suites[s]) for s in suites},
            "eval_jobs": len(jobs), "device": recipe.expect.device,
            "expected_s": {"collect": collect_s, "train": train_s, "evaluate": eval_s}}
     if recipe.expect.gpu_count:
@@ -66,13 +66,17 @@ def plan(recipe: Recipe) -> dict[str, Any]:
 
 def print_plan(p: dict[str, Any]) -> None:
     from ..console import print_table
+    from ..evaluation.report import suite_overrides
+    sizes, mixes = suite_overrides(p["budgets"], "prompt_size"), suite_overrides(p["budgets"], "retrieval_lambda")
     print(f"recipe {p['recipe']!r}: what it would do (nothing is run)")
     print_table(p["suites"], ["suite", "installed", "train_tasks", "test_tasks", "train_episodes", "test_episodes",
                               "transitions", "collect_min", "eval_jobs", "eval_min"])
     print(f"model: {p['model_params']:,} parameters over {p['groups']} groups; context {p['context_len']}, "
           f"batch {p['batch_size']} per process, {p['steps']:,} steps; offline prompt {p['prompt_size']}"
-          + "".join(f", {s}: {k}" for s, k in p.get("suite_prompt_sizes", {}).items()) + "; "
-          f"{p['eval_jobs']} evaluation jobs")
+          + (f", {sizes}" if sizes else "")
+          + (f"; action mix λ {p['retrieval_lambda']:g}" + (f", {mixes}" if mixes else "")
+             if p["retrieval_lambda"] or mixes else "")
+          + f"; {p['eval_jobs']} evaluation jobs")
     e = p["expected_s"]
     total = sum(e.values())
     print(f"expected on {p['device']}: collect {e['collect'] / 60:.0f} min, train {e['train'] / 60:.0f} min, "

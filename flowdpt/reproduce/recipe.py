@@ -35,6 +35,7 @@ class SuiteBudget:
     eval_test_tasks: int = 0           # held-out tasks evaluated per domain (evenly spaced by name); 0: all
     online_test: bool = True           # evaluate held-out tasks online too
     prompt_size: int = 0               # this suite's offline prompt (e.g. a whole episode); 0: eval.prompt_size
+    retrieval_lambda: float | None = None  # this suite's prompted jobs' action mix; None: eval.retrieval_lambda
     # measured costs for --dry-run (this machine, 2 cores): environment steps per second
     collect_steps_per_s: float = 2000.0  # collection, both cores
     eval_steps_per_s: float = 150.0    # evaluation of one task (agent + env, one core), seeds batched
@@ -42,6 +43,9 @@ class SuiteBudget:
     def __post_init__(self):
         if self.prompt_size < 0:
             raise FlowDPTError(f"recipe suite prompt_size must be >= 0 (0: eval.prompt_size), got {self.prompt_size}")
+        if self.retrieval_lambda is not None and self.retrieval_lambda < 0:
+            raise FlowDPTError(f"recipe suite retrieval_lambda must be >= 0 (0: the model alone) or unset "
+                               f"(eval.retrieval_lambda), got {self.retrieval_lambda}")
 
     def patterns(self, suite: str) -> str:
         return self.tasks or f"{suite}/*"

@@ -14,6 +14,14 @@ suites:
   # a whole 729-hour window as the offline prompt (eval.prompt_size 512 covered 70 % of it; the paper's prompt
   # is 2,500 transitions): the window's data is the task, so the last 30 % of the month had nothing to read
   citylearn: {prompt_size: 729}
+  # the action mix of the prompted jobs where the suite's training tasks chose another than eval's lambda = 10
+  # (scripts/choose_retrieval_mix.py on the eleventh run, candidates 0, 0.1, 1, 10; docs/REPRODUCE.md): the
+  # model alone on Industrial Benchmark, whose hidden state makes the nearest prompt state's action wrong
+  # (0.75 -> 0.84), nearly Retrieve and Play on ControlGym and SinerGym, whose prompts replay (0.97 -> 1.00,
+  # 0.83 -> 1.07)
+  industrial_benchmark: {retrieval_lambda: 0}
+  controlgym: {retrieval_lambda: 0.1}
+  sinergym: {retrieval_lambda: 0.1}
 train:
   # 30 % of the windows from the last tenth of the history, where the context looks like the demonstrator
   # prompt; a quarter of the query states taken from the context itself, so that copying a matching context

@@ -122,7 +122,7 @@ def decision_state_stats(actions: np.ndarray, params: dict[str, Any], start: Seq
                          step_size: float) -> dict[str, float]:
     """Of actions sampled at the start state: the share whose step hits the obstacle, and the shares going
     round its left and its right (the lateral sign relative to the start-obstacle direction)."""
-    from .demonstrators import segment_hits_disk
+    from .tasks.detour import segment_hits_disk
     a = np.clip(np.asarray(actions, np.float64).reshape(-1, 2), -1.0, 1.0)
     a = a / np.maximum(1.0, np.linalg.norm(a, axis=1, keepdims=True))
     p, c = np.asarray(start, np.float64), np.asarray(params["obstacle"], np.float64)

@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 
-from flowdpt.demonstrators import segment_hits_disk
+from flowdpt.tasks.detour import segment_hits_disk
 from flowdpt.tasks import get_task, policy_episodes, select_tasks
 from flowdpt.tasks import detour
 

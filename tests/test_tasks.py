@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from flowdpt import cli
-from flowdpt.demonstrators import LQRController
+from flowdpt.tasks.linear_lqr import LQRController
 from flowdpt.errors import FlowDPTError, MissingExtraError, UnknownTaskError
 from flowdpt.tasks import all_tasks, families, get_task, register_family, policy_episodes, select_tasks
 from flowdpt.tasks import linear_lqr, point_goal

@@ -278,7 +278,7 @@ def test_a_training_state_that_would_run_code_is_refused_not_executed(collected,
 
 def test_demonstrator_weights_that_would_unpickle_are_refused(tmp_path):
     import numpy as np
-    from flowdpt.demonstrators.actor import NumpyActor
+    from flowdpt.tasks.actor import NumpyActor
     path = tmp_path / "actor.npz"
     marker = tmp_path / "pwned"
     np.savez(path, w0=np.zeros((2, 2)), evil=np.array([_Payload(marker)], dtype=object))

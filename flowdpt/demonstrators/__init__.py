@@ -1,4 +1,7 @@
-"""Demonstrators: controllers that know the task (goal, true dynamics) and act well in it."""
-from .analytic import DetourSeeker, GoalSeeker, LQRController, lqr_gain, segment_hits_disk
+"""Demonstrators that have to be trained: Stable-Baselines3 SAC/PPO (``train``, MuJoCo) and PPO in JAX over
+vmapped Kinetix levels (``ppo_jax``), both exported as a ``flowdpt.tasks.actor.NumpyActor`` ``.npz``.
 
-__all__ = ["DetourSeeker", "GoalSeeker", "LQRController", "lqr_gain", "segment_hits_disk"]
+A layer above ``tasks``: training needs the task's environment. The demonstrators that need no training (the
+built-in families' analytic controllers, Meta-World's scripted policies, CityLearn's LP) live beside their
+tasks, and the tasks run the trained ones through ``NumpyActor``, so ``tasks`` never imports this package.
+"""

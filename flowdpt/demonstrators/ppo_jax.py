@@ -7,7 +7,7 @@ learns on Kinetix's shaped reward (``train_dense_reward_scale``: the distance of
 but it is evaluated, selected and shipped on the task's own success-based return.
 
 Every ``eval_every`` updates the deterministic actor (the Gaussian's mean) plays the level once on the task's
-return; the best so far is exported as a :class:`~flowdpt.demonstrators.actor.NumpyActor` ``.npz`` (runs
+return; the best so far is exported as a :class:`~flowdpt.tasks.actor.NumpyActor` ``.npz`` (runs
 without JAX) and written atomically with ``train_log.json`` and the train state (``ppo_state.msgpack``) beside
 it, so a crash keeps the best actor and ``--resume`` continues from the last evaluation (the environments
 restart from the level's start). Training stops early once the actor has solved the level at ``patience``

@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import FlowDPTError, MissingExtraError
+from ..tasks.actor import NumpyActor
 from ..tasks.base import policy_episodes
-from .actor import NumpyActor
 
 
 @dataclass

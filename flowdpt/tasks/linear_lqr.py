@@ -8,12 +8,14 @@ and action; the state is clipped to [-5, 5].
 """
 from __future__ import annotations
 
+from typing import Callable
+
 import gymnasium as gym
 import numpy as np
+import scipy.linalg
 
-from ..demonstrators import LQRController
 from .base import Task
-from .registry import _register
+from .registry import register_family
 
 STATE_DIM, ACTION_DIM = 2, 1
 EPISODE_LENGTH = 50
@@ -63,6 +65,28 @@ class LinearLQREnv(gym.Env):
         return self.x.astype(np.float32), reward, False, self.t >= self.episode_length, {}
 
 
+def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Infinite-horizon discrete LQR gain K (u = -K x), from scipy's discrete algebraic Riccati solver."""
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    return np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+
+
+class LQRController:
+    """State-feedback u = clip(-K x) on the true state, with K from the task's hidden A, B."""
+
+    def __init__(self, A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, low: float = -1.0,
+                 high: float = 1.0, state_fn: Callable[[np.ndarray], np.ndarray] | None = None):
+        self.K = lqr_gain(A, B, Q, R)
+        self.low, self.high, self.state_fn = low, high, state_fn
+
+    def reset(self) -> None:
+        pass
+
+    def __call__(self, observation: np.ndarray) -> np.ndarray:
+        x = self.state_fn(observation) if self.state_fn else observation
+        return np.clip(-self.K @ x, self.low, self.high).astype(np.float32)
+
+
 def _make_env(task: Task, seed: int | None) -> gym.Env:
     A, B = system(task.params["index"])
     return LinearLQREnv(A, B, episode_length=task.episode_length, seed=seed)
@@ -81,4 +105,4 @@ def _tasks() -> list[Task]:
             for i in range(N_TRAIN + N_TEST)]
 
 
-_register("linear-lqr", _tasks(), _make_env, _make_demonstrator)
+register_family("linear-lqr", _tasks(), _make_env, _make_demonstrator)

@@ -10,13 +10,13 @@ Training goals sit on a regular grid of angles; held-out goals lie half-way betw
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import gymnasium as gym
 import numpy as np
 
-from ..demonstrators import GoalSeeker
 from .base import Task, ring_split
-from .registry import _register
+from .registry import register_family
 
 RING_RADIUS = 0.6
 STEP_SIZE = 0.15
@@ -57,6 +57,26 @@ class PointGoalEnv(gym.Env):
         return self.pos.astype(np.float32), reward, False, self.t >= self.episode_length, {"distance": dist}
 
 
+class GoalSeeker:
+    """Heads straight for a goal it is told about, at full speed, and stops on it.
+
+    ``goal_fn`` reads the (privileged) goal from the environment each call, so one seeker serves every reset.
+    """
+
+    def __init__(self, goal_fn: Callable[[], np.ndarray], step_size: float):
+        self.goal_fn, self.step_size = goal_fn, float(step_size)
+
+    def reset(self) -> None:
+        pass
+
+    def __call__(self, observation: np.ndarray) -> np.ndarray:
+        delta = (np.asarray(self.goal_fn(), np.float64) - observation[:2]) / self.step_size
+        peak = np.abs(delta).max()
+        if peak > 1.0:  # keep the direction, respect the action box [-1, 1]
+            delta = delta / peak
+        return delta.astype(np.float32)
+
+
 def _make_env(task: Task, seed: int | None) -> gym.Env:
     p = task.params
     return PointGoalEnv(p["goal"], step_size=p["step_size"], reward_radius=p["reward_radius"],
@@ -83,4 +103,4 @@ def _tasks() -> list[Task]:
     return out
 
 
-_register("point-goal", _tasks(), _make_env, _make_demonstrator)
+register_family("point-goal", _tasks(), _make_env, _make_demonstrator)

@@ -167,7 +167,7 @@ def test_one_history_collects_rising_and_checks(suite, tmp_path, name):
 
 
 def test_ppo_trains_exports_and_resumes(suite, tmp_path):
-    from flowdpt.demonstrators.actor import NumpyActor
+    from flowdpt.tasks.actor import NumpyActor
     from flowdpt.demonstrators.ppo_jax import PPOConfig, train_kinetix_demonstrator
     cfg = PPOConfig(steps=2 * 8 * 16, num_envs=8, num_steps=16, minibatches=2, epochs=1, hidden=16, eval_every=1)
     path = train_kinetix_demonstrator("kinetix/s-h0-weak-thrust-v1", tmp_path, cfg=cfg, progress=False)

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from flowdpt.demonstrators.actor import NumpyActor
+from flowdpt.tasks.actor import NumpyActor
 from flowdpt.errors import FlowDPTError
 from flowdpt.tasks import get_task, select_tasks
 from flowdpt.tasks.domains import mujoco as mjd

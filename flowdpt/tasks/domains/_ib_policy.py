@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from ...demonstrators.actor import NumpyActor
+from ..actor import NumpyActor
 from ...errors import FlowDPTError
 
 POLICY_RESOURCE = "data/ib/ppo_policy.npz"

@@ -190,7 +190,7 @@ def has_demonstrator(task_short: str) -> bool:
 
 
 def _make_demonstrator(task: Task, env: gym.Env):
-    from ...demonstrators.actor import NumpyActor
+    from ..actor import NumpyActor
     res = actor_resource(task.short_name)
     if not res.is_file():
         raise FlowDPTError(f"task {task.name!r}: no demonstrator is shipped for this level; train one with "

@@ -125,7 +125,7 @@ class V4View:
 
 
 def _make_demonstrator(task: Task, env: gym.Env):
-    from ...demonstrators.actor import NumpyActor
+    from ..actor import NumpyActor
     env_id = task.params["env_id"]
     base, version = env_id.rsplit("-v", 1)
     same_layout = ENVS[base][0] == ENVS[base][1]

@@ -1,6 +1,6 @@
 """A trained policy's deterministic actor, evaluated in numpy.
 
-Trained demonstrators (Stable-Baselines3 SAC/PPO, ``flowdpt demonstrators train``) are exported as plain arrays
+Trained demonstrators (``flowdpt.demonstrators``: SB3 SAC/PPO, Kinetix's PPO in JAX) are exported as plain arrays
 so that collecting data or scoring a task never needs SB3 or a torch forward pass per step. File format (npz):
 ``n_layers``, ``w{i}``/``b{i}``; ``activation`` (``relu`` | ``tanh``, between layers); ``squash`` (``tanh``: SAC's
 tanh-Gaussian mean, rescaled to the action box; ``clip``: PPO's Gaussian mean, clipped to the box);

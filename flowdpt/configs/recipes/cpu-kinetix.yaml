@@ -7,7 +7,7 @@
 # took 112 min on its machine. Everything not named here is the `cpu` recipe's (`base`, merged key by key).
 base: cpu
 name: cpu-kinetix
-description: eight suites (cpu + Kinetix), tiny model, retrieved contexts, retrieval-mixed acting (its mix chosen per suite on training tasks); collect 24-38 + train 21-35 + evaluate 21-31 min on 2 CPU cores (measured; from a clean clone 65.5 min as it ships, 95.5 min on a 1.4x slower machine before the per-suite mix, docs/REPRODUCE.md)
+description: eight suites (cpu + Kinetix), tiny model, retrieved contexts, retrieval-mixed acting (its mix chosen per suite on training tasks); collect 24-38 + train 21-35 + evaluate 21-31 min on 2 CPU cores (measured; from a clean clone as it ships 65.5 and 87.9 min on two machines, 95.5 min on a slower one before the per-suite mix, docs/REPRODUCE.md)
 suites:
   kinetix: {train_episodes: 50, test_episodes: 10, score_episodes: 5, eval_seeds: 2, online_episodes: 2,
             eval_train_tasks: 6, collect_steps_per_s: 400, eval_steps_per_s: 60}

@@ -75,8 +75,9 @@ def test_every_unit_of_the_package_has_a_layer():
 def test_no_layer_imports_a_higher_or_a_sibling_one():
     wrong = []
     for path in sorted(ROOT.rglob("*.py")):
-        src = _unit(_module_name(path))
-        for line, name in _imported(path.read_text(), _module_name(path), path.name == "__init__.py"):
+        module = _module_name(path)
+        src = _unit(module)
+        for line, name in _imported(path.read_text(), module, path.name == "__init__.py"):
             dst = _unit(name)
             if src is None or dst is None or dst == src:
                 continue  # the root package's own imports and version, and a unit's own modules

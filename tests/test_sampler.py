@@ -502,3 +502,78 @@ def test_nearest_domains(handmade, ds_all):
         DPTDataset(handmade.root, context_len=L, nearest_windows=0.3, nearest_domains=["atari"])
     with pytest.raises(ValueError, match=r"nearest_domains=\['mujoco'\] needs nearest_windows > 0"):
         DPTDataset(handmade.root, context_len=L, nearest_domains=["mujoco"])
+
+
+def _transform_of(plain, aug):
+    """The (orthogonal matrix, signed permutation) that maps ``plain``'s context onto ``aug``'s, recovered from
+    the context rows alone, so the query and the target can be checked against it."""
+    x, y = (np.asarray(s["context_observations"], np.float64) for s in (plain, aug))
+    q = np.linalg.lstsq(x, y, rcond=None)[0].T  # y = x @ q.T
+    a, b = (np.asarray(s["context_actions"], np.float64) for s in (plain, aug))
+    perm, sign = [], []
+    for j in range(b.shape[1]):
+        hits = [(k, s) for k in range(a.shape[1]) for s in (1.0, -1.0) if np.allclose(b[:, j], s * a[:, k])]
+        assert len(hits) == 1, (j, hits)  # each new action dim is exactly one old dim, maybe negated
+        perm.append(hits[0][0])
+        sign.append(hits[0][1])
+    assert sorted(perm) == list(range(a.shape[1]))
+    return q, np.array(perm), np.array(sign)
+
+
+@pytest.mark.parametrize("queries", [1, 4])
+def test_augment_transforms_context_query_and_target_alike(handmade, queries):
+    """augment=1: each sample is the plain sampler's sample seen through one orthogonal map of its normalised
+    observations and one signed permutation of its actions, the same for context, query and target, drawn
+    anew for every sample; rewards, tasks and the window itself are untouched."""
+    kw = dict(context_len=L, split=None, samples_per_epoch=600, seed=7, preload=True, queries=queries)
+    plain, aug = DPTDataset(handmade.root, **kw), DPTDataset(handmade.root, augment=1.0, **kw)
+    maps = {}
+    for i in range(0, 600, 13):
+        p, a = plain[i], aug[i]
+        assert p["task"] == a["task"] and p["group"] == a["group"]
+        np.testing.assert_array_equal(p["context_rewards"], a["context_rewards"])
+        for k in ("query_observation", "context_observations", "target_action", "context_actions"):
+            assert a[k].shape == p[k].shape and a[k].dtype == np.float32
+        q, perm, sign = _transform_of(p, a)
+        np.testing.assert_allclose(q @ q.T, np.eye(len(q)), atol=1e-4)  # orthogonal
+        assert not np.allclose(q, np.eye(len(q)), atol=1e-2)
+        np.testing.assert_allclose(a["query_observation"], p["query_observation"] @ q.T, rtol=1e-4, atol=1e-3)
+        np.testing.assert_allclose(np.linalg.norm(a["context_observations"], axis=-1),
+                                   np.linalg.norm(p["context_observations"], axis=-1), rtol=1e-5)
+        np.testing.assert_array_equal(a["target_action"], p["target_action"][..., perm] * sign)
+        np.testing.assert_array_equal(np.sort(np.abs(a["target_action"]), -1), np.sort(np.abs(p["target_action"]), -1))
+        maps.setdefault(a["task"], []).append(q)
+    for qs in maps.values():  # a fresh transform per sample, not one per task
+        assert len(qs) < 2 or not np.allclose(qs[0], qs[1], atol=1e-3)
+
+
+def test_augment_off_is_the_default_sampler_draw_for_draw(handmade, ds_all):
+    """augment=0 (and a domain list that leaves a task out) draws nothing: those samples are the default
+    sampler's, bit for bit, so every existing run stays as it was."""
+    off = DPTDataset(handmade.root, context_len=L, split=None, samples_per_epoch=600, seed=7, augment=0.0)
+    only = DPTDataset(handmade.root, context_len=L, split=None, samples_per_epoch=600, seed=7, preload=True,
+                      augment=1.0, augment_domains=["handmade"])
+    seen = set()
+    for i in range(0, 600, 7):
+        a, b, c = off[i], ds_all[i], only[i]
+        assert all(np.array_equal(a[k], b[k]) for k in a if k not in ("task", "group")), i
+        dom = next(t.domain for t in only.tasks if t.name == c["task"])
+        same = all(np.array_equal(c[k], b[k]) for k in c if k not in ("task", "group"))
+        assert same == (dom != "handmade"), (i, dom)
+        np.testing.assert_array_equal(c["context_rewards"], b["context_rewards"])
+        seen.add(dom)
+    assert seen == {"handmade", "mujoco"}
+
+
+def test_augment_share_and_errors(handmade, ds_all):
+    half = DPTDataset(handmade.root, context_len=L, split=None, samples_per_epoch=600, seed=7, preload=True,
+                      augment=0.5)
+    changed = [not np.array_equal(half[i]["context_observations"], ds_all[i]["context_observations"])
+               for i in range(0, 600, 3)]
+    assert np.mean(changed) == pytest.approx(0.5, abs=0.12)
+    with pytest.raises(ValueError, match=r"augment is a share.*1.5"):
+        DPTDataset(handmade.root, context_len=L, augment=1.5)
+    with pytest.raises(ValueError, match=r"augment_domains=\['mujoco'\] needs augment > 0"):
+        DPTDataset(handmade.root, context_len=L, augment_domains=["mujoco"])
+    with pytest.raises(ValueError, match=r"augment_domains.*\['atari'\].*'handmade', 'mujoco'"):
+        DPTDataset(handmade.root, context_len=L, split=None, augment=0.3, augment_domains=["atari"])

@@ -177,6 +177,14 @@ class DPTDataset(Dataset):
     ``queries``: query states per sample (the cached layout's query copies). With more than one, the query and
     the target are (queries, dim): copy 0 is drawn as above, each further copy anew by the same rule, so one
     window supervises that many states instead of one. The paper layout has a single query slot.
+    ``augment``: the share of samples seen through a random invertible transform (task augmentation, GPICL,
+    Kirsch et al. 2022): a Haar-random orthogonal map of the normalised observations and a random signed
+    permutation of the action dimensions, the same for the context, the query and the target of the sample.
+    The query alone then no longer names the policy, so memorising per-task policies stops paying and only
+    reading the context does. The transform is drawn anew for every sample, from the sample's own generator
+    (seed, epoch, index), so no transform recurs often enough to be memorised and runs stay reproducible.
+    A signed permutation keeps actions in a symmetric box such as [-1, 1]. Training only: evaluation never
+    augments. ``augment_domains``: the domains whose samples may be augmented (None: every domain).
     """
 
     def __init__(self, root: str | Path, context_len: int = 256, tasks: str | Sequence[str] | None = None, *,
@@ -186,7 +194,8 @@ class DPTDataset(Dataset):
                  domain_share: Mapping[str, float] | None = None, independent_query: float = 0.0,
                  queries: int = 1, late_windows: float = 0.0, late_fraction: float = 0.1,
                  context_query: float = 0.0, nearest_windows: float = 0.0, nearest_span: int = 4,
-                 nearest_domains: Sequence[str] | None = None):
+                 nearest_domains: Sequence[str] | None = None, augment: float = 0.0,
+                 augment_domains: Sequence[str] | None = None):
         if context_len < 1:
             raise ValueError(f"context_len must be >= 1, got {context_len}")
         if not 0.0 <= independent_query <= 1.0:
@@ -237,6 +246,17 @@ class DPTDataset(Dataset):
             raise ValueError(f"nearest_domains names domains with no {split or 'selected'} task: {unknown}; "
                              f"the domains are {doms}")
         self.nearest_task = [nearest_domains is None or t.domain in nearest_domains for t in self.tasks]
+        if not 0.0 <= augment <= 1.0:
+            raise ValueError(f"augment is a share of samples in [0, 1], got {augment}")
+        if augment_domains is not None and not augment:
+            raise ValueError(f"augment_domains={list(augment_domains)} needs augment > 0 (the share of those "
+                             f"domains' samples that are transformed), got {augment}")
+        unknown = sorted(set(augment_domains or ()) - set(doms))
+        if unknown:
+            raise ValueError(f"augment_domains names domains with no {split or 'selected'} task: {unknown}; "
+                             f"the domains are {doms}")
+        self.augment = float(augment)
+        self.augment_task = [augment_domains is None or t.domain in augment_domains for t in self.tasks]
         total_bytes = sum(f.path.stat().st_size for t in self.tasks for f in t.files)
         preload = total_bytes <= PRELOAD_LIMIT_BYTES if preload is None else preload
         self.readers = [[_FileReader(f, preload) for f in t.files] for t in self.tasks]
@@ -312,7 +332,16 @@ class DPTDataset(Dataset):
         """One sample of task index ``ti``."""
         # no draw at 0 or outside nearest_domains: draw for draw as before
         if self.nearest_windows and self.nearest_task[ti] and rng.random() < self.nearest_windows:
-            return self._nearest_sample(ti, rng)
+            out = self._nearest_sample(ti, rng)
+        else:
+            out = self._window_sample(ti, rng)
+        # drawn last, so an augmented sample is the same sample seen through a transform; no draw at 0
+        if self.augment and self.augment_task[ti] and rng.random() < self.augment:
+            out = augmented(out, rng)
+        return out
+
+    def _window_sample(self, ti: int, rng: np.random.Generator) -> dict[str, Any]:
+        """A sample whose context is a window of the history (see the class docstring)."""
         t, fi, reader, ranges = self.window(ti, rng)
         obs, act = reader.read(OBS_KEY, ranges), reader.read(ACT_KEY, ranges)
         rew = reader.read(REW_KEY, ranges).reshape(-1)
@@ -387,6 +416,27 @@ class DPTDataset(Dataset):
             if k >= a:
                 k += b - a
         return k
+
+
+def random_orthogonal(dim: int, rng: np.random.Generator) -> np.ndarray:
+    """A Haar-random ``dim`` x ``dim`` orthogonal matrix (QR of a Gaussian, signs fixed by R's diagonal)."""
+    q, r = np.linalg.qr(rng.standard_normal((dim, dim)))
+    return q * np.where(np.diag(r) < 0, -1.0, 1.0)
+
+
+def augmented(sample: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
+    """``sample`` seen through one random transform: observations (context and query, rows of the last axis)
+    times a random orthogonal matrix, actions (context and target) through a random signed permutation of their
+    dimensions. Rewards are left as they are: the transform renames the task, it does not change how well
+    the history did."""
+    obs_dim, act_dim = sample["context_observations"].shape[-1], sample["context_actions"].shape[-1]
+    q = random_orthogonal(obs_dim, rng)
+    perm, sign = rng.permutation(act_dim), rng.choice(np.array([-1.0, 1.0]), size=act_dim)
+    obs = lambda x: (x.astype(np.float64) @ q.T).astype(np.float32)  # noqa: E731
+    act = lambda x: (x[..., perm] * sign).astype(np.float32)  # noqa: E731
+    return {**sample, "query_observation": obs(sample["query_observation"]),
+            "context_observations": obs(sample["context_observations"]),
+            "target_action": act(sample["target_action"]), "context_actions": act(sample["context_actions"])}
 
 
 # ---------------------------------------------------------------------------------------------- batching

@@ -2,7 +2,8 @@
 
 The kernel drops a flock when its holder exits, however it exits, so a crashed or killed run never leaves a
 directory locked and nothing needs cleaning up. The lock file names its holder for the error message and is
-removed on release (a killed holder leaves it behind, unlocked, and the next run takes it). Locks are
+removed on release (a killed holder leaves it behind, unlocked, and the next run takes it). It is opened with
+O_NOFOLLOW: a lock file that is a symbolic link is refused, never truncated. Locks are
 re-entrant within a process (``flowdpt reproduce`` collects and trains in one). flock is not reliable on
 every network file system; sharded cluster runs write disjoint task directories and do not rely on it.
 """
@@ -12,15 +13,32 @@ import fcntl
 import json
 import os
 import socket
+import stat
 import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
+from .atomic import refuse_symlink
 from .errors import FlowDPTError
 
 LOCK_FILE = ".flowdpt.lock"
 _held: dict[str, int] = {}  # lock path -> depth, for re-entry within this process
+
+
+def _open_lock(path: Path) -> int:
+    """Open (or create) the lock file without following a symbolic link: a downloaded folder whose lock file
+    points at one of the user's files must not get that file truncated or overwritten."""
+    refuse_symlink(path)
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+    except OSError as e:
+        refuse_symlink(path)  # replaced by a link since the check
+        raise FlowDPTError(f"{path}: cannot open the lock file ({e.strerror})") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise FlowDPTError(f"{path}: the lock file is not a regular file; remove it and rerun")
+    return fd
 
 
 @contextmanager
@@ -29,6 +47,7 @@ def exclusive(directory: str | Path, what: str) -> Iterator[None]:
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     path = d / LOCK_FILE
+    refuse_symlink(path)
     key = str(path.resolve())
     if key in _held:
         _held[key] += 1
@@ -38,21 +57,22 @@ def exclusive(directory: str | Path, what: str) -> Iterator[None]:
             _held[key] -= 1
         return
     while True:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        fd = _open_lock(path)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             try:
-                holder = json.loads(path.read_text() or "{}")
+                holder = json.loads(os.pread(fd, 4096, 0) or b"{}")
             except (OSError, ValueError):
                 holder = {}
+            holder = holder if isinstance(holder, dict) else {}
             os.close(fd)
             who = (f"{holder.get('what', 'flowdpt')} (pid {holder.get('pid', '?')} on {holder.get('host', '?')}, "
                    f"since {holder.get('since', '?')})")
             raise FlowDPTError(f"{d} is in use by {who}; wait for it to finish or stop it, then rerun "
                                f"(a process that dies releases the lock by itself)") from None
         try:  # the file may have been removed by a holder releasing it between our open and our flock
-            if os.stat(path).st_ino == os.fstat(fd).st_ino:
+            if os.lstat(path).st_ino == os.fstat(fd).st_ino:
                 break
         except FileNotFoundError:
             pass

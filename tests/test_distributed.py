@@ -74,7 +74,7 @@ def test_torchrun_two_processes_complete_and_write_a_checkpoint(runs):
     assert p2.stdout.count("checkpoint:") == 1
     # the two ranks' RNG states were gathered into the training state (each rank its own seed)
     import torch
-    st = torch.load(ck / "training_state.pt", weights_only=False)
+    st = torch.load(ck / "training_state.pt", weights_only=True)
     assert st["step"] == STEPS and len(st["rng"]) == 2
     assert not torch.equal(st["rng"][0]["torch"], st["rng"][1]["torch"])
     from flowdpt.training import load_checkpoint

@@ -16,6 +16,7 @@ ROOT = Path(flowdpt.__file__).parent
 # the units of one layer may not import each other: a new module must be given its place here.
 LAYERS: list[set[str]] = [
     {"errors", "console", "configs"},  # configs: YAML files, no code
+    {"atomic"},                # durable atomic writes that refuse symbolic links
     {"locks", "shards"},
     {"tasks"},                 # the catalog, environment adapters and the demonstrators that need no training
     {"demonstrators"},         # the ones that do (SB3, PPO in JAX): training needs the tasks' environments

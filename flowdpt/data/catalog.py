@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from ..atomic import atomic_path
 from ..errors import DatasetError, UnknownTaskError
 from .authors import read_stats_json, stats_for
 from .format import (OBS_KEY, STEP_KEY, check_listed_files, episode_starts, find_task_dirs,
@@ -89,9 +90,8 @@ def index_file(path: Path, use_cache: bool = True, sha256: str | None = None) ->
     idx = FileIndex(path, len(steps), starts, stops)
     if use_cache:
         cfile.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cfile.with_name(cfile.name + f".{os.getpid()}.partial.npz")
-        np.savez(tmp, length=idx.length, starts=starts, stops=stops, obs_dim=lay.obs_dim, act_dim=lay.action_dim)
-        os.replace(tmp, cfile)
+        with atomic_path(cfile, suffix=".partial.npz") as tmp:
+            np.savez(tmp, length=idx.length, starts=starts, stops=stops, obs_dim=lay.obs_dim, act_dim=lay.action_dim)
     return idx, lay.obs_dim, lay.action_dim
 
 
@@ -181,9 +181,8 @@ def _stats_from_files(td: TaskData, use_cache: bool) -> tuple[np.ndarray, np.nda
     mean = mean + shift
     if use_cache:
         cfile.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cfile.with_name(cfile.name + f".{os.getpid()}.partial.npz")
-        np.savez(tmp, mean=mean, std=std)
-        os.replace(tmp, cfile)
+        with atomic_path(cfile, suffix=".partial.npz") as tmp:
+            np.savez(tmp, mean=mean, std=std)
     return mean, std
 
 

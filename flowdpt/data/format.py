@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -18,6 +17,7 @@ from typing import Any, Iterator, Iterable
 import h5py
 import numpy as np
 
+from ..atomic import atomic_path, atomic_write
 from ..errors import DatasetError, first_line
 
 GROUP_SIZE = 10_000
@@ -29,8 +29,8 @@ _GROUP_RE = re.compile(r"^(\d+)-(\d+)$")
 def write_history(path: str | Path, observations: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
                   step_nums: np.ndarray, demonstrator_actions: np.ndarray, *, group_size: int = GROUP_SIZE,
                   attrs: dict[str, Any] | None = None) -> None:
-    """Write one history atomically: to ``<path>.partial``, then renamed, so a crash never leaves a file
-    that looks complete."""
+    """Write one history atomically (a unique ``.partial`` temp file, fsynced, then renamed), so a crash
+    or a power loss never leaves a file that looks complete."""
     path = Path(path)
     n = len(observations)
     arrays = {OBS_KEY: np.asarray(observations, np.float32), ACT_KEY: np.asarray(actions, np.float32),
@@ -39,8 +39,7 @@ def write_history(path: str | Path, observations: np.ndarray, actions: np.ndarra
     for k, v in arrays.items():
         if len(v) != n:
             raise DatasetError(f"{path}: {k} has {len(v)} rows but {OBS_KEY} has {n}")
-    tmp = path.with_name(path.name + ".partial")
-    with h5py.File(tmp, "w") as f:
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
         for start in range(0, n, group_size):
             end = min(start + group_size, n)
             g = f.create_group(f"{start}-{end - 1}")
@@ -48,7 +47,6 @@ def write_history(path: str | Path, observations: np.ndarray, actions: np.ndarra
                 g.create_dataset(k, data=v[start:end])
         for k, v in (attrs or {}).items():
             f.attrs[k] = v
-    os.replace(tmp, path)
 
 
 @dataclass
@@ -185,11 +183,9 @@ def metadata_path(task_dir: str | Path) -> Path:
     return task_dir / f"{task_dir.name}.json"
 
 
-def write_json_atomic(path: str | Path, obj: Any) -> None:
-    path = Path(path)
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False))
-    os.replace(tmp, path)
+def write_json_atomic(path: str | Path, obj: Any, indent: int = 2) -> None:
+    """Write ``obj`` as JSON atomically and durably, refusing a symbolic link at ``path``."""
+    atomic_write(path, json.dumps(obj, indent=indent, sort_keys=False))
 
 
 def read_metadata(task_dir: str | Path) -> dict[str, Any]:

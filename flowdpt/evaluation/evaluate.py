@@ -7,7 +7,6 @@ Anchors are the random and demonstrator scores measured at collection, stored in
 from __future__ import annotations
 
 import fnmatch
-import json
 import time
 from pathlib import Path
 from typing import Any, Sequence
@@ -15,6 +14,7 @@ from typing import Any, Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
+from ..data.format import write_json_atomic
 from ..errors import FlowDPTError
 from ..tasks import get_task
 from .jobs import EvalJob, batch_jobs, run_batch_jobs
@@ -111,7 +111,7 @@ def write_results(out_dir: str | Path, records: list[dict], mode: str, config: d
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(records, mode)
     res = {"config": config, "mode": mode, "summary": summary, "records": records, "time": time.time()}
-    (out / "results.json").write_text(json.dumps(res, indent=1))
+    write_json_atomic(out / "results.json", res, indent=1)
     x = "episode" if mode == "online" else "prompt_size"
     recs = records if mode == "online" else _offline_runs(records)
     curves = {fam: agg(rs, x=x).curve for fam, rs in group_records(recs, "family").items()}

@@ -23,6 +23,7 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
+from ..atomic import atomic_path, atomic_write, refuse_symlink
 from ..errors import FlowDPTError, UnknownTaskError, describe
 from ..model import ModelConfig
 from ..model.flowdpt import FlowDPT, module_key
@@ -76,6 +77,8 @@ def load_authors_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     if not path.is_file():
         raise FlowDPTError(f"{path}: missing (the authors' checkpoint directory holds {AUTHORS_MODEL}, "
                            f"{AUTHORS_CONFIG} and {AUTHORS_META})")
+    from ..training.checkpoint import require_safe_torch
+    require_safe_torch(path)
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True, mmap=zipfile.is_zipfile(path))
     except Exception as e:  # UnpicklingError for a refused global, RuntimeError/EOFError for a torn file
@@ -250,12 +253,21 @@ def _segment_of(group: str, present: set[str]) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- from theirs
+def refuse_foreign_dir(out: Path) -> None:
+    """The output of a conversion replaces ``out`` as a whole: refuse one that holds anything (or is not a
+    folder, or is a link) rather than delete a folder this conversion did not create."""
+    refuse_symlink(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise FlowDPTError(f"{out}: already exists and is not an empty folder; convert writes a new folder, "
+                           f"so remove it or choose another --out")
+
+
 def from_authors(src: str | Path, out: str | Path) -> ConversionReport:
     """Convert the authors' checkpoint directory ``src`` into a flowdpt checkpoint at ``out``."""
-    from safetensors.torch import save_file
     from ..data.catalog import pooled_stats
     from ..training.checkpoint import save_checkpoint
     src, out = Path(src), Path(out)
+    refuse_foreign_dir(out)
     pth, cpath, mpath = src / AUTHORS_MODEL, src / AUTHORS_CONFIG, src / AUTHORS_META
     raw_cfg, meta = _read_json(cpath), _read_json(mpath)
     sd = load_authors_state_dict(pth)
@@ -359,9 +371,8 @@ def from_authors(src: str | Path, out: str | Path) -> ConversionReport:
         "format": "authors", "source": str(src), "config": raw_cfg,
         "groups": {group_map[g]: g for g in gdims}, "tasks": {task_map[t]: t for t in meta},
         "segments": {group_map[g]: _segment_of(g, present) for g in gdims}}}
-    save_checkpoint(out, model, config, metadata)
-    if unused:
-        save_file({k: v.contiguous() for k, v in unused.items()}, out / UNUSED_FILE)
+    # the extra tensors go into the same folder before its rename: a kill never leaves a checkpoint without them
+    save_checkpoint(out, model, config, metadata, extra={UNUSED_FILE: unused} if unused else None, latest=False)
     return ConversionReport(out=out, tasks=task_map, groups=group_map, unused=sorted(unused), notes=notes)
 
 
@@ -432,7 +443,8 @@ def to_authors(ckpt: str | Path, out: str | Path) -> ConversionReport:
     report.groups = {theirs[g]: g for g in cfg.groups}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    torch.save(sd, out / AUTHORS_MODEL)
-    (out / AUTHORS_CONFIG).write_text(json.dumps(_authors_config(cfg, conv.get("config")), indent=2))
-    (out / AUTHORS_META).write_text(json.dumps(meta, indent=1))
+    with atomic_path(out / AUTHORS_MODEL) as tmp:
+        torch.save(sd, tmp)
+    atomic_write(out / AUTHORS_CONFIG, json.dumps(_authors_config(cfg, conv.get("config")), indent=2))
+    atomic_write(out / AUTHORS_META, json.dumps(meta, indent=1))
     return report

@@ -1,7 +1,8 @@
 """Checkpoints: a directory with model.safetensors, config.json, metadata.json and training_state.pt.
 
-Written into ``<name>.tmp`` and renamed, so a crash never leaves a half checkpoint under the real name;
-``latest`` is a small file naming the newest complete one. config.json records the SHA-256 of the weights and
+Written into a unique temp folder, fsynced and renamed, so a crash or a power loss never leaves a half checkpoint
+under the real name; ``latest`` is a small file naming the newest complete one, a folder directly inside the
+checkpoints folder. config.json records the SHA-256 of the weights and
 the training state, and every reader checks what it loads (checksum, keys, shapes, dtypes, finite values,
 metadata fields) so that a damaged checkpoint is one error naming the file, never a traceback or a model that
 silently computes with wrong weights.
@@ -19,6 +20,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from ..atomic import atomic_dir, atomic_write, fsync_dir, refuse_symlink
 from ..data.format import file_sha256
 from ..errors import FlowDPTError, describe, first_line
 from ..model import ModelConfig, build_model
@@ -28,37 +30,38 @@ MODEL_FILE, CONFIG_FILE, META_FILE, STATE_FILE = "model.safetensors", "config.js
 
 
 def save_checkpoint(path: str | Path, model: torch.nn.Module, config: dict[str, Any], metadata: dict[str, Any],
-                    state: dict[str, Any] | None = None) -> Path:
-    """Write into ``path``.tmp, then rename: a save that fails half-way (a crash, a full disk) never touches
-    the checkpoints already there, and its temp dir is removed or, after a crash, ignored and replaced."""
+                    state: dict[str, Any] | None = None, *, extra: dict[str, dict[str, torch.Tensor]] | None = None,
+                    latest: bool = True) -> Path:
+    """Write into a unique ``<name>.*.tmp`` folder, fsync it, then rename: a save that fails half-way (a crash,
+    a full disk, a power loss) never touches the checkpoints already there. ``extra``: more safetensors files
+    (name -> tensors) written into the same folder before the rename. ``latest``: point the parent's
+    ``latest`` file at this checkpoint (a training run's checkpoints folder; not a converted checkpoint)."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
     try:
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir(parents=True)
-        sd = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-        save_file(sd, tmp / MODEL_FILE, metadata={"format": "flowdpt", "model_type": "FMDPT"})
-        if state is not None:
-            torch.save(state, tmp / STATE_FILE)
-        sums = {f: file_sha256(tmp / f) for f in (MODEL_FILE, STATE_FILE) if (tmp / f).exists()}
-        (tmp / CONFIG_FILE).write_text(json.dumps({**config, "model_type": "FMDPT", "checksums": sums}, indent=2))
-        (tmp / META_FILE).write_text(json.dumps(metadata, indent=1))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        for stale in [*path.parent.glob(f"{path.name}.tmp"), *path.parent.glob(f"{path.name}.*.tmp")]:  # killed saves
+            if stale.is_dir() and not stale.is_symlink():
+                shutil.rmtree(stale, ignore_errors=True)
+        with atomic_dir(path) as tmp:
+            sd = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+            save_file(sd, tmp / MODEL_FILE, metadata={"format": "flowdpt", "model_type": "FMDPT"})
+            for name, tensors in (extra or {}).items():
+                save_file({k: v.contiguous() for k, v in tensors.items()}, tmp / name)
+            if state is not None:
+                torch.save(state, tmp / STATE_FILE)
+            sums = {f: file_sha256(tmp / f) for f in (MODEL_FILE, STATE_FILE) if (tmp / f).exists()}
+            (tmp / CONFIG_FILE).write_text(json.dumps({**config, "model_type": "FMDPT", "checksums": sums},
+                                                      indent=2))
+            (tmp / META_FILE).write_text(json.dumps(metadata, indent=1))
     except (OSError, RuntimeError) as e:  # torch.save reports a failed write as a RuntimeError
-        shutil.rmtree(tmp, ignore_errors=True)
         try:
             kept = f"the last complete checkpoint, {resolve_checkpoint(path.parent).name}, is intact"
         except FlowDPTError:
             kept = "there is no earlier checkpoint"
         raise FlowDPTError(f"could not write checkpoint {path.name} ({e}); nothing of it was kept and {kept}; "
                            f"free space and rerun with --resume") from None
-    if path.exists():
-        shutil.rmtree(path)
-    os.replace(tmp, path)
-    latest = path.parent / "latest"
-    latest_tmp = path.parent / "latest.tmp"
-    latest_tmp.write_text(path.name)
-    os.replace(latest_tmp, latest)
+    if latest:
+        atomic_write(path.parent / "latest", path.name)
     return path
 
 
@@ -68,18 +71,43 @@ def resolve_checkpoint(path: str | Path) -> Path:
     for cand in (path, path / "checkpoints"):
         if (cand / MODEL_FILE).exists():
             return cand
-        if (cand / "latest").exists():
-            ck = cand / (cand / "latest").read_text().strip()
+        if os.path.lexists(cand / "latest"):
+            ck = latest_child(cand)
             if (ck / MODEL_FILE).exists():
                 return ck
         # no (valid) ``latest``, e.g. a crash between replacing a checkpoint and updating it: the newest
         # complete step-* directory (``.tmp`` ones are unfinished writes, never picked)
-        done = sorted(p for p in cand.glob("step-*") if p.is_dir() and not p.name.endswith(".tmp")
+        done = sorted(p for p in cand.glob("step-*") if p.is_dir() and not p.is_symlink() and _final_name(p)
                       and all((p / f).exists() for f in (MODEL_FILE, CONFIG_FILE, META_FILE)))
         if done:
             return done[-1]
     raise FlowDPTError(f"{path}: no checkpoint found (expected {MODEL_FILE} there, or a run directory with "
                        f"checkpoints/latest)")
+
+
+def _final_name(p: Path) -> bool:
+    return not p.name.endswith(".tmp")
+
+
+def latest_child(ckdir: Path) -> Path:
+    """The folder ``ckdir/latest`` names, which must be a plain name of a folder directly inside ``ckdir``:
+    a downloaded run whose ``latest`` says ``../..`` or links elsewhere must not load another directory."""
+    f = ckdir / "latest"
+    if f.is_symlink() or not f.is_file():
+        raise FlowDPTError(f"{f}: must be a regular file holding a checkpoint folder's name, not a symbolic link "
+                           f"or a folder")
+    try:
+        name = f.read_bytes()[:256].decode().strip()
+    except (OSError, UnicodeDecodeError) as e:
+        raise FlowDPTError(f"{f}: not a readable checkpoint name ({describe(e)})") from None
+    if not name or "/" in name or "\\" in name or "\0" in name or ".." in name or name == ".":
+        raise FlowDPTError(f"{f}: names {name[:60]!r}, expected the name of a checkpoint folder directly inside "
+                           f"{ckdir} (no '/', no '..')")
+    ck = ckdir / name
+    if ck.is_symlink() or (ck.exists() and not ck.is_dir()):
+        raise FlowDPTError(f"{f}: names {name!r}, which is {'a symbolic link' if ck.is_symlink() else 'a file'}; "
+                           f"expected a checkpoint folder directly inside {ckdir}")
+    return ck  # a name that does not exist (yet) falls back to the newest complete step-* folder
 
 
 def _read_json(path: Path) -> Any:
@@ -205,9 +233,19 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
     return model.to(device), config, metadata, ck
 
 
+def require_safe_torch(path: str | Path) -> None:
+    """``torch.load(weights_only=True)`` could be made to run code before torch 2.6 (CVE-2025-32434): refuse to
+    read a pickle-based file with an older torch rather than trust it."""
+    major, minor = (int("".join(c for c in x if c.isdigit()) or 0) for x in torch.__version__.split(".")[:2])
+    if (major, minor) < (2, 6):
+        raise FlowDPTError(f"{path}: loading it safely needs torch >= 2.6 (this is {torch.__version__}); "
+                           f"upgrade torch")
+
+
 def load_training_state(path: str | Path, device: str | torch.device = "cpu") -> dict[str, Any]:
     """The optimizer/scheduler/RNG state of a checkpoint, loaded with ``weights_only=True``: a file holding
     anything but tensors and plain containers (e.g. a pickle that would run code) is refused, not executed."""
+    require_safe_torch(path)
     try:
         return torch.load(path, map_location=device, weights_only=True)
     except Exception as e:  # torch raises UnpicklingError (or RuntimeError for a torn file)
@@ -217,6 +255,58 @@ def load_training_state(path: str | Path, device: str | torch.device = "cpu") ->
 
 
 def prune_checkpoints(ckdir: Path, keep: int) -> None:
-    steps = sorted(p for p in ckdir.glob("step-*") if p.is_dir() and not p.name.endswith(".tmp"))
+    """Keep the ``keep`` newest checkpoints, and remove the temp folders and files that killed saves left
+    (called by the run holding the directory's lock, so no save is in progress)."""
+    steps = sorted(p for p in ckdir.glob("step-*") if p.is_dir() and not p.is_symlink() and _final_name(p))
     for p in steps[:-keep] if keep > 0 else []:
         shutil.rmtree(p, ignore_errors=True)
+    for p in ckdir.glob("step-*.tmp"):
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+    for p in ckdir.glob(".latest.*.partial"):
+        p.unlink(missing_ok=True)
+
+
+RUN_FILES = ("checkpoints", "train_config.json", "metrics.jsonl")
+
+
+def claim_run_dir(out: Path, resume: bool, fresh: bool = False) -> None:
+    """Refuse to train into a folder that holds another run unless told to continue it (``resume``) or to
+    replace it (``fresh``, which removes the old run's files first): mixing two runs in one folder makes
+    pruning keep the old run's higher steps and ``latest`` point at them."""
+    out = Path(out)
+    if resume and fresh:
+        raise FlowDPTError(f"{out}: resume and fresh contradict each other; give one of them")
+    used = [n for n in RUN_FILES + ("tb",) if os.path.lexists(out / n)]
+    if resume or not [n for n in used if n in RUN_FILES]:
+        return
+    if not fresh:
+        raise FlowDPTError(f"{out}: already holds a training run ({', '.join(used)}); pass --resume to continue "
+                           f"it, --fresh to replace it, or choose another output folder")
+    for n in used:
+        p = out / n
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+    fsync_dir(out)
+
+
+def trim_metrics(path: Path, step: int) -> None:
+    """Drop the rows of ``metrics.jsonl`` past ``step`` (what a killed run logged after its last checkpoint,
+    which the resumed run logs again) and rows torn by a kill; the file is rewritten atomically."""
+    path = Path(path)
+    if not os.path.lexists(path):
+        return
+    refuse_symlink(path)
+    lines = path.read_bytes().splitlines(keepends=True)
+    keep = []
+    for ln in lines:
+        try:
+            row = json.loads(ln)
+        except ValueError:
+            continue
+        if isinstance(row, dict) and isinstance(row.get("step"), int) and row["step"] <= step:
+            keep.append(ln if ln.endswith(b"\n") else ln + b"\n")
+    if keep != lines:
+        atomic_write(path, b"".join(keep))

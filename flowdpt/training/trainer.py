@@ -23,6 +23,7 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
+from ..atomic import atomic_write, open_append
 from ..data.catalog import metadata_for_checkpoint
 from ..data.sampler import DPTBatchSampler, DPTDataset, collate_groups
 from ..data.windows import ADDataset, collate_windows
@@ -30,8 +31,8 @@ from ..locks import exclusive
 from ..model import build_model
 from ..model.cached import prefix_sizes
 from ..errors import FlowDPTError, describe
-from .checkpoint import (STATE_FILE, load_training_state, load_weights, prune_checkpoints, read_checkpoint_info,
-                         resolve_checkpoint, save_checkpoint, verify_file)
+from .checkpoint import (STATE_FILE, claim_run_dir, load_training_state, load_weights, prune_checkpoints,
+                         read_checkpoint_info, resolve_checkpoint, save_checkpoint, trim_metrics, verify_file)
 from .config import TrainConfig
 from .context_curve import ContextCurve
 
@@ -229,18 +230,25 @@ class Trainer:
             yield from loader
             epoch, skip = epoch + 1, 0
 
-    def train(self) -> Path | None:
+    def train(self, resume: bool | None = None, fresh: bool = False) -> Path | None:
+        """``resume``: whether this run continues the folder's run (default: as the Trainer was built; a
+        Trainer that loaded a checkpoint resumes). ``fresh``: replace a run already in the folder. A folder
+        holding a run is refused without one of them."""
         if self.rank != 0:
             return self._train()
+        if resume is None:
+            resume = bool(getattr(self, "resume", False)) or self.step > 0
         with exclusive(self.out, "flowdpt train"):  # a second run into the same directory refuses
+            claim_run_dir(self.out, resume, fresh)
             return self._train()
 
     def _train(self) -> Path | None:
         cfg = self.cfg
         if self.rank == 0:
             self.out.mkdir(parents=True, exist_ok=True)
-            (self.out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
-        metrics = open(self.out / "metrics.jsonl", "a") if self.rank == 0 else None
+            atomic_write(self.out / "train_config.json", json.dumps(cfg.to_dict(), indent=2))
+            trim_metrics(self.out / "metrics.jsonl", self.step)  # a resumed run logs the steps after its own
+        metrics = open_append(self.out / "metrics.jsonl") if self.rank == 0 else None
         tb = None
         if cfg.tensorboard and self.rank == 0:
             from torch.utils.tensorboard import SummaryWriter
@@ -307,10 +315,11 @@ class Trainer:
         return last_path
 
 
-def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Path | None:
-    """Train and return the final checkpoint directory (on rank 0; None elsewhere)."""
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, fresh: bool = False) -> Path | None:
+    """Train and return the final checkpoint directory (on rank 0; None elsewhere). A folder that holds
+    another run is refused unless ``resume`` (continue it) or ``fresh`` (replace it) is given."""
     trainer = Trainer(cfg, resume=resume, progress=progress)
-    path = trainer.train()
+    path = trainer.train(resume=resume, fresh=fresh)
     if trainer.distributed:
         dist.destroy_process_group()
     return path

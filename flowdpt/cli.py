@@ -211,6 +211,8 @@ def _add_model_commands(sub) -> None:
     r.add_argument("--workers", type=int, help="evaluation processes (default: the recipe's)")
     r.add_argument("--shard", help="K/N: evaluate only the K-th of N slices of the jobs (a SLURM array)")
     r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--suites", help="A[,B]: run only these suites; one the recipe does not name gets the default "
+                                    "budget (a plugin family with a shipped recipe's settings)")
     r.set_defaults(fn=cmd_reproduce)
 
     ab = sub.add_parser("ablate", help="ablations as one command: train the variants alike, evaluate, report")
@@ -482,6 +484,8 @@ def _print_eval(res, mode: str, out) -> None:
 def cmd_reproduce(a) -> int:
     from .reproduce.recipe import Recipe
     recipe = Recipe.load(a.recipe)
+    if a.suites is not None:
+        recipe = recipe.only_suites(a.suites)
     if a.dry_run:
         from .reproduce.plan import plan, print_plan
         print_plan(plan(recipe))

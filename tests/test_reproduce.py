@@ -122,6 +122,36 @@ def test_a_missing_suite_is_skipped_with_one_line(capsys):
     assert "skipping suite humenv: humenv is not installed" in capsys.readouterr().out
 
 
+def test_a_registered_plugin_family_needs_no_package_of_its_name(capsys):
+    """A suite with runnable registered tasks and no SUITE_PACKAGES entry runs (its name need not be a module);
+    a suite with metadata-only rows or no tasks at all still needs the package of its name."""
+    from flowdpt.reproduce.pipeline import missing_package
+    from flowdpt.tasks import register_family
+    pg = get_task("point-goal/angle-000.0")
+    register_family("tiny-no-module", [dict(name="t0", group="tiny-no-module", split="train", obs_dim=2,
+                                            action_dim=2, episode_length=4)], pg.make_env_fn, pg.make_demonstrator_fn)
+    assert missing_package("tiny-no-module", Recipe.from_dict({"suites": {"tiny-no-module": {}}}).suites["tiny-no-module"]) is None
+    rep = Reproduction(Recipe.from_dict({"suites": {"tiny-no-module": {}, "humenv": {}, "no-such-suite": {}}}), "unused")
+    assert rep.suites == ["tiny-no-module"]
+    out = capsys.readouterr().out
+    assert "skipping suite humenv: humenv is not installed" in out
+    assert "skipping suite no-such-suite: no-such-suite is not installed" in out
+
+
+def test_only_suites_keeps_the_recipe_and_gives_new_suites_the_default_budget():
+    from flowdpt.reproduce import SuiteBudget
+    kin = Recipe.load("cpu-kinetix")
+    mine = kin.only_suites("my-family, kinetix,my-family")
+    assert list(mine.suites) == ["my-family", "kinetix"]
+    assert mine.suites["my-family"] == SuiteBudget() and mine.suites["kinetix"] == kin.suites["kinetix"]
+    assert (mine.train, mine.eval, mine.collect, mine.name) == (kin.train, kin.eval, kin.collect, kin.name)
+    assert "metaworld" in kin.suites and mine.suites["kinetix"] is not kin.suites["kinetix"]  # a copy
+    assert list(kin.only_suites(["mujoco"]).suites) == ["mujoco"]
+    for empty in ("", " , ", []):
+        with pytest.raises(FlowDPTError, match="--suites needs at least one suite name"):
+            kin.only_suites(empty)
+
+
 def test_eval_jobs_have_distinct_keys_and_the_other_prompt_is_another_task():
     recipe = Recipe.load("smoke")
     rep = Reproduction(recipe, "unused")

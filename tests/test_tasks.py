@@ -213,6 +213,27 @@ def test_plugin_family_collects_through_the_cli(plugin_module, run_cli, tmp_path
     assert "unknown task 'tiny-line/t0'" in p.stderr
 
 
+def test_flowdpt_plugins_holds_for_the_python_api(tmp_path, monkeypatch):
+    """$FLOWDPT_PLUGINS is imported on the registry's first use, so get_task/select_tasks see a plugin family
+    without the CLI; a module that cannot be imported is one clear error."""
+    from flowdpt.tasks import registry
+    (tmp_path / "env_plugin_family.py").write_text(textwrap.dedent(PLUGIN).replace("{family}", "env-line"))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "env_plugin_family", raising=False)
+    for name, fresh in (("_TASKS", {}), ("_ALIASES", {}), ("_FAMILIES", {}), ("_loaded", False)):
+        monkeypatch.setattr(registry, name, fresh)  # a fresh registry, restored after the test
+    monkeypatch.setenv("FLOWDPT_PLUGINS", "env_plugin_family")
+    assert get_task("env-line/t2").params["target"] == 0.5
+    assert [t.name for t in select_tasks("env-line/*", split="test")] == ["env-line/t3"]
+    assert get_task("Hopper-v4").domain == "mujoco"  # the authors' table is there too
+    monkeypatch.setattr(registry, "_loaded", False)
+    monkeypatch.setattr(registry, "_TASKS", {})
+    monkeypatch.setenv("FLOWDPT_PLUGINS", "no_such_plugin_module")
+    with pytest.raises(FlowDPTError, match="could not import plugin module 'no_such_plugin_module'"):
+        get_task("Hopper-v4")
+    monkeypatch.delitem(sys.modules, "env_plugin_family", raising=False)
+
+
 # ------------------------------------------------------------------------------ the built-in families
 def _rollout(env, policy, episodes=10, seed=0):
     return float(np.mean([e.ret for e in policy_episodes(env, policy, episodes, seed)]))

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..collection import CollectConfig, collect
 from ..data.format import write_json_atomic
-from ..errors import FlowDPTError
+from ..errors import FlowDPTError, UnknownTaskError
 from ..evaluation.jobs import EvalJob, other_task
 from ..tasks import Task, select_tasks
 from .recipe import Recipe, SuiteBudget
@@ -38,8 +38,18 @@ def suite_tasks(suite: str, budget: SuiteBudget, split: str) -> list[Task]:
 
 
 def missing_package(suite: str, budget: SuiteBudget) -> str | None:
-    """The missing Python package that keeps ``suite`` from running here, or None when it can run."""
+    """The missing Python package that keeps ``suite`` from running here, or None when it can run.
+
+    A suite without an entry in ``SUITE_PACKAGES`` needs the package of its own name, unless runnable tasks
+    are registered for it (a plugin family through ``register_family``): they brought their code along.
+    """
     pkg = SUITE_PACKAGES.get(suite, suite)
+    if suite not in SUITE_PACKAGES:
+        try:
+            registered = any(t.runnable for t in select_tasks(budget.patterns(suite)))
+        except UnknownTaskError:  # no task of that name: the suite's package has not registered it
+            registered = False
+        pkg = None if registered else pkg
     if pkg and importlib.util.find_spec(pkg) is None:
         return pkg
     tasks = suite_tasks(suite, budget, "train") + suite_tasks(suite, budget, "test")

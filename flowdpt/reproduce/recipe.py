@@ -7,10 +7,11 @@ into the numbers ``--dry-run`` prints: tasks, episodes, transitions, model size,
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import asdict, dataclass, field, fields
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 import yaml
 
@@ -121,6 +122,19 @@ class Recipe:
                 setattr(out, key, kind(**(d[key] or {})))
         if "train" in d:
             out.train = TrainConfig.from_dict(d["train"] or {})
+        return out
+
+    def only_suites(self, names: str | Iterable[str]) -> "Recipe":
+        """A copy that runs only ``names`` (a list or comma-separated), in that order. A suite this recipe does
+        not name gets the default ``SuiteBudget()``: a user's own family takes a shipped recipe's training and
+        evaluation settings without its suites."""
+        if isinstance(names, str):
+            names = names.split(",")
+        names = list(dict.fromkeys(n.strip() for n in names if n.strip()))
+        if not names:
+            raise FlowDPTError("--suites needs at least one suite name (comma-separated, e.g. --suites point-goal)")
+        out = copy.deepcopy(self)
+        out.suites = {n: out.suites.get(n) or SuiteBudget() for n in names}
         return out
 
     @classmethod

@@ -7,8 +7,10 @@ import fnmatch
 import importlib
 import importlib.util
 import os
+import sys
 from importlib import resources
 from importlib.metadata import entry_points
+from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 from ..errors import FlowDPTError, UnknownTaskError
@@ -136,20 +138,51 @@ def _load_reference_table() -> None:
 def load_plugins(modules: Iterable[str] = ()) -> None:
     """Import plugin modules (``--plugin``, ``$FLOWDPT_PLUGINS``, entry points in group ``flowdpt.tasks``)."""
     _ensure_loaded()
-    names = [m for m in modules if m]
-    names += [m.strip() for m in os.environ.get("FLOWDPT_PLUGINS", "").split(",") if m.strip()]
-    for name in names:
-        try:
-            importlib.import_module(name)
-        except ImportError as e:
-            raise FlowDPTError(f"could not import plugin module {name!r}: {e}") from e
+    _import_plugins([m for m in modules if m] + _env_plugins())  # imported already: a no-op
     for ep in entry_points(group="flowdpt.tasks"):
         obj = ep.load()
         if callable(obj):
             obj()
 
 
+def _env_plugins() -> list[str]:
+    return [m.strip() for m in os.environ.get("FLOWDPT_PLUGINS", "").split(",") if m.strip()]
+
+
+def _import_plugins(names: Iterable[str]) -> None:
+    """Import each plugin: a module name (on ``sys.path``) or the path of a ``.py`` file, imported under its
+    stem (once, however often it is named), so a plugin runs from where it lies without a PYTHONPATH."""
+    for name in names:
+        try:
+            if name.endswith(".py"):
+                _import_file(Path(name))
+            else:
+                importlib.import_module(name)
+        except ImportError as e:
+            raise FlowDPTError(f"could not import plugin module {name!r}: {e}") from e
+
+
+def _import_file(path: Path) -> None:
+    if not path.is_file():
+        raise ImportError(f"no such file {str(path)!r}")
+    mod = sys.modules.get(path.stem)
+    if mod is not None and Path(getattr(mod, "__file__", "") or "").resolve() == path.resolve():
+        return
+    if mod is not None:
+        raise ImportError(f"a module named {path.stem!r} is imported already, from {mod.__file__}")
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[path.stem] = mod
+    try:
+        spec.loader.exec_module(mod)
+    except BaseException:
+        del sys.modules[path.stem]
+        raise
+
+
 def _ensure_loaded() -> None:
+    """Fill the registry on first use: the authors' table, the built-in families, the suite adapters present,
+    and the modules of ``$FLOWDPT_PLUGINS``, so the Python API (``get_task``) sees the families the CLI sees."""
     global _loaded
     if _loaded:
         return
@@ -160,6 +193,7 @@ def _ensure_loaded() -> None:
     for mod in DOMAIN_MODULES:
         if importlib.util.find_spec(mod) is not None:
             importlib.import_module(mod)
+    _import_plugins(_env_plugins())
 
 
 def get_task(name: str) -> Task:

@@ -18,7 +18,7 @@ import numpy as np
 from ..atomic import atomic_path
 from ..errors import DatasetError, UnknownTaskError
 from .authors import read_stats_json, stats_for
-from .format import (OBS_KEY, STEP_KEY, check_listed_files, episode_starts, find_task_dirs,
+from .format import (OBS_KEY, STEP_KEY, check_file_values, check_listed_files, episode_starts, find_task_dirs,
                      history_files, metadata_path, open_h5, read_layout, read_metadata, verify_sha256)
 
 
@@ -63,14 +63,17 @@ class TaskData:
         return sum(f.episodes for f in self.files)
 
 
-def index_file(path: Path, use_cache: bool = True, sha256: str | None = None) -> tuple[FileIndex, int, int]:
+def index_file(path: Path, use_cache: bool = True, sha256: str | None = None,
+               values: bool = True) -> tuple[FileIndex, int, int]:
     """Episode index of one history file (cached on path, size and mtime). Returns (index, obs_dim, act_dim).
     ``sha256``: the checksum the metadata records, verified whenever the index is built (so once per change
-    of the file, not on every run)."""
+    of the file, not on every run), as is every value (NaN/inf, step_num): the lazy reader of datasets over
+    2 GiB reads rows as it samples them and relies on this check. ``values=False`` (``data check``, which
+    reads every value itself) skips that check and then never writes the cache."""
     if not path.is_file():
         raise DatasetError(f"{path}: not a regular file")
     st = path.stat()
-    key = hashlib.sha1(f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}|v1".encode()).hexdigest()
+    key = hashlib.sha1(f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}|v2".encode()).hexdigest()
     cfile = cache_dir() / "index" / f"{key}.npz"
     if use_cache and cfile.exists():
         try:
@@ -82,13 +85,15 @@ def index_file(path: Path, use_cache: bool = True, sha256: str | None = None) ->
     verify_sha256(path, sha256)
     with open_h5(path) as f:
         lay = read_layout(f, str(path))
+        if values:
+            check_file_values(f, lay, str(path))  # what the in-RAM reader checks, for the lazy one too
         steps = np.concatenate([f[g][STEP_KEY][()] for g in lay.groups]).reshape(-1)
     if steps[0] != 0:
         raise DatasetError(f"{path}: the history must start at an episode start (step_num[0] == 0), got {steps[0]}")
     starts = episode_starts(steps)
     stops = np.append(starts[1:], len(steps))
     idx = FileIndex(path, len(steps), starts, stops)
-    if use_cache:
+    if use_cache and values:
         cfile.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(cfile, suffix=".partial.npz") as tmp:
             np.savez(tmp, length=idx.length, starts=starts, stops=stops, obs_dim=lay.obs_dim, act_dim=lay.action_dim)
@@ -104,9 +109,9 @@ def _catalog_task(name: str):
 
 
 def load_task_dir(tdir: Path, use_cache: bool = True, root_stats: dict[str, Any] | None = None,
-                  root: Path | None = None) -> TaskData:
+                  root: Path | None = None, values: bool = True) -> TaskData:
     """One task directory. ``root_stats``: the dataset's stats.json (the authors' layout), used for a task
-    whose own metadata has no statistics."""
+    whose own metadata has no statistics. ``values``: check every value of its files (see index_file)."""
     meta = read_metadata(tdir)
     name = meta["task_name"]
     cat = _catalog_task(name)
@@ -115,7 +120,7 @@ def load_task_dir(tdir: Path, use_cache: bool = True, root_stats: dict[str, Any]
         raise DatasetError(f"{tdir}: task {name!r} has metadata but no .h5 history files")
     check_listed_files(tdir, meta, files)
     listed = meta.get("files") or {}
-    indexed = [index_file(p, use_cache, (listed.get(p.name) or {}).get("sha256")) for p in files]
+    indexed = [index_file(p, use_cache, (listed.get(p.name) or {}).get("sha256"), values) for p in files]
     for (fi, _, _), p in zip(indexed, files):
         n = (listed.get(p.name) or {}).get("transitions")
         if n is not None and n != fi.length:

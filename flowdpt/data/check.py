@@ -57,7 +57,7 @@ def check_dataset(root: str | Path, deep: bool = True) -> dict[str, Any]:
         if bad_here:
             continue
         try:
-            td = load_task_dir(d, use_cache=False, root_stats=stats, root=root)
+            td = load_task_dir(d, use_cache=False, root_stats=stats, root=root, values=False)  # read above if deep
         except DatasetError as e:
             errors.append(str(e))
             continue

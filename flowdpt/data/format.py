@@ -78,9 +78,35 @@ def open_h5(path: str | Path) -> Iterator[h5py.File]:
         raise DatasetError(f"{path}: not a readable HDF5 file ({first_line(e)})") from None
 
 
-def read_layout(f: h5py.File, name: str = "") -> HistoryLayout:
-    """Parse and check group names and keys; raise one clear DatasetError naming the file and the fault."""
+def refuse_external(f: h5py.File, name: str = "") -> None:
+    """A history must hold its own data: an HDF5 external link, external storage or a virtual dataset would
+    pull another local file (anything the user can read) into the training data."""
     name = name or f.filename
+    todo = [f]
+    while todo:
+        grp = todo.pop()
+        for k in grp:
+            link = grp.get(k, getlink=True)
+            where = f"{grp.name.rstrip('/')}/{k}"
+            if isinstance(link, h5py.ExternalLink):
+                raise DatasetError(f"{name}: {where} is an HDF5 external link to {link.filename}; a history must "
+                                   f"hold its data itself")
+            if isinstance(link, h5py.SoftLink):
+                continue  # a path inside this file: checked where it points
+            obj = grp.get(k)
+            if isinstance(obj, h5py.Group):
+                todo.append(obj)
+            elif isinstance(obj, h5py.Dataset) and (obj.external or obj.is_virtual):
+                how = "external storage" if obj.external else "a virtual dataset"
+                raise DatasetError(f"{name}: dataset {where} uses {how} (data in other files); a history must "
+                                   f"hold its data itself")
+
+
+def read_layout(f: h5py.File, name: str = "") -> HistoryLayout:
+    """Parse and check group names and keys; raise one clear DatasetError naming the file and the fault.
+    Files that link to other files are refused first."""
+    name = name or f.filename
+    refuse_external(f, name)
     parsed = []
     for g in f.keys():
         m = _GROUP_RE.match(g)
@@ -135,24 +161,51 @@ def read_history(path: str | Path, check: bool = True) -> dict[str, np.ndarray]:
     with open_h5(path) as f:
         lay = read_layout(f, str(path))
         cat = lambda k: np.concatenate([f[g][k][()] for g in lay.groups])  # noqa: E731
+        steps = cat(STEP_KEY).reshape(-1)
+        if check:
+            check_values(str(path), "step_num", steps)  # before the cast to integers hides NaN or -1.5
         out = {"observation": cat(OBS_KEY).astype(np.float32), "action": cat(ACT_KEY).astype(np.float32),
-               "reward": cat(REW_KEY).astype(np.float32).reshape(-1),
-               "step_num": cat(STEP_KEY).astype(np.int64).reshape(-1),
+               "reward": cat(REW_KEY).astype(np.float32).reshape(-1), "step_num": steps.astype(np.int64),
                "demonstrator_action": cat(lay.demo_key).astype(np.float32)}
     if check:
         check_history(out, str(path))
     return out
 
 
+_VALUE_NAMES = {OBS_KEY: "observation", ACT_KEY: "action", REW_KEY: "reward", STEP_KEY: "step_num"}
+
+
+def check_values(name: str, key: str, v: np.ndarray, offset: int = 0) -> None:
+    """The values of one array of a history: finite, and for ``step_num`` whole numbers >= 0 (the step within
+    its episode). ``offset``: the global step of ``v[0]``, for the message. Shared by the in-RAM reader and
+    the index build that the lazy (over 2 GiB) reader relies on."""
+    key = _VALUE_NAMES.get(key, "demonstrator_action" if key in DEMO_KEYS else key)
+    if v.dtype.kind == "f":
+        bad = ~np.isfinite(v)
+        if bad.any():
+            row = offset + int(np.argwhere(bad)[0][0])
+            raise DatasetError(f"{name}: {key} has {int(bad.sum())} NaN/inf values (first at step {row})")
+    if key == "step_num":
+        bad = (v < 0) | (v != np.floor(v)) if v.dtype.kind == "f" else v < 0
+        if bad.any():
+            row = int(np.argwhere(bad)[0][0])
+            raise DatasetError(f"{name}: step_num must hold whole numbers >= 0 (the step within its episode), "
+                               f"got {v[row]} at step {offset + row}")
+
+
 def check_history(h: dict[str, np.ndarray], name: str) -> None:
     if len(h["step_num"]) and h["step_num"][0] != 0:
         raise DatasetError(f"{name}: the history must start at an episode start (step_num[0] == 0), "
                            f"got {h['step_num'][0]}")
-    for k in ("observation", "action", "reward", "demonstrator_action"):
-        bad = ~np.isfinite(h[k])
-        if bad.any():
-            row = int(np.argwhere(bad)[0][0])
-            raise DatasetError(f"{name}: {k} has {int(bad.sum())} NaN/inf values (first at step {row})")
+    for k in ("observation", "action", "reward", "demonstrator_action", "step_num"):
+        check_values(name, k, h[k])
+
+
+def check_file_values(f: h5py.File, lay: HistoryLayout, name: str) -> None:
+    """Every value of every array of an open history, one group at a time (memory stays one group's)."""
+    for g, start in zip(lay.groups, lay.starts):
+        for k in (OBS_KEY, ACT_KEY, REW_KEY, STEP_KEY, lay.demo_key):
+            check_values(name, k, f[g][k][()], int(start))
 
 
 def file_sha256(path: str | Path) -> str:
@@ -207,23 +260,6 @@ def read_metadata(task_dir: str | Path) -> dict[str, Any]:
 
 
 _NUM = (int, float)
-_META_TYPES: dict[str, tuple[str, Any]] = {  # field: (what it must be, test); absent or null fields are fine
-    "task_name": ("a non-empty string", lambda v: isinstance(v, str) and v != ""),
-    "group_name": ("a non-empty string", lambda v: isinstance(v, str) and v != ""),
-    "split": ("a string", lambda v: isinstance(v, str)), "type": ("a string", lambda v: isinstance(v, str)),
-    "domain": ("a string", lambda v: isinstance(v, str)),
-    "reward_scale": ("a finite number", lambda v: _finite_number(v)),
-    "episode_sparsity": ("a finite number", lambda v: _finite_number(v)),
-    "action_dim": ("a positive integer", lambda v: isinstance(v, int) and not isinstance(v, bool) and v > 0),
-    "observation_shape": ("an object like {\"proprio\": [dim]}",
-                          lambda v: isinstance(v, dict) and (v.get("proprio") is None or (
-                              isinstance(v["proprio"], list) and len(v["proprio"]) == 1
-                              and isinstance(v["proprio"][0], int) and v["proprio"][0] > 0))),
-    "obs_mean": ("a list of finite numbers", lambda v: _finite_list(v)),
-    "obs_std": ("a list of finite numbers >= 0", lambda v: _finite_list(v) and min(v, default=0) >= 0),
-    "files": ("an object {file name: {...}}", lambda v: isinstance(v, dict) and all(isinstance(x, dict)
-                                                                                    for x in v.values())),
-}
 
 
 def _finite_number(v: Any) -> bool:
@@ -234,26 +270,110 @@ def _finite_list(v: Any) -> bool:
     return isinstance(v, list) and all(_finite_number(x) for x in v)
 
 
+def _count(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def _string(v: Any) -> bool:
+    return isinstance(v, str) and v != ""
+
+
+_SHA_RE = re.compile(r"^[0-9a-f]{64}$")
+_META_TYPES: dict[str, tuple[str, Any]] = {  # field: (what it must be, test); absent or null fields are fine
+    "task_name": ("a non-empty string", _string),
+    "group_name": ("a non-empty string", _string),
+    "split": ("'train' or 'test'", lambda v: v in ("train", "test")),
+    "type": ("a string", lambda v: isinstance(v, str)), "domain": ("a string", lambda v: isinstance(v, str)),
+    "action_type": ("a string", lambda v: isinstance(v, str)),
+    "episode_length": ("a positive integer", lambda v: _count(v) and v > 0),
+    "reward_scale": ("a finite number > 0", lambda v: _finite_number(v) and v > 0),
+    "episode_sparsity": ("a finite number > 0", lambda v: _finite_number(v) and v > 0),
+    "action_dim": ("a positive integer", lambda v: _count(v) and v > 0),
+    "observation_shape": ("an object like {\"proprio\": [dim]}",
+                          lambda v: isinstance(v, dict) and (v.get("proprio") is None or (
+                              isinstance(v["proprio"], list) and len(v["proprio"]) == 1
+                              and _count(v["proprio"][0]) and v["proprio"][0] > 0))),
+    "obs_mean": ("a list of finite numbers", _finite_list), "acs_mean": ("a list of finite numbers", _finite_list),
+    "obs_std": ("a list of finite numbers >= 0", lambda v: _finite_list(v) and min(v, default=0) >= 0),
+    "acs_std": ("a list of finite numbers >= 0", lambda v: _finite_list(v) and min(v, default=0) >= 0),
+    **{k: ("a finite number", _finite_number) for k in (
+        "random_score", "demonstrator_score", "expert_score", "reference_random_score", "reference_expert_score")},
+    **{k: ("a finite number >= 0", lambda v: _finite_number(v) and v >= 0)
+       for k in ("random_score_std", "demonstrator_score_std")},
+    **{k: ("a number in [0, 1]", lambda v: _finite_number(v) and 0 <= v <= 1)
+       for k in ("random_success", "demonstrator_success")},
+    "transitions": ("an integer >= 0", _count),
+    "complete": ("true or false", lambda v: isinstance(v, bool)),
+    "params": ("an object", lambda v: isinstance(v, dict)), "collection": ("an object", lambda v: isinstance(v, dict)),
+    "files": ("an object {file name: {...}}", lambda v: isinstance(v, dict) and all(isinstance(x, dict)
+                                                                                    for x in v.values())),
+}
+_FILE_TYPES: dict[str, tuple[str, Any]] = {  # the fields of each entry of ``files``
+    "transitions": ("an integer >= 0", _count), "episodes": ("an integer >= 0", _count),
+    "sha256": ("64 lowercase hex digits", lambda v: isinstance(v, str) and bool(_SHA_RE.match(v))),
+    "episode_returns": ("a list of finite numbers", _finite_list), "eps": ("a list of finite numbers", _finite_list),
+    "episode_success": ("a list of true/false/null", lambda v: isinstance(v, list) and all(
+        x is None or isinstance(x, (bool, int, float)) and np.isfinite(x) for x in v)),
+}
+_ANCHORS = (("random_score", "demonstrator_score"), ("random_score", "expert_score"),
+            ("reference_random_score", "reference_expert_score"))
+
+
+def _nonfinite(v: Any, path: str) -> str | None:
+    """The path of the first NaN/inf number anywhere in a JSON value (json reads NaN and Infinity)."""
+    if isinstance(v, float) and not np.isfinite(v):
+        return path
+    items = v.items() if isinstance(v, dict) else enumerate(v) if isinstance(v, list) else ()
+    for k, x in items:
+        bad = _nonfinite(x, f"{path}.{k}" if isinstance(k, str) else f"{path}[{k}]")
+        if bad:
+            return bad
+    return None
+
+
 def check_metadata_types(meta: dict[str, Any], where: str | Path) -> None:
-    """Each known field, where present, has the type readers rely on: a wrong one is a DatasetError naming
-    the file and the field, not a TypeError deep inside training."""
+    """Each known field, where present, has the type and range readers rely on, no number anywhere is NaN/inf,
+    and the score anchors differ (normalised scores divide by their difference): a bad one is a DatasetError
+    naming the file and the field, not a TypeError deep inside training or a silently wrong score."""
     for k, (what, ok) in _META_TYPES.items():
         if meta.get(k) is not None and not ok(meta[k]):
             raise DatasetError(f"{where}: metadata field {k!r} must be {what}, got {json.dumps(meta[k])[:80]}")
+    for k, v in meta.items():
+        bad = _nonfinite(v, k)
+        if bad:
+            raise DatasetError(f"{where}: metadata field {bad!r} is {v if bad == k else 'NaN/inf'}, expected a "
+                               f"finite number")
+    for lo, hi in _ANCHORS:
+        if meta.get(lo) is not None and meta.get(hi) is not None and meta[lo] == meta[hi]:
+            raise DatasetError(f"{where}: metadata fields {lo!r} and {hi!r} are both {meta[lo]}; normalised "
+                               f"scores divide by their difference, so they must differ")
+    for name, info in (meta.get("files") or {}).items():
+        if not _string(name) or Path(name).name != name or not name.endswith(".h5"):
+            raise DatasetError(f"{where}: metadata field 'files' lists {name!r}, expected a file name ending "
+                               f"in .h5 (no folders)")
+        for k, (what, ok) in _FILE_TYPES.items():
+            if info.get(k) is not None and not ok(info[k]):
+                raise DatasetError(f"{where}: metadata field 'files.{name}.{k}' must be {what}, got "
+                                   f"{json.dumps(info[k])[:80]}")
 
 
 def check_listed_files(task_dir: str | Path, meta: dict[str, Any], files: Iterable[Path]) -> None:
-    """Where the metadata lists its history files (ours does; the authors' release does not), the directory
-    must hold exactly those: a missing or extra history is an error, not a silently different dataset."""
+    """Where the metadata lists its history files (ours does, even an empty map; the authors' release has no
+    ``files``), the directory must hold exactly those: a missing or extra history is an error, not a silently
+    different dataset. Metadata written by ``flowdpt collect`` (it has ``collection``) must list them."""
     listed = meta.get("files")
-    if not listed:
+    where = metadata_path(task_dir)
+    if listed is None:
+        if meta.get("collection") is not None:
+            raise DatasetError(f"{where}: metadata field 'files' is missing; a collected task lists its histories")
         return
     have = {p.name for p in files}
     missing, extra = sorted(set(listed) - have), sorted(have - set(listed))
     if missing:
         raise DatasetError(f"{Path(task_dir) / missing[0]}: listed in the task metadata but missing")
     if extra:
-        raise DatasetError(f"{Path(task_dir) / extra[0]}: a history file the task metadata does not list")
+        raise DatasetError(f"{Path(task_dir) / extra[0]}: a history file that metadata field 'files' of "
+                           f"{where.name} does not list")
 
 
 def find_task_dirs(root: str | Path) -> Iterator[Path]:

@@ -212,6 +212,10 @@ def check_metadata(metadata: Any, mcfg: ModelConfig, where: Path) -> None:
             v = m.get(k)
             if v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v)):
                 raise FlowDPTError(f"{where}: task {task!r}: {k} must be a finite number, got {json.dumps(v)[:40]}")
+        lo, hi = m.get("random_score"), m.get("demonstrator_score")
+        if lo is not None and lo == hi:
+            raise FlowDPTError(f"{where}: task {task!r}: random_score and demonstrator_score are both {lo}; "
+                               f"normalised scores divide by their difference")
 
 
 def build_checked(config: dict[str, Any], where: Path) -> torch.nn.Module:

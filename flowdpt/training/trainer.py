@@ -30,7 +30,7 @@ from ..data.windows import ADDataset, collate_windows
 from ..locks import exclusive
 from ..model import build_model
 from ..model.cached import prefix_sizes
-from ..errors import FlowDPTError, describe
+from ..errors import DatasetError, FlowDPTError, describe
 from .checkpoint import (STATE_FILE, claim_run_dir, load_training_state, load_weights, prune_checkpoints,
                          read_checkpoint_info, resolve_checkpoint, save_checkpoint, trim_metrics, verify_file)
 from .config import TrainConfig
@@ -162,8 +162,11 @@ class Trainer:
             self.autocast = nullcontext
         self.batch_sampler = DPTBatchSampler(self.dataset, cfg.batch_size, rank=self.rank, world_size=self.world)
         if len(self.batch_sampler) == 0:
-            raise ValueError(f"an epoch of {len(self.dataset)} samples gives no batch of {cfg.batch_size} "
-                             f"per process; lower batch_size or raise data.samples_per_epoch")
+            n = len(self.dataset)
+            fit = f"lower batch_size to {n // self.world} or less, or " if n >= self.world else ""
+            raise DatasetError(f"{cfg.data.root}: an epoch of {n} samples gives no batch of {cfg.batch_size} per "
+                               f"process ({self.world} process(es)); {fit}raise data.samples_per_epoch to "
+                               f"{cfg.batch_size * self.world} or more (or collect more data)")
 
     # ------------------------------------------------------------------------------------ checkpoints
     def _resume(self) -> None:

@@ -202,6 +202,18 @@ def _h5_edit(path: Path, rng: random.Random, what: str) -> str:
             flat[rng.randrange(len(flat))] = rng.choice([np.nan, np.inf, -np.inf])
             grp[key][...] = flat.reshape(v.shape)
             return f"{g}/{key}"
+        if what == "bad-step-neg":  # a negative step inside an episode (not at its start)
+            s = grp["step_num"][()]
+            s[rng.randrange(1, len(s))] = -1
+            grp["step_num"][...] = s
+            return f"{g}/step_num"
+        if what == "h5-external":  # an array that is a link to another local file
+            secret = path.parents[2].parent / "secret.h5"  # beside the dataset (family/task/file.h5), not in it
+            with h5py.File(secret, "w") as sf:
+                sf["data"] = grp["reward"][()]
+            del grp["reward"]
+            grp["reward"] = h5py.ExternalLink(str(secret), "/data")
+            return f"{g}/reward"
         if what == "bad-step0":
             g0 = sorted(f.keys(), key=lambda s: int(s.split("-")[0]))[0]
             s = f[g0]["step_num"][()]
@@ -217,6 +229,12 @@ META_TYPE_FAULTS: list[tuple[str, Any]] = [
     ("obs_std", [-1.0, -1.0]), ("reward_scale", "big"), ("reward_scale", [1]), ("episode_sparsity", "x"),
     ("observation_shape", "x"), ("observation_shape", {"proprio": "x"}), ("action_dim", "2"), ("action_dim", 99),
     ("files", [1, 2]), ("domain", 5),
+]
+META_VALUE_FAULTS: list[tuple[str, Any]] = [  # right type, wrong value ("=demo": the demonstrator's score)
+    ("random_score", "=demo"), ("random_score", float("nan")), ("demonstrator_score", float("inf")),
+    ("split", "validation"), ("reward_scale", 0), ("episode_sparsity", -1.0), ("transitions", -3),
+    ("obs_mean", [float("inf"), 0.0]), ("params", {"x": [float("nan")]}), ("complete", "yes"),
+    ("episode_length", 0), ("random_success", 2.0),
 ]
 CONFIG_FAULTS: list[tuple[tuple[str, ...], Any]] = [
     (("model",), None), (("model",), "x"), (("model", "d_model"), "x"), (("model", "d_model"), 48),
@@ -259,7 +277,9 @@ def make_mutations(n: int, seed: int, base: dict[str, Path]) -> list[Mutation]:
         ("delete-file", lambda: Mutation("delete-file", "ckpt", rng.choice(ck_bin + ck_json))),
         *[(w, (lambda w=w: Mutation(w, "data", rng.choice(h5s), {"seed": rng.random()})))
           for w in ("delete-key", "rename-key", "rename-group", "wrong-dtype", "wrong-shape", "nonfinite", "nonfinite",
-                    "bad-step0")],
+                    "bad-step0", "bad-step-neg", "h5-external")],
+        ("meta-value", lambda: Mutation("meta-value", "data", rng.choice(jsons), {"fault": rng.randrange(len(META_VALUE_FAULTS))})),
+        ("files-lacks", lambda: Mutation("files-lacks", "data", rng.choice(jsons))),
         ("meta-missing", lambda: Mutation("meta-missing", "data", rng.choice(jsons), {"field": "task_name"})),
         ("meta-type", lambda: Mutation("meta-type", "data", rng.choice(jsons), {"fault": rng.randrange(len(META_TYPE_FAULTS))})),
         ("meta-type", lambda: Mutation("meta-type", "data", rng.choice(jsons), {"fault": rng.randrange(len(META_TYPE_FAULTS))})),
@@ -295,7 +315,8 @@ def apply(m: Mutation, root: Path) -> str:
         p.unlink()
     elif m.kind == "rename-file":
         p.rename(p.with_name(p.name + ".bak"))
-    elif m.kind in ("delete-key", "rename-key", "rename-group", "wrong-dtype", "wrong-shape", "nonfinite", "bad-step0"):
+    elif m.kind in ("delete-key", "rename-key", "rename-group", "wrong-dtype", "wrong-shape", "nonfinite", "bad-step0",
+                    "bad-step-neg", "h5-external"):
         _strip_sha(p.parent, p.name)
         return _h5_edit(p, rng, m.kind)
     elif m.kind == "meta-missing":
@@ -308,6 +329,16 @@ def apply(m: Mutation, root: Path) -> str:
         meta[k] = v
         p.write_text(json.dumps(meta))
         return f"{k}={v!r}"
+    elif m.kind == "meta-value":
+        k, v = META_VALUE_FAULTS[m.params["fault"]]
+        meta = json.loads(p.read_text())
+        meta[k] = meta["demonstrator_score"] if v == "=demo" else v
+        p.write_text(json.dumps(meta))
+        return f"{k}={v!r}"
+    elif m.kind == "files-lacks":  # the files map no longer lists a history that is on disk
+        meta = json.loads(p.read_text())
+        meta["files"].pop(sorted(meta["files"])[0])
+        p.write_text(json.dumps(meta))
     elif m.kind == "group-dims":  # an LQR task (2 obs, 1 action) claims a point-goal group (2 obs, 2 actions)
         meta = json.loads(p.read_text())
         other = next(q for q in root.rglob("*.json") if q.stem == q.parent.name and "point-goal" in str(q))

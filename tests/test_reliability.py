@@ -63,4 +63,4 @@ def test_thirty_corrupted_files_each_fail_with_one_clean_line(tmp_path):
     s = fuzz_files.run_fuzz(30, seed=0, out=tmp_path / "fuzz", timeout=120, progress=False)
     assert s["mutations"] == 30 and s["checks"] >= 45
     assert s["escaped"] == 0, s["escapes"]
-    assert len(s["per_kind"]) >= 25  # the first pass goes through every kind once
+    assert len(s["per_kind"]) >= 30  # the first pass goes through every kind once

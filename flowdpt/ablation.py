@@ -104,9 +104,9 @@ def train_arm(out: Path, name: str, cfg, steps: int, what: str, progress: bool, 
 
 
 def _eval_jobs(tasks: Sequence[str], context_len: int, episodes: int, seeds: int):
-    from .evaluation.jobs import EvalJob
-    jobs = [EvalJob(t, "offline", episodes, seeds, context_len, "demonstrator", label="own") for t in tasks]
-    return jobs + [EvalJob(t, "offline", episodes, seeds, 0, label="empty") for t in tasks]
+    from .evaluation.conditions import condition_jobs
+    return condition_jobs(tasks, ("own", "empty"), prompt_size=context_len, episodes=episodes, seeds=seeds,
+                          prompt_source="demonstrator")
 
 
 def _summary(records: list[dict], seed: int) -> dict[str, Any]:

@@ -68,11 +68,10 @@ def arm_config(arm: str, out: Path, *, family: str, data: Path, config: str | No
 
 
 def _jobs(tasks: Sequence[str], context_len: int, budget: dict[str, Any]):
-    from .evaluation.jobs import EvalJob
-    e, s = budget["eval_episodes"], budget["eval_seeds"]
-    return ([EvalJob(t, "online", e, s, label="online") for t in tasks]
-            + [EvalJob(t, "offline", budget["offline_episodes"], s, context_len, "demonstrator", label="own")
-               for t in tasks])
+    from .evaluation.conditions import condition_jobs
+    return condition_jobs(tasks, ("online", "own"), prompt_size=context_len, episodes=budget["offline_episodes"],
+                          seeds=budget["eval_seeds"], online_episodes=budget["eval_episodes"],
+                          prompt_source="demonstrator")
 
 
 def _summary(records: list[dict], seed: int) -> dict[str, Any]:

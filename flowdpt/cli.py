@@ -146,6 +146,7 @@ def _add_model_commands(sub) -> None:
     t.add_argument("--seed", type=int)
     t.add_argument("--obs-norm", choices=["task", "group", "none"])
     t.add_argument("--resume", action="store_true", help="continue from the run directory's latest checkpoint")
+    t.add_argument("--fresh", action="store_true", help="replace the run already in --out instead of refusing")
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(fn=cmd_train)
 
@@ -157,7 +158,8 @@ def _add_model_commands(sub) -> None:
     e.add_argument("--episodes", type=int, default=10)
     e.add_argument("--seeds", type=int, default=5)
     e.add_argument("--prompt-size", type=int, action="append", help="offline prompt size (repeatable)")
-    e.add_argument("--prompt-source", choices=["dataset", "demonstrator"], default="demonstrator")
+    e.add_argument("--prompt-source", choices=["dataset", "demonstrator"], default="demonstrator",
+                   help="demonstrator: its rollouts; dataset: the end of the task's history in --data")
     e.add_argument("--data", help="dataset directory for --prompt-source dataset")
     e.add_argument("--out", default=None, help="output directory (default: <checkpoint>/eval-<mode>)")
     e.add_argument("--device", default="auto")
@@ -196,7 +198,8 @@ def _add_model_commands(sub) -> None:
     an.add_argument("--belief-tasks", help="tasks of the belief analysis (default: the first two of --tasks)")
     an.add_argument("--episodes", type=int, help="episodes per seed (default: 10 online, 2 offline)")
     an.add_argument("--seeds", type=int, default=3)
-    an.add_argument("--prompt-source", choices=["dataset", "demonstrator"], default="demonstrator")
+    an.add_argument("--prompt-source", choices=["dataset", "demonstrator"], default="demonstrator",
+                    help="demonstrator: its rollouts; dataset: the end of the task's history in --data")
     an.add_argument("--data", help="dataset directory for --prompt-source dataset")
     an.add_argument("--workers", type=int, default=1)
     an.add_argument("--seed", type=int, default=0)
@@ -350,7 +353,7 @@ def cmd_train(a) -> int:
             setattr(cfg, k, v)
     if a.lr is not None:
         cfg.optim.lr = a.lr
-    path = train(cfg, resume=a.resume, progress=not a.no_progress)
+    path = train(cfg, resume=a.resume, progress=not a.no_progress, fresh=a.fresh)
     if path:
         print(f"checkpoint: {path}")
     return 0
@@ -359,7 +362,7 @@ def cmd_train(a) -> int:
 def cmd_eval(a) -> int:
     from pathlib import Path
     from .evaluation.evaluate import select_checkpoint_tasks, write_results
-    from .evaluation.jobs import EvalJob, load_records, run_jobs
+    from .evaluation.jobs import load_records, run_jobs
     from .training.checkpoint import read_checkpoint_info
     if a.checkpoint == "merge" and not Path("merge").exists():
         return cmd_eval_merge(a)
@@ -371,26 +374,24 @@ def cmd_eval(a) -> int:
             w = layout_warning(t, metadata[t])
             if w:
                 print(f"warning: {w}", file=sys.stderr)
+    from .evaluation.conditions import condition_jobs
+    if a.mode == "offline" and a.prompt_source == "dataset" and not a.data:
+        raise FlowDPTError("--prompt-source dataset needs --data DIR (the dataset holding the tasks' histories)")
     if a.mode == "offline":
         sizes = a.prompt_size or [int(config["model"]["context_len"])]
-        jobs = [EvalJob(t, "offline", a.episodes, a.seeds, int(k), a.prompt_source, label="own")
-                for t in tasks for k in sizes]
-        if a.other_prompt:  # the context gain: the same tasks with another task's prompt
-            from .evaluation.jobs import other_task
-            from .tasks import get_task
-            pool = [get_task(n) for n in metadata]
-            for t in tasks:
-                o = other_task(get_task(t), pool)
-                jobs += [EvalJob(t, "offline", a.episodes, a.seeds, int(k), a.prompt_source, o.name, "other")
-                         for k in sizes] if o is not None else []
+        pool = [n for n in metadata]  # another task's prompt: one of the checkpoint's tasks of the group
+        conds = ("own",) + (("other",) if a.other_prompt else ())
+        jobs = [j for k in sizes for j in condition_jobs(tasks, conds, prompt_size=int(k), episodes=a.episodes,
+                                                         seeds=a.seeds, prompt_source=a.prompt_source, pool=pool)]
         if a.empty_context:  # the context-free baseline: the query alone
-            jobs += [EvalJob(t, "offline", a.episodes, a.seeds, 0, label="empty") for t in tasks]
+            jobs += condition_jobs(tasks, ("empty",), prompt_size=0, episodes=a.episodes, seeds=a.seeds)
     else:
-        jobs = [EvalJob(t, "online", a.episodes, a.seeds, label="online") for t in tasks]
+        jobs = condition_jobs(tasks, ("online",), prompt_size=0, episodes=a.episodes, seeds=a.seeds)
     # the retrieval baseline's results never share a directory with the model's (the job keys are the same)
     suffix = "-retrieval" if a.policy == "retrieval" else f"-mix{a.retrieval_lambda:g}" if a.retrieval_lambda else ""
     suffix += f"-{a.prompt_select}" if a.prompt_select != "auto" and a.policy == "model" else ""
-    out = Path(a.out) if a.out else ck / f"eval-{a.mode}{suffix}"
+    # beside the checkpoint, not in it: a checkpoint folder is replaced whole when it is saved again
+    out = Path(a.out) if a.out else ck.parent / f"eval-{ck.name}-{a.mode}{suffix}"
     done = run_jobs(ck, jobs, out, workers=a.workers, data=a.data, device=a.device, seed0=a.seed,
                     plugins=tuple(a.plugin or ()), steps=a.steps, batch_tasks=a.batch_tasks, shard=a.shard,
                     policy=a.policy, retrieval_lambda=a.retrieval_lambda, prompt_select=a.prompt_select)

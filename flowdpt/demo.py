@@ -17,10 +17,13 @@ import numpy as np
 
 from .collection import CollectConfig, collect
 from .console import print_table
-from .evaluation.evaluate import evaluate, summarize
+from .evaluation.conditions import condition_jobs
+from .evaluation.evaluate import summarize
+from .evaluation.jobs import load_records, run_jobs
 from .evaluation.scores import aggregate, group_records, iqm_ci, iqm_episode_range, run_matrix, task_means
 from .tasks import select_tasks
 from .training import TrainConfig, train
+from .training.checkpoint import read_checkpoint_info
 
 FAMILIES = ("point-goal", "linear-lqr")
 THRESHOLDS = {"online_late": 0.8, "online_gain": 0.2, "offline": 0.7, "wrong_prompt_drop": 0.5,
@@ -43,15 +46,8 @@ def demo_config(out: Path, quick: bool, steps: int | None, seed: int,
     return collect_cfg, train_cfg
 
 
-def _wrong_task(name: str, held_out: list[str]) -> str:
-    """The held-out task furthest from ``name`` in its family's list: the opposite goal, another system."""
-    i = held_out.index(name)
-    return held_out[(i + len(held_out) // 2) % len(held_out)]
-
-
 def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | None = None, seed: int = 0,
              layout: str = "paper") -> int:
-    from .inference import Agent
     out = Path(out)
     t_start = time.perf_counter()
     timings = {}
@@ -76,19 +72,20 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | No
 
     print("[3/3] evaluating on held-out tasks")
     t = time.perf_counter()
-    agent = Agent.load(ckpt, device="cpu", seed=seed)
     held = {f: [x.name for x in select_tasks(f"{f}/*", split="test")] for f in FAMILIES}
     tasks = [name for f in FAMILIES for name in held[f]]
     # Online gets 4x the seeds: its episodes 8-10 check sat inside its own CI at 5 seeds (0.79 [0.75, 0.84] on one
     # machine, 0.83 on another, same commit); 20 seeds cost about 100 s more.
     seeds, online_seeds, episodes = (2, 2, 4) if quick else (5, 20, 10)
-    L = agent.context_len
-    online = evaluate(agent, tasks, "online", episodes, online_seeds, progress=False)
-    offline = evaluate(agent, tasks, "offline", 3, seeds, [L], prompt_source="demonstrator", progress=False)
-    wrong_map = {n: _wrong_task(n, held[f]) for f in FAMILIES for n in held[f]}
-    wrong = evaluate(agent, tasks, "offline", 3, seeds, [L],
-                     prompt_source="demonstrator", prompt_task=wrong_map, progress=False)
-    empty = evaluate(agent, tasks, "offline", 3, seeds, [0], progress=False)
+    L = int(read_checkpoint_info(ckpt)[0]["model"]["context_len"])
+    # another task's prompt: another held-out task of the family (the opposite goal, another system)
+    jobs = condition_jobs(tasks, ("online", "own", "other"), prompt_size=L, episodes=3, seeds=seeds,
+                          online_episodes=episodes, online_seeds=online_seeds, prompt_source="demonstrator")
+    jobs += condition_jobs(tasks, ("empty",), prompt_size=0, episodes=3, seeds=seeds)
+    run_jobs(ckpt, jobs, out / "eval", device="cpu", seed0=seed, progress=False)
+    records = load_records(out / "eval", jobs)
+    online, offline, wrong, empty = ([r for r in records if r["condition"] == c]
+                                     for c in ("online", "own", "other", "empty"))
     timings["eval_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t_start
 

@@ -1,4 +1,4 @@
-"""The AD baseline (model/ad.py, data/windows.py, inference/ad.py): ALiBi, causal masking, episode-start
+"""The AD baseline (model/ad.py, data/windows.py, the agent's ADState): ALiBi, causal masking, episode-start
 padding, cached == recomputed actions (online, after the window slides, after a prompt), the sampler's
 chronological windows of behaviour actions, training through the Trainer and acting through the Agent."""
 from __future__ import annotations

@@ -68,7 +68,7 @@ def test_eval_online_writes_results_and_plot(run_cli, tiny_run):
     meta = json.loads((tiny_run.ckpt / "metadata.json").read_text())
     p = run_cli(["eval", tiny_run.ckpt, "--tasks", "test", "--mode", "online", "--episodes", 2, "--seeds", 2,
                  "--device", "cpu"], check=0)
-    out = tiny_run.ckpt / "eval-online"  # the default output directory
+    out = tiny_run.ckpt.parent / f"eval-{tiny_run.ckpt.name}-online"  # the default: beside the checkpoint
     res = json.loads((out / "results.json").read_text())
     _check_records(res, meta, "online")
     assert sorted({r["episode"] for r in res["records"]}) == [1, 2]
@@ -90,8 +90,9 @@ def test_eval_retrieval_policies_have_their_own_directories(run_cli, tiny_run):
     long = [x if x != 8 else 48 for x in common]  # a prompt longer than the context (32)
     run_cli(long + ["--retrieval-lambda", 10, "--prompt-select", "nearest"], check=0)
     meta = json.loads((tiny_run.ckpt / "metadata.json").read_text())
-    for d in ("eval-offline-retrieval", "eval-offline-mix10", "eval-offline-mix10-nearest"):
-        _check_records(json.loads((tiny_run.ckpt / d / "results.json").read_text()), meta, "offline")
+    for d in ("offline-retrieval", "offline-mix10", "offline-mix10-nearest"):
+        res = tiny_run.ckpt.parent / f"eval-{tiny_run.ckpt.name}-{d}" / "results.json"
+        _check_records(json.loads(res.read_text()), meta, "offline")
     p = run_cli(common + ["--policy", "retrieval", "--empty-context"])
     assert p.returncode != 0 and "retrieval policy acts from a prompt" in p.stderr
     p = run_cli(common + ["--policy", "retrieval", "--retrieval-lambda", 3])

@@ -164,7 +164,8 @@ def test_agent_with_the_cached_layout_equals_recomputing(collected, tmp_path):
     cfg = tiny_train_config(collected.root, tmp_path / "run", model={"layout": "cached", "cached_queries": 6},
                             steps=4)
     agent = Agent.load(train(cfg, progress=False), device="cpu")
-    assert agent.cached and agent.model.cfg.layout == "cached"
+    from flowdpt.model.cached import CachedState
+    assert agent.model.cfg.layout == "cached"
     task = "linear-lqr/sys-002"
     o = agent.metadata[task]["observation_shape"]["proprio"][0]
     rng = np.random.default_rng(0)
@@ -172,6 +173,7 @@ def test_agent_with_the_cached_layout_equals_recomputing(collected, tmp_path):
               "rewards": rng.normal(size=5)}
     for p in (None, prompt):
         agent.reset(task, prompt=p, num_envs=2, seeds=[1, 2])
+        assert isinstance(agent.state, CachedState)  # the kept keys and values act, not a recompute
         for step in range(2 * agent.context_len + 16):  # the FIFO wraps twice and a half
             obs = rng.normal(size=(2, o)).astype(np.float32)
             ctx = [agent.context(i) for i in range(2)]

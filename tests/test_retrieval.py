@@ -33,7 +33,7 @@ def test_it_plays_the_nearest_context_action(tiny_run):
 def test_evaluation_with_the_retrieval_policy(tiny_run, tmp_path):
     """``run_jobs(policy="retrieval")`` scores exactly what the retrieval agent does alone with the same prompt,
     own and other prompts alike; jobs it cannot run (an empty context) and unknown policies are errors."""
-    from flowdpt.evaluation.evaluate import make_prompt
+    from flowdpt.evaluation.prompts import make_prompt
     from flowdpt.evaluation.rollout import run_episodes
     tasks = [get_task(n) for n in ("linear-lqr/sys-000", "linear-lqr/sys-002")]
     jobs = [EvalJob(t.name, "offline", 2, 3, 32, "dataset", label="own") for t in tasks]

@@ -7,6 +7,10 @@ from the whole job list in key order, so they are the same on every run, shard a
 depend on its fields and the job list only, never on which worker ran it, in which order, or what was done
 before a kill. A killed evaluation loses only the batches that were running; rerunning the same command skips
 every batch whose jobs all have a file, and ``load_records`` builds the same results from the same files.
+
+A result file also holds its identity (``run_identity``): the checkpoint's bytes and every run-level setting
+that changes the numbers. A file of another identity is stale: it is rerun, never reused, so evaluating a
+second checkpoint (or seed, or action mix) into the same folder reports its own results.
 """
 from __future__ import annotations
 
@@ -16,14 +20,13 @@ import re
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..data.format import write_json_atomic
+from ..data.format import file_sha256, write_json_atomic
 from ..errors import FlowDPTError
-from ..tasks import Task
 
 
 @dataclass(frozen=True)
@@ -38,7 +41,7 @@ class EvalJob:
     episodes: int
     seeds: int
     prompt_size: int = 0            # offline only; 0: the context stays empty (context-free)
-    prompt_source: str = "dataset"  # dataset (the history's last, demonstrator, transitions) | demonstrator
+    prompt_source: str = "demonstrator"  # demonstrator (its rollouts) | dataset (the history's last transitions)
     prompt_task: str = ""           # "" : the task itself
     label: str = ""                 # a name for the condition, e.g. "own" / "other" / "empty"
     retrieval_lambda: float | None = None  # the nearest prompt state's action mixed in (REGENT); None: the run's
@@ -67,15 +70,28 @@ class EvalJob:
         return re.sub(r"[^A-Za-z0-9._=-]+", "_", "__".join(parts))
 
 
-def other_task(task: Task, pool: Sequence[Task]) -> Task | None:
-    """Another task of the same group for the wrong-prompt control: the one half-way round the group's sorted
-    list, so that it is as unlike this one as the group's naming allows (neighbours are often similar)."""
-    same = sorted((t for t in pool if t.group == task.group and t.obs_dim == task.obs_dim
-                   and t.action_dim == task.action_dim), key=lambda t: t.name)
-    if len(same) < 2:
-        return None
-    names = [t.name for t in same]
-    return same[(names.index(task.name) + len(same) // 2) % len(same)]
+def run_identity(checkpoint: str | Path, *, seed0: int, steps: int | None, policy: str, retrieval_lambda: float,
+                 prompt_select: str, device: str, batch_tasks: int, data: str | None) -> dict[str, Any]:
+    """What, besides a job's own fields, decides its records: the checkpoint's weights, config and metadata (one
+    SHA-256 over the three files) and the run's settings. ``device`` "auto" counts as the device it picks."""
+    import hashlib
+
+    import torch
+    from ..training.checkpoint import CONFIG_FILE, META_FILE, MODEL_FILE, resolve_checkpoint
+    ck = resolve_checkpoint(checkpoint)
+    h = hashlib.sha256()
+    for name in (MODEL_FILE, CONFIG_FILE, META_FILE):
+        h.update(name.encode() + b"\0" + file_sha256(ck / name).encode())
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    return {"checkpoint": h.hexdigest(), "seed": int(seed0), "steps": steps, "policy": policy,
+            "retrieval_lambda": float(retrieval_lambda), "prompt_select": prompt_select,
+            "device": torch.device(device).type, "batch_tasks": int(batch_tasks),
+            "data": str(Path(data).resolve()) if data else None}
+
+
+def _differs(a: Mapping[str, Any], b: Mapping[str, Any]) -> list[str]:
+    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
 
 
 def job_path(out_dir: str | Path, job: EvalJob) -> Path:
@@ -106,7 +122,7 @@ def run_batch_jobs(agent, jobs: Sequence[EvalJob], data: str | None, seed0: int 
     """The per-episode records of each job of one batch (see ``batch_jobs``), in order. A batch whose jobs
     carry a ``retrieval_lambda`` acts with it, and the agent's own is restored after."""
     from ..tasks import get_task
-    from .evaluate import anchors, make_prompt
+    from .prompts import anchors, make_prompt
     from .rollout import records_from_returns, run_batch
     j0 = jobs[0]
     tasks = [get_task(j.task) for j in jobs]
@@ -162,10 +178,11 @@ def _init_worker(checkpoint: str, device: str, seed: int, plugins: tuple[str, ..
                                                                       **(acting or {}))
 
 
-def _work(batch: list[EvalJob], out_dir: str, data: str | None, seed0: int, plugins: tuple[str, ...]) -> str:
+def _work(batch: list[EvalJob], out_dir: str, data: str | None, seed0: int, plugins: tuple[str, ...],
+          identity: dict[str, Any]) -> str:
     for job, recs in zip(batch, run_batch_jobs(_AGENT, batch, data, seed0, plugins)):
-        if not _valid(job_path(out_dir, job)):  # a batch cut off between two writes keeps what it wrote
-            write_json_atomic(job_path(out_dir, job), {"job": asdict(job), "records": recs})
+        if not _valid(job_path(out_dir, job), identity):  # a batch cut off between two writes keeps what it wrote
+            write_json_atomic(job_path(out_dir, job), {"job": asdict(job), "identity": identity, "records": recs})
     return batch[0].key
 
 
@@ -211,41 +228,50 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
         raise FlowDPTError("evaluation jobs must be distinct; got duplicates: "
                            f"{sorted({k for k in keys if keys.count(k) > 1})[:3]}")
     mine = take_shard(batch_jobs(jobs, batch_tasks), shard, key=lambda b: b[0].key)
+    data = str(data) if data else None
+    identity = run_identity(checkpoint, seed0=seed0, steps=steps, policy=policy, retrieval_lambda=retrieval_lambda,
+                            prompt_select=prompt_select, device=device, batch_tasks=batch_tasks, data=data)
+    stale = [job_path(out_dir, j) for b in mine for j in b
+             if _valid(job_path(out_dir, j)) and not _valid(job_path(out_dir, j), identity)]
+    if stale:
+        other = _read_identity(stale[0])
+        print(f"eval: {len(stale)} result(s) in {out_dir} were made with another "
+              f"{', '.join(_differs(other, identity))}; they are rerun", flush=True)
     # counted per result file: a batch killed between two of its writes reruns whole (its jobs share one
-    # batched rollout), but only its jobs without a file count as run
-    need = {j.key for b in mine for j in b if not _valid(job_path(out_dir, j))}
+    # batched rollout), but only its jobs without a file of this identity count as run
+    need = {j.key for b in mine for j in b if not _valid(job_path(out_dir, j), identity)}
     todo = [b for b in mine if any(j.key in need for j in b)]
     todo.sort(key=_cost, reverse=True)  # longest first, so the last batch to finish is a short one
-    data = str(data) if data else None
     n_todo = len(need)
     bar = tqdm(total=n_todo, desc="eval", unit="job", disable=not progress)
     if workers <= 1 or len(todo) <= 1:
         _init_worker(str(checkpoint), device, seed0, plugins, threads=0, steps=steps, policy=policy, acting=acting)
         for b in todo:
-            _work(b, str(out_dir), data, seed0, plugins)
+            _work(b, str(out_dir), data, seed0, plugins, identity)
             bar.update(sum(j.key in need for j in b))
     else:
         failed = _run_pool(todo, str(checkpoint), str(out_dir), data, device, seed0, plugins, workers, bar, steps,
-                           need=need, policy=policy, acting=acting)
+                           need=need, policy=policy, acting=acting, identity=identity)
         if failed:
             bar.close()
             lines = "; ".join(f"{k}: {e}" for k, e in sorted(failed.items())[:3])
             raise FlowDPTError(f"{len(failed)} of {n_todo} evaluation job(s) failed ({lines}{'; ...' if len(failed) > 3 else ''}); "
                                f"the other jobs' results are kept, rerun the same command to retry the failed ones")
     bar.close()
-    return {"done": n_todo, "skipped": sum(len(b) for b in mine) - n_todo, "batches": len(todo)}
+    return {"done": n_todo, "skipped": sum(len(b) for b in mine) - n_todo, "batches": len(todo),
+            "identity": identity}
 
 
 def _run_pool(todo: list[list[EvalJob]], checkpoint: str, out_dir: str, data: str | None, device: str, seed0: int,
               plugins: tuple[str, ...], workers: int, bar, steps: int | None = None,
               restarts: int = 3, *, need: set[str], policy: str = "model",
-              acting: dict | None = None) -> dict[str, str]:
+              acting: dict | None = None, identity: dict[str, Any]) -> dict[str, str]:
     """Run the batches in spawned workers; returns {job key: error} for the jobs that failed. A batch that
     raises is reported and the others go on. A worker that dies (a simulator's segfault) breaks the pool: a
     new pool takes the batches that have a job without a result, up to ``restarts`` times."""
     from concurrent.futures.process import BrokenProcessPool
     failed: dict[str, str] = {}
-    done = lambda b: all(_valid(job_path(out_dir, j)) for j in b)  # noqa: E731
+    done = lambda b: all(_valid(job_path(out_dir, j), identity) for j in b)  # noqa: E731
     # spawn, never fork: the parent may have run torch (training) and OpenMP does not survive a fork
     ctx = mp.get_context("spawn")
     for attempt in range(restarts + 1):
@@ -255,7 +281,7 @@ def _run_pool(todo: list[list[EvalJob]], checkpoint: str, out_dir: str, data: st
         broken = False
         with ProcessPoolExecutor(min(workers, len(left)), mp_context=ctx, initializer=_init_worker,
                                  initargs=(checkpoint, device, seed0, plugins, 1, steps, policy, acting)) as pool:
-            futs = {pool.submit(_work, b, out_dir, data, seed0, plugins): b for b in left}
+            futs = {pool.submit(_work, b, out_dir, data, seed0, plugins, identity): b for b in left}
             for fut in as_completed(futs):
                 batch = futs[fut]
                 try:
@@ -277,28 +303,44 @@ def _run_pool(todo: list[list[EvalJob]], checkpoint: str, out_dir: str, data: st
               flush=True)
     for b in todo:
         for j in b:
-            if j.key not in failed and not _valid(job_path(out_dir, j)):
+            if j.key not in failed and not _valid(job_path(out_dir, j), identity):
                 failed[j.key] = "its worker process died (see the log above)"
     return failed
 
 
-def _valid(path: Path) -> bool:
-    if not path.exists():
-        return False
+def _read(path: Path) -> dict | None:
+    """A result file's content, or None where it is missing, torn or not a result (the job runs again)."""
+    if not path.is_file():
+        return None
     try:
-        return "records" in json.loads(path.read_text())
+        d = json.loads(path.read_text())
     except (OSError, ValueError):
-        return False  # a torn or corrupted file: the job runs again
+        return None
+    return d if isinstance(d, dict) and isinstance(d.get("records"), list) else None
 
 
-def load_records(out_dirs: str | Path | Iterable[str | Path], jobs: Sequence[EvalJob] | None = None) -> list[dict]:
+def _read_identity(path: Path) -> dict[str, Any]:
+    d = _read(path)
+    return (d or {}).get("identity") or {}
+
+
+def _valid(path: Path, identity: Mapping[str, Any] | None = None) -> bool:
+    """Whether ``path`` holds a whole result, and, given an ``identity``, one made with it."""
+    d = _read(path)
+    return d is not None and (identity is None or d.get("identity") == dict(identity))
+
+
+def load_records(out_dirs: str | Path | Iterable[str | Path], jobs: Sequence[EvalJob] | None = None,
+                 identity: Mapping[str, Any] | None = None) -> list[dict]:
     """Records of finished jobs, in job-key order (deterministic). With ``jobs``, every one must be present:
-    a missing job is an error naming it. Several directories merge the shards of a split evaluation."""
+    a missing job is an error naming it. Several directories merge the shards of a split evaluation. Records
+    of two identities (checkpoints or settings, ``run_identity``) are never merged: with ``identity`` only
+    its files count, without it the files read must share one."""
     dirs = [Path(out_dirs)] if isinstance(out_dirs, (str, Path)) else [Path(d) for d in out_dirs]
     files: dict[str, Path] = {}
     for d in dirs:
         for p in sorted((d / "jobs").glob("*.json")):
-            if _valid(p):
+            if _valid(p, identity):
                 files.setdefault(p.stem, p)
     if jobs is not None:
         missing = [j.key for j in jobs if j.key not in files]
@@ -307,7 +349,16 @@ def load_records(out_dirs: str | Path | Iterable[str | Path], jobs: Sequence[Eva
                                f"e.g. {missing[0]}; rerun the evaluation (it resumes) or merge the other shards")
         files = {j.key: files[j.key] for j in jobs}
     out: list[dict] = []
+    first: tuple[Path, dict] | None = None
     for k in sorted(files):
-        out += json.loads(files[k].read_text())["records"]
+        d = _read(files[k]) or {"records": []}
+        ident = d.get("identity") or {}
+        if first is None:
+            first = (files[k], ident)
+        elif ident != first[1]:
+            raise FlowDPTError(f"{files[k]} and {first[0]} were made with another "
+                               f"{', '.join(_differs(ident, first[1]))}: results of two evaluations are never "
+                               f"merged; evaluate into separate folders (or rerun, which redoes the stale ones)")
+        out += d["records"]
     return out
 

@@ -1,7 +1,8 @@
 """``Agent``: a trained FlowDPT acting in environments, online (context grows FIFO from empty) or offline
 (a fixed prompt). Every transition is recorded whole: the reward of an episode's last step reaches the
-context too, unlike the reference, which drops it at the reset. An AD checkpoint (``layout: ad``) acts
-through the same calls, its stream kept by ``inference/ad.py``.
+context too, unlike the reference, which drops it at the reset. What a layout keeps between actions (the
+cached layout's keys and values, AD's stream) is its inference state (``model.new_state``); the agent keeps
+the prompt pool and the FIFO context and calls that state's ``prompt``, ``act`` and ``observe``.
 """
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import numpy as np
 import torch
 
 from ..errors import FlowDPTError, UnknownTaskError
+from ..model.flowdpt import ContextState
 from ..training.checkpoint import META_FILE, check_metadata, load_checkpoint
 
 
@@ -88,16 +90,10 @@ class Agent:
         self.seed = seed
         self.task: str | None = None
         self.actions_taken = 0  # rows decoded over the agent's life (for throughput figures)
-        layout = getattr(model.cfg, "layout", "paper") if model is not None else "none"
-        # layout "cached": the context's keys and values are kept between actions (model/cached.py)
-        self.cached = layout == "cached"
-        self._cache = None
-        # layout "ad": one chronological stream per env, its keys and values kept (inference/ad.py)
-        self.ad = layout == "ad"
-        self._stream = None
-        if self.ad and prompt_select == "nearest":
-            raise ValueError("an AD checkpoint reads its prompt as a chronological stream: prompt_select must "
-                             f"be 'last' or 'auto', got {prompt_select!r}")
+        self.state = None  # the layout's inference state, made at each reset
+        if model is not None and not model.reads_nearest_prompt and prompt_select == "nearest":
+            raise ValueError(f"a {model.layout!r} checkpoint reads its prompt as a chronological stream: "
+                             f"prompt_select must be 'last' or 'auto', got {prompt_select!r}")
         if model is not None:
             model.eval()
         self.autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if device.type == "cuda" \
@@ -115,7 +111,8 @@ class Agent:
     def selects_nearest(self, group: str) -> bool:
         """Whether the model reads the nearest prompt transitions for a task of ``group`` (``prompt_select``)."""
         if self.prompt_select == "auto":
-            return not self.ad and group in nearest_groups(self.config, self.metadata)
+            return (self.model is None or self.model.reads_nearest_prompt) \
+                and group in nearest_groups(self.config, self.metadata)
         return self.prompt_select == "nearest"
 
     @property
@@ -159,8 +156,8 @@ class Agent:
         ``count`` transitions of the task's history there (offline: the context never changes).
 
         An AD agent (``layout: ad``) encodes the prompt once as the start of its stream and then appends its
-        own transitions after it (see ``inference/ad.py``); a prompt mapping may carry ``step_nums`` (0 at an
-        episode's first step) for its episode starts.
+        own transitions after it (``ADState`` in model/ad.py); a prompt mapping may carry ``step_nums`` (0 at
+        an episode's first step) for its episode starts.
 
         ``task_name`` may be a list of tasks of one group: then ``num_envs`` contexts per task run through one
         forward per step (rows task-major: task k's env j is row k * num_envs + j), ``prompt`` is None or one
@@ -209,7 +206,7 @@ class Agent:
         self.pool_act = np.zeros((E, P, self.act_dim), np.float32)
         self.pool_rew = np.zeros((E, P), np.float32)
         self.pool_len = np.zeros(E, np.int64)
-        ctx_start = np.zeros((E, P), bool)  # episode starts of the prompts (layout ad)
+        ctx_start = np.zeros((E, P), bool)  # episode starts of the prompts (what a stream reads)
         for k, p in enumerate(ps):
             if p is None:
                 continue
@@ -230,21 +227,14 @@ class Agent:
         else:  # the context is the pool: the same arrays, and online they grow FIFO
             self.ctx_obs, self.ctx_act, self.ctx_rew, self.ctx_len = \
                 self.pool_obs, self.pool_act, self.pool_rew, self.pool_len
-        if self.cached and not self.retrieving:
-            with torch.no_grad(), self.autocast():
-                dtype = torch.bfloat16 if self.device.type == "cuda" else torch.float32
-                self._cache = self.model.new_cache(E, self.device, dtype)
-                for n in sorted(set(self.ctx_len.tolist()) - {0}):  # the prompts, encoded once
-                    self._append(np.flatnonzero(self.ctx_len == n), slice(0, n))
-        if self.ad:
-            from .ad import ADStream
-            with torch.no_grad(), self.autocast():
-                dtype = torch.bfloat16 if self.device.type == "cuda" else torch.float32
-                self._stream = ADStream(self.model, self.group, E, self.act_dim, self.device, dtype)
-                for n in sorted(set(self.ctx_len.tolist()) - {0}):  # the prompts, encoded once as a prefix
-                    rows = np.flatnonzero(self.ctx_len == n)
-                    self._stream.prompt(rows, self.ctx_obs[rows, :n], self.ctx_act[rows, :n], self.ctx_rew[rows, :n],
-                                        ctx_start[rows, :n])
+        with torch.no_grad(), self.autocast():
+            # no model (the retrieval policy): a state that keeps nothing, the context read as it is
+            self.state = ContextState(None, self.group, self.device) if self.model is None else \
+                self.model.new_state(self.group, E, self.act_dim, self.device, recompute=self.retrieving)
+            for n in sorted(set(self.ctx_len.tolist()) - {0}):  # the prompts, written once
+                rows = np.flatnonzero(self.ctx_len == n)
+                self.state.prompt(rows, self.ctx_obs[rows, :n], self.ctx_act[rows, :n], self.ctx_rew[rows, :n],
+                                  ctx_start[rows, :n])
         seeds = list(seeds) if seeds is not None else [self.seed * 100_003 + i for i in range(E)]
         if len(seeds) != E:
             raise ValueError(f"seeds has {len(seeds)} entries for {E} env(s)")
@@ -271,17 +261,6 @@ class Agent:
             if not np.all(np.isfinite(v)):
                 raise ValueError(f"prompt for {self.task!r}: {k} holds NaN or inf")
         return p
-
-    def _t(self, a: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(np.ascontiguousarray(a)).to(self.device)
-
-    def _append(self, rows: np.ndarray, cols) -> None:
-        """Encode the context transitions ``cols`` (a slice, or one column per row) of ``rows`` into the
-        cache (layout cached)."""
-        obs, act, rew = self.ctx_obs[rows, cols], self.ctx_act[rows, cols], self.ctx_rew[rows, cols]
-        if obs.ndim == 2:  # one transition per row
-            obs, act, rew = obs[:, None], act[:, None], rew[:, None]
-        self.model.append(self._cache, self.group, self._t(rows), self._t(obs), self._t(act), self._t(rew))
 
     def _norm(self, obs: np.ndarray) -> np.ndarray:
         return ((obs - self.obs_mean) / self.obs_std).astype(np.float32)
@@ -337,24 +316,14 @@ class Agent:
             if self.retrieving or len(mix) else None
         if self.retrieving:
             self._retrieve(rows, sq)
-        n = int(self.ctx_len[rows].max())
-        t = self._t
         if noise is None:
             noise = torch.stack([torch.randn(self.act_dim, generator=self.generators[i]) for i in rows])
         else:
             noise = torch.as_tensor(np.asarray(noise, np.float32).reshape(self.num_envs, self.act_dim)[rows])
         noise = noise.to(self.device)
         with torch.no_grad(), self.autocast():
-            if self.ad:  # one token per block over the stream's kept keys and values
-                a = self._stream.act(rows, qn[rows], noise, self.steps)
-            elif self.cached and not self.retrieving:  # one query token per block over the kept keys and values
-                every = len(rows) == self.num_envs
-                a = self.model.act_cached(self.group, self._cache, None if every else t(rows), t(qn[rows]),
-                                          noise=noise, steps=self.steps)
-            else:
-                a = self.model.act(self.group, t(qn[rows]), t(self.ctx_obs[rows, :n]),
-                                   t(self.ctx_act[rows, :n]), t(self.ctx_rew[rows, :n]),
-                                   ctx_len=t(self.ctx_len[rows]), noise=noise, steps=self.steps)
+            a = self.state.act(rows, qn[rows], (self.ctx_obs, self.ctx_act, self.ctx_rew, self.ctx_len), noise,
+                               self.steps)
         out = a.float().cpu().numpy()
         if len(mix):
             r = rows[mix]
@@ -365,9 +334,9 @@ class Agent:
 
     def observe(self, rewards, dones=None) -> None:
         """Record the transition (observation, action, reward) of the last ``act`` for each active env.
-        ``dones`` is accepted for the gym loop's convenience: in-context RL keeps the context across
-        episodes, so an episode end changes nothing here, except for an AD agent, whose next token is padded
-        after an episode end (None: no episode ended). An AD agent appends offline too (``reset``)."""
+        In-context RL keeps the context across episodes, so an episode end changes nothing here, except for
+        an AD agent, whose next token is padded after an episode end (``dones``; None: no episode ended). An
+        AD agent appends offline too (``reset``)."""
         if self._pending is None:
             raise FlowDPTError("agent.observe must follow agent.act")
         qn, a, mask = self._pending
@@ -375,29 +344,24 @@ class Agent:
         r = np.asarray(rewards, np.float32).reshape(-1)
         if r.shape[0] != self.num_envs:
             raise ValueError(f"expected {self.num_envs} rewards, got {r.shape[0]}")
-        if self.ad:
-            d = np.zeros(self.num_envs, bool) if dones is None else np.asarray(dones, bool).reshape(-1)
-            if d.shape[0] != self.num_envs:
-                raise ValueError(f"expected {self.num_envs} dones, got {d.shape[0]}")
-            with torch.no_grad(), self.autocast():
-                self._stream.observe(mask, a, r * self.reward_scale, d)
-            return
-        if self.offline:
-            return
-        L = self.context_len
-        for i in np.flatnonzero(mask):
-            n = int(self.ctx_len[i])
-            if n == L:  # FIFO: drop the oldest transition
-                self.ctx_obs[i, :-1] = self.ctx_obs[i, 1:]
-                self.ctx_act[i, :-1] = self.ctx_act[i, 1:]
-                self.ctx_rew[i, :-1] = self.ctx_rew[i, 1:]
-                n -= 1
-            self.ctx_obs[i, n], self.ctx_act[i, n], self.ctx_rew[i, n] = qn[i], a[i], r[i] * self.reward_scale[i]
-            self.ctx_len[i] = n + 1
-        rows = np.flatnonzero(mask)
-        if self.cached and len(rows):  # the new transition overwrites its row's oldest slot once it is full
-            with torch.no_grad(), self.autocast():
-                self._append(rows, self.ctx_len[rows] - 1)
+        d = np.zeros(self.num_envs, bool) if dones is None else np.asarray(dones, bool).reshape(-1)
+        if d.shape[0] != self.num_envs:
+            raise ValueError(f"expected {self.num_envs} dones, got {d.shape[0]}")
+        rs = r * self.reward_scale
+        grows = not self.offline and self.state.context_grows
+        if grows:
+            L = self.context_len
+            for i in np.flatnonzero(mask):
+                n = int(self.ctx_len[i])
+                if n == L:  # FIFO: drop the oldest transition
+                    self.ctx_obs[i, :-1] = self.ctx_obs[i, 1:]
+                    self.ctx_act[i, :-1] = self.ctx_act[i, 1:]
+                    self.ctx_rew[i, :-1] = self.ctx_rew[i, 1:]
+                    n -= 1
+                self.ctx_obs[i, n], self.ctx_act[i, n], self.ctx_rew[i, n] = qn[i], a[i], rs[i]
+                self.ctx_len[i] = n + 1
+        with torch.no_grad(), self.autocast():
+            self.state.observe(mask, qn, a, rs, d, grows)
 
     def context(self, env: int = 0) -> dict[str, np.ndarray]:
         """The current context of one env (normalised observations, raw actions, scaled rewards); for an AD

@@ -1,16 +1,24 @@
 """FlowDPT: encoders, transformer backbone, flow-matching heads and the Heun decoder, in two layouts: the
 paper's (flowdpt.py) and the cached-context one (cached.py); and the Algorithm Distillation baseline on the
-same modules (ad.py)."""
+same modules (ad.py). Each layout is a class that owns its training data, its loss and its inference state."""
 from .ad import ADModel
 from .cached import CachedFlowDPT
 from .config import PRESETS, ModelConfig, preset
-from .flowdpt import FlowDPT
+from .flowdpt import FlowDPT, GroupedModel
 from .ode import heun
 
+LAYOUTS: dict[str, type[GroupedModel]] = {"paper": FlowDPT, "cached": CachedFlowDPT, "ad": ADModel}
 
-def build_model(cfg: ModelConfig) -> FlowDPT | CachedFlowDPT | ADModel:
+
+def layout_class(name: str) -> type[GroupedModel]:
+    """The model class of ``model.layout: name``."""
+    return LAYOUTS[name]
+
+
+def build_model(cfg: ModelConfig) -> GroupedModel:
     """The model of ``cfg.layout``."""
-    return {"cached": CachedFlowDPT, "ad": ADModel}.get(cfg.layout, FlowDPT)(cfg)
+    return layout_class(cfg.layout)(cfg)
 
 
-__all__ = ["FlowDPT", "CachedFlowDPT", "ADModel", "ModelConfig", "PRESETS", "build_model", "preset", "heun"]
+__all__ = ["FlowDPT", "CachedFlowDPT", "ADModel", "GroupedModel", "LAYOUTS", "ModelConfig", "PRESETS",
+           "build_model", "layout_class", "preset", "heun"]

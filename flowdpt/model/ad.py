@@ -23,15 +23,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Callable, Sequence
 
+import numpy as np
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
+from torch.utils.data import Dataset
 
+from ..data.windows import ADDataset, collate_windows
 from .config import ModelConfig
-from .cached import finish_block, split_heads
-from .flowdpt import Block, Encoder, GroupedModel, Head, Transformer, loss_outputs, module_key
+from .flowdpt import Block, ContextState, Encoder, GroupedModel, Head, Transformer, loss_outputs, module_key, tensor
 
 
 # ------------------------------------------------------------------------------------------------ ALiBi
@@ -64,11 +65,9 @@ def block_step(block: Block, x: torch.Tensor, bias: torch.Tensor,
                past: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, ...]:
     """One pre-LN block for tokens x (B, n, d) attending to ``past`` keys/values (B, H, m, hd), if any, then to
     themselves, under ``bias`` (B or 1, H, n, m + n). Returns (next x, this block's keys, values of x)."""
-    q, k, v = split_heads(block, x)
+    q, k, v = block.qkv(x)
     keys, vals = (k, v) if past is None else (torch.cat([past[0], k], 2), torch.cat([past[1], v], 2))
-    p = block.attention.dropout if block.training else 0.0
-    y = F.scaled_dot_product_attention(q, keys, vals, attn_mask=bias.to(q.dtype), dropout_p=p)
-    return finish_block(block, x, y), k, v
+    return block.finish(x, block.attend(q, keys, vals, bias.to(q.dtype))), k, v
 
 
 # ---------------------------------------------------------------------------------------------- tokens
@@ -122,6 +121,9 @@ class PendingToken:
 
 # ------------------------------------------------------------------------------------------------ model
 class ADModel(GroupedModel):
+    layout = "ad"
+    reads_nearest_prompt = False  # a prompt is a chronological stream, never reordered
+
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
@@ -142,6 +144,22 @@ class ADModel(GroupedModel):
             return sum(p.numel() for p in self.transformer.parameters()) + pads
         return sum(p.numel() for p in self.parameters())
 
+    @classmethod
+    def training_data(cls, cfg: ModelConfig, data: Any, **common: Any) -> tuple[Dataset, Callable]:
+        """Chronological windows with the taken actions as targets (data/windows.py)."""
+        cls.check_data(data)
+        for k in ("independent_query", "context_query", "nearest_windows", "nearest_domains", "augment",
+                  "augment_domains"):
+            if getattr(data, k):
+                raise ValueError(f"data.{k} has no meaning for model.layout: ad (an AD window has no query); "
+                                 f"set it to 0")
+        return ADDataset(data.root, cfg.context_len, data.tasks, **common), collate_windows
+
+    @classmethod
+    def tokens_per_sequence(cls, cfg: ModelConfig) -> int:
+        """No BOS and no query: a window of the stream."""
+        return cfg.context_len
+
     def _stream(self, x: torch.Tensor) -> torch.Tensor:
         """Hidden states (B, T, d) of a whole stream of tokens x, each seeing the context_len up to itself."""
         pos = torch.arange(x.shape[1], device=x.device)[None]
@@ -156,7 +174,7 @@ class ADModel(GroupedModel):
         return self._stream(torch.cat([self.encoder.tokens(g.group, g.observations, g.prev_actions, g.prev_rewards,
                                                            g.episode_start) for g in batch], dim=0))
 
-    def forward(self, batch: Sequence) -> dict[str, torch.Tensor]:
+    def loss(self, batch: Sequence) -> dict[str, torch.Tensor]:
         """Training loss: the head's loss for the taken action at every position, averaged over positions,
         then samples. ``loss_query_only`` is position 0's (a token that sees nothing before it), ``loss_last``
         the last position's (a full context), as in the DPT layouts."""
@@ -179,6 +197,10 @@ class ADModel(GroupedModel):
         return self.head[group].sample(h, steps or self.cfg.flow_steps, noise=noise, generator=generator)
 
     # ------------------------------------------------------------------------------------------ inference
+    def new_state(self, group: str, rows: int, act_dim: int, device: torch.device,
+                  recompute: bool = False) -> "ADState":
+        return ADState(self, group, rows, act_dim, device)
+
     @torch.no_grad()
     def new_cache(self, rows: int, device: torch.device | str, dtype: torch.dtype = torch.float32) -> ADCache:
         H, hd, L = self.cfg.n_heads, self.cfg.d_model // self.cfg.n_heads, self.cfg.context_len
@@ -246,3 +268,63 @@ class ADModel(GroupedModel):
         h, ks, vs = self._extend(cache, rows, x)
         a = self.head[group].sample(h[:, 0], steps or self.cfg.flow_steps, noise=noise, generator=generator)
         return a, PendingToken(rows, ks, vs)
+
+
+class ADState(ContextState):
+    """The AD agent's inference state: each env row is one chronological stream kept as the model's KV cache,
+    so an online step costs one token per block over at most ``context_len`` kept tokens, whatever the step
+    count. ``act`` builds the step's token (the observation, the previous action and reward, or the padding at
+    an episode's first step), attends with it and holds its keys and values; ``observe`` writes them and notes
+    the action, reward and whether the episode ended. So acting twice before observing (resampling one state,
+    as the belief analysis does) changes nothing.
+
+    Offline, the prompt is encoded once as a chronological prefix and, as in Vintix I (REFERENCE.md §5.3), the
+    agent's own transitions are then appended after it, sliding the prompt out of the window as they come: an
+    AD model has no query slot that could act from a fixed context, only a stream to continue. An offline job
+    with an empty prompt is therefore the online one. The prompt's first token, whose previous step is
+    unknown, and any token whose ``step_nums`` entry is 0 get the padding; a prompt without ``step_nums`` has
+    no episode starts but its first. After a reset or a prompt the env starts an episode, so the first own
+    token is padded too. The agent's own context stays the prompt (``context_grows`` False): the stream is
+    here."""
+
+    context_grows = False
+
+    def __init__(self, model: ADModel, group: str, rows: int, act_dim: int, device: torch.device):
+        super().__init__(model, group, device)
+        self.cache = model.new_cache(rows, device, torch.bfloat16 if device.type == "cuda" else torch.float32)
+        self.prev_act = np.zeros((rows, act_dim), np.float32)
+        self.prev_rew = np.zeros(rows, np.float32)
+        self.start = np.ones(rows, bool)  # the next token is an episode's first
+        self._pending: PendingToken | None = None
+
+    def _t(self, a: np.ndarray) -> torch.Tensor:
+        return tensor(a, self.device)
+
+    def prompt(self, rows: np.ndarray, obs: np.ndarray, act: np.ndarray, rew: np.ndarray,
+               starts: np.ndarray) -> None:
+        """Encode prompts of one length n for ``rows``: normalised obs (R, n, o), actions (R, n, a), scaled
+        rewards (R, n), episode starts (R, n) (the first always counts as one)."""
+        prev_act = np.concatenate([np.zeros_like(act[:, :1]), act[:, :-1]], axis=1)
+        prev_rew = np.concatenate([np.zeros_like(rew[:, :1]), rew[:, :-1]], axis=1)
+        starts = starts.copy()
+        starts[:, 0] = True
+        t = self._t
+        self.model.append(self.cache, self.group, t(rows), t(obs), t(prev_act), t(prev_rew), t(starts))
+
+    def act(self, rows: np.ndarray, query: np.ndarray, context: tuple[np.ndarray, ...], noise: torch.Tensor,
+            steps: int) -> torch.Tensor:
+        every = len(rows) == len(self.start)
+        t = self._t
+        a, self._pending = self.model.act_cached(self.group, self.cache, None if every else t(rows), t(query),
+                                                 t(self.prev_act[rows]), t(self.prev_rew[rows]),
+                                                 t(self.start[rows]), noise=noise, steps=steps)
+        return a
+
+    def observe(self, mask: np.ndarray, query: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
+                dones: np.ndarray, grows: bool) -> None:
+        """Write the acted tokens of the rows in ``mask`` and note their action, scaled reward and episode
+        end (offline too: the stream continues after its prompt)."""
+        if self._pending is not None and mask.any():
+            self.model.commit(self.cache, self._pending)
+        self._pending = None
+        self.prev_act[mask], self.prev_rew[mask], self.start[mask] = actions[mask], rewards[mask], dones[mask]

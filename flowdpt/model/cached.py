@@ -14,13 +14,14 @@ so the two layouts differ only in who attends to whom.
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Sequence
 
+import numpy as np
 import torch
-import torch.nn.functional as F
 
 from .config import ModelConfig
-from .flowdpt import Block, Encoder, GroupedModel, Head, Transformer, module_key
+from .flowdpt import (Block, ContextState, Encoder, GroupedModel, Head, Transformer, _norm, loss_outputs, module_key,
+                      tensor)
 
 
 class CachedEncoder(Encoder):
@@ -37,49 +38,22 @@ class CachedEncoder(Encoder):
         return torch.cat([self.obs_encoders[k](obs), self.acs_encoders[k](act), self.rews_encoders[k](rew)], -1)
 
 
-def _norm(m: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """A LayerNorm (or Identity) as one functional call: on a CPU, at one query token, the module call's
-    overhead costs more than the op, and a block makes a dozen of them."""
-    return F.layer_norm(x, m.normalized_shape, m.weight, m.bias, m.eps) if isinstance(m, torch.nn.LayerNorm) else x
-
-
-def split_heads(block: Block, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(q, k, v), each (B, H, T, hd), of LN1(x) for one block, with its q/k norms."""
-    att = block.attention
-    B, T, _ = x.shape
-    qkv = F.linear(_norm(block.norm1, x), att.in_proj.weight, att.in_proj.bias)
-    q, k, v = qkv.view(B, T, 3, att.n_heads, att.head_dim).unbind(2)
-    return _norm(att.q_norm, q).transpose(1, 2), _norm(att.k_norm, k).transpose(1, 2), v.transpose(1, 2)
-
-
-def finish_block(block: Block, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """The rest of a block after attention output y (B, H, T, hd): out_proj, residual, MLP, residual."""
-    B, _, T, _ = y.shape
-    att, mlp = block.attention, block.mlp
-    drop = (lambda t: block.drop(t)) if block.training else (lambda t: t)  # noqa: E731
-    x = x + drop(F.linear(y.transpose(1, 2).reshape(B, T, -1), att.out_proj.weight, att.out_proj.bias))
-    u = F.linear(F.gelu(F.linear(_norm(block.norm2, x), mlp.fc.weight, mlp.fc.bias)), mlp.proj.weight, mlp.proj.bias)
-    return x + (mlp.drop(u) if block.training else u)
-
-
 def context_step(block: Block, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One block for context tokens (B, n, d), each attending to itself alone: its attention output is its
     own value. Returns (next x, keys, values) of this block, the keys and values being what queries read."""
-    _, k, v = split_heads(block, x)
-    return finish_block(block, x, v), k, v
+    _, k, v = block.qkv(x)
+    return block.finish(x, v), k, v
 
 
 def query_step(block: Block, x: torch.Tensor, ck: torch.Tensor, cv: torch.Tensor,
                visible: torch.Tensor) -> torch.Tensor:
     """One block for query tokens x (B, m, d) over context keys/values ck, cv (B, H, n, hd): query j sees
     the context slots where ``visible`` (B or 1, m, n) is True, and itself (never another query)."""
-    q, k, v = split_heads(block, x)
+    q, k, v = block.qkv(x)
     m = q.shape[2]
-    keys, vals = torch.cat([ck, k], dim=2), torch.cat([cv, v], dim=2)
     own = torch.eye(m, dtype=torch.bool, device=x.device).expand(visible.shape[0], m, m)
     mask = torch.cat([visible, own], dim=-1)[:, None]  # (B, 1, m, n + m)
-    p = block.attention.dropout if block.training else 0.0
-    return finish_block(block, x, F.scaled_dot_product_attention(q, keys, vals, attn_mask=mask, dropout_p=p))
+    return block.finish(x, block.attend(q, torch.cat([ck, k], dim=2), torch.cat([cv, v], dim=2), mask))
 
 
 def decode_step(block: Block, x: torch.Tensor, keys: torch.Tensor, vals: torch.Tensor,
@@ -87,9 +61,9 @@ def decode_step(block: Block, x: torch.Tensor, keys: torch.Tensor, vals: torch.T
     """One block for one query token per row (B, 1, d) at inference, over a cache's keys and values whose
     last slot is scratch: the query's own key and value go there, so no concatenation of the cache is made.
     ``mask`` (B, 1, 1, slots) or None when every slot is visible."""
-    q, k, v = split_heads(block, x)
+    q, k, v = block.qkv(x)
     keys[:, :, -1:], vals[:, :, -1:] = k, v
-    return finish_block(block, x, F.scaled_dot_product_attention(q, keys, vals, attn_mask=mask))
+    return block.finish(x, block.attend(q, keys, vals, mask))
 
 
 class ContextCache:
@@ -122,12 +96,23 @@ def prefix_sizes(copies: int, L: int) -> torch.Tensor:
 
 
 class CachedFlowDPT(GroupedModel):
+    layout = "cached"
+
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
         self.encoder = CachedEncoder(cfg)
         self.transformer = Transformer(cfg)  # the blocks, ln_f and init of the paper model
         self.head = Head(cfg)
+
+    @classmethod
+    def check_data(cls, data: Any) -> None:
+        pass  # every DPT data option, distinct query states per copy included
+
+    @classmethod
+    def queries_per_sequence(cls, cfg: ModelConfig, data: Any) -> int:
+        """One query state per copy with ``data.distinct_queries``, else one shared by every copy."""
+        return len(prefix_sizes(cfg.cached_queries, cfg.context_len)) if data.distinct_queries else 1
 
     def prefixes(self, L: int) -> torch.Tensor:
         return prefix_sizes(self.cfg.cached_queries, L)
@@ -141,7 +126,7 @@ class CachedFlowDPT(GroupedModel):
             x = x_next
         return self.transformer.ln_f(q)
 
-    def forward(self, batch: Sequence) -> dict[str, torch.Tensor]:
+    def loss(self, batch: Sequence) -> dict[str, torch.Tensor]:
         """Training loss: the head's loss at every query copy (a prefix of the context each), averaged over
         copies and samples. ``per_position`` is (B, L + 1) with NaN at the prefixes no copy saw."""
         L = batch[0].context_observations.shape[1]
@@ -164,14 +149,15 @@ class CachedFlowDPT(GroupedModel):
             target = target if target.dim() == 3 else target.unsqueeze(1).expand(-1, len(ks), -1)
             losses.append(self.head[g.group].loss(h[start:start + n], target))  # (n, m)
             start += n
-        per_copy = torch.cat(losses, dim=0)
-        per_pos = per_copy.new_full((per_copy.shape[0], L + 1), float("nan"))
-        per_pos[:, ks] = per_copy.detach()
-        return {"loss": per_copy.mean(), "loss_query_only": per_copy[:, 0].mean().detach(),
-                "loss_last": per_copy[:, -1].mean().detach(), "per_sample": per_copy.mean(1).detach(),
-                "per_position": per_pos}
+        return loss_outputs(torch.cat(losses, dim=0), positions=ks, width=L + 1)
 
     # ------------------------------------------------------------------------------------------ inference
+    def new_state(self, group: str, rows: int, act_dim: int, device: torch.device,
+                  recompute: bool = False) -> ContextState:
+        """The kept keys and values of every row's context, or, where the agent rewrites the context at every
+        action (``recompute``), the paper layout's state over this model's ``act``."""
+        return ContextState(self, group, device) if recompute else CachedState(self, group, rows, device)
+
     @torch.no_grad()
     def new_cache(self, rows: int, device: torch.device | str, dtype: torch.dtype = torch.float32) -> ContextCache:
         """An empty cache for ``rows`` rows: BOS's keys and values in slot 0 of every block."""
@@ -221,7 +207,8 @@ class CachedFlowDPT(GroupedModel):
     def act(self, group: str, query_obs: torch.Tensor, ctx_obs: torch.Tensor, ctx_act: torch.Tensor,
             ctx_rew: torch.Tensor, ctx_len: torch.Tensor | None = None, noise: torch.Tensor | None = None,
             generator: torch.Generator | None = None, steps: int | None = None) -> torch.Tensor:
-        """Actions from right-padded contexts, recomputing everything (what the cache must equal)."""
+        """Actions from right-padded contexts, recomputing everything: what acting from a context rewritten at
+        every action (a retrieved one) needs, and what the cache must equal."""
         B, L = ctx_obs.shape[:2]
         if ctx_len is None:
             ctx_len = torch.full((B,), L, dtype=torch.long, device=query_obs.device)
@@ -231,3 +218,34 @@ class CachedFlowDPT(GroupedModel):
         visible = ((slots[None] == 0) | (slots[None] <= ctx_len[:, None]))[:, None]
         h = self._run(ctx, q, visible)[:, 0]
         return self.head[group].sample(h, steps or self.cfg.flow_steps, noise=noise, generator=generator)
+
+
+class CachedState(ContextState):
+    """The cached layout's inference state: each row's context as kept keys and values (``ContextCache``). A
+    prompt is encoded once at the reset; online, each new transition is one token per block, written over its
+    row's oldest slot once the row is full."""
+
+    def __init__(self, model: CachedFlowDPT, group: str, rows: int, device: torch.device):
+        super().__init__(model, group, device)
+        self.rows = rows
+        self.cache = model.new_cache(rows, device, torch.bfloat16 if device.type == "cuda" else torch.float32)
+
+    def _write(self, rows: np.ndarray, obs: np.ndarray, act: np.ndarray, rew: np.ndarray) -> None:
+        t = lambda a: tensor(a, self.device)  # noqa: E731
+        self.model.append(self.cache, self.group, t(rows), t(obs), t(act), t(rew))
+
+    def prompt(self, rows: np.ndarray, obs: np.ndarray, act: np.ndarray, rew: np.ndarray,
+               starts: np.ndarray) -> None:
+        self._write(rows, obs, act, rew)
+
+    def act(self, rows: np.ndarray, query: np.ndarray, context: tuple[np.ndarray, ...], noise: torch.Tensor,
+            steps: int) -> torch.Tensor:
+        every = len(rows) == self.rows  # then no gather of the cache
+        return self.model.act_cached(self.group, self.cache, None if every else tensor(rows, self.device),
+                                     tensor(query, self.device), noise=noise, steps=steps)
+
+    def observe(self, mask: np.ndarray, query: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
+                dones: np.ndarray, grows: bool) -> None:
+        rows = np.flatnonzero(mask)
+        if grows and len(rows):
+            self._write(rows, query[rows, None], actions[rows, None], rewards[rows, None])

@@ -7,12 +7,15 @@ query token = cat(obs_emb(query), 0). Every position after BOS predicts the quer
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Any, Callable, Sequence
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.utils.data import Dataset
 
+from ..data.sampler import DPTDataset, collate_groups
 from . import cpu_decode
 from .config import ModelConfig
 from .ode import grid, heun
@@ -86,7 +89,15 @@ class Encoder(nn.Module):
 
 
 # ------------------------------------------------------------------------------------------ transformer
+def _norm(m: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """A LayerNorm (or Identity) as one functional call: on a CPU, at one query token, the module call's
+    overhead costs more than the op, and a block makes a dozen of them."""
+    return F.layer_norm(x, m.normalized_shape, m.weight, m.bias, m.eps) if isinstance(m, nn.LayerNorm) else x
+
+
 class CausalSelfAttention(nn.Module):
+    """The projections of one block's attention; who attends to whom is the layout's (``Block.attend``)."""
+
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.n_heads, self.head_dim = cfg.n_heads, cfg.d_model // cfg.n_heads
@@ -96,22 +107,17 @@ class CausalSelfAttention(nn.Module):
         self.k_norm = nn.LayerNorm(self.head_dim) if cfg.qk_norm else nn.Identity()
         self.dropout = cfg.dropout
 
-    def forward(self, x: torch.Tensor, last_idx: torch.Tensor | None = None) -> torch.Tensor:
-        """Causal attention over x (B, T, d). With ``last_idx`` (B,), only the row at last_idx[b] is computed
-        (attending to keys 0..last_idx[b]): what decoding needs from the final block."""
-        B, T, d = x.shape
-        qkv = self.in_proj(x).view(B, T, 3, self.n_heads, self.head_dim)
-        q, k, v = qkv.unbind(2)
-        q, k = self.q_norm(q), self.k_norm(k)
-        q, k, v = (t.transpose(1, 2) for t in (q, k, v))  # (B, H, T, hd)
-        p = self.dropout if self.training else 0.0
-        if last_idx is None:
-            y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=p)
-            return self.out_proj(y.transpose(1, 2).reshape(B, T, d))
-        q = q[torch.arange(B, device=x.device), :, last_idx].unsqueeze(2)  # (B, H, 1, hd)
-        mask = (torch.arange(T, device=x.device)[None, :] <= last_idx[:, None])[:, None, None, :]
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p)
-        return self.out_proj(y.transpose(1, 2).reshape(B, 1, d))
+    def heads(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(q, k, v), each (B, H, T, hd), of x (B, T, d), with the q/k norms."""
+        B, T, _ = x.shape
+        q, k, v = F.linear(x, self.in_proj.weight, self.in_proj.bias).view(B, T, 3, self.n_heads,
+                                                                            self.head_dim).unbind(2)
+        return _norm(self.q_norm, q).transpose(1, 2), _norm(self.k_norm, k).transpose(1, 2), v.transpose(1, 2)
+
+    def project(self, y: torch.Tensor) -> torch.Tensor:
+        """The heads' output y (B, H, T, hd) back to (B, T, d)."""
+        B, _, T, _ = y.shape
+        return F.linear(y.transpose(1, 2).reshape(B, T, -1), self.out_proj.weight, self.out_proj.bias)
 
 
 class MLP(nn.Module):
@@ -124,11 +130,14 @@ class MLP(nn.Module):
         self.drop = nn.Dropout(cfg.dropout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.drop(self.proj(F.gelu(self.fc(x))))
+        u = F.linear(F.gelu(F.linear(x, self.fc.weight, self.fc.bias)), self.proj.weight, self.proj.bias)
+        return self.drop(u) if self.training else u
 
 
 class Block(nn.Module):
-    """Pre-LN block: x + Attn(LN1(x)), then x + MLP(LN2(x))."""
+    """Pre-LN block: x + Attn(LN1(x)), then x + MLP(LN2(x)). Every layout runs it as ``qkv`` (the keys and
+    values a layout may keep), ``attend`` (its own mask) and ``finish``; ``forward`` is the paper's causal
+    pass."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -138,12 +147,34 @@ class Block(nn.Module):
         self.mlp = MLP(cfg)
         self.drop = nn.Dropout(cfg.dropout)
 
+    def qkv(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(q, k, v), each (B, H, T, hd), of LN1(x)."""
+        return self.attention.heads(_norm(self.norm1, x))
+
+    def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None = None,
+               causal: bool = False) -> torch.Tensor:
+        """SDPA with the block's attention dropout while training; ``mask``: True (or an additive bias) where
+        a query may read a key."""
+        p = self.attention.dropout if self.training else 0.0
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal, dropout_p=p)
+
+    def finish(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """The rest of the block after the attention output y (B, H, T, hd): out_proj, residual, MLP, residual."""
+        a = self.attention.project(y)
+        x = x + (self.drop(a) if self.training else a)
+        return x + self.mlp(_norm(self.norm2, x))
+
     def forward(self, x: torch.Tensor, last_idx: torch.Tensor | None = None) -> torch.Tensor:
-        a = self.drop(self.attention(self.norm1(x), last_idx))
-        if last_idx is not None:
-            x = x[torch.arange(x.shape[0], device=x.device), last_idx].unsqueeze(1)
-        x = x + a
-        return x + self.mlp(self.norm2(x))
+        """Causal attention over x (B, T, d). With ``last_idx`` (B,), only the row at last_idx[b] is computed
+        (attending to keys 0..last_idx[b]): what decoding needs from the final block."""
+        q, k, v = self.qkv(x)
+        if last_idx is None:
+            return self.finish(x, self.attend(q, k, v, causal=True))
+        B, T = x.shape[:2]
+        rows = torch.arange(B, device=x.device)
+        mask = (torch.arange(T, device=x.device)[None, :] <= last_idx[:, None])[:, None, None, :]
+        y = self.attend(q[rows, :, last_idx].unsqueeze(2), k, v, mask)  # (B, H, 1, hd)
+        return self.finish(x[rows, last_idx].unsqueeze(1), y)
 
 
 class Transformer(nn.Module):
@@ -221,7 +252,7 @@ class FlowHead(nn.Module):
         LeakyReLU(cat(hc, noise_emb(x), fourier(t))), which is a sum of three slices of its weight: the hc
         slice is computed once per action, the time slice once for the steps + 1 grid times, and only the x
         slice at each of the 2 x steps evaluations (what makes a decode a few small matmuls per evaluation,
-        on a CPU where per-op overhead, not FLOPs, is the cost: there the loop runs compiled)."""
+        on a CPU where per-op overhead, not FLOPs, is the cost)."""
         hc = self.trans_emb(h)
         x0 = noise if noise is not None else torch.randn(h.shape[0], self.act_dim, device=h.device,
                                                            dtype=h.dtype, generator=generator)
@@ -232,23 +263,29 @@ class FlowHead(nn.Module):
         t_part = F.linear(relu(self.time_emb(ts)), w[:, 2 * d:])  # (steps + 1, d)
         fixed = F.linear(relu(hc), w[:, :d], first.bias)[None] + t_part[:, None]  # (steps + 1, N, d)
         ws = (self.noise_emb.weight, self.noise_emb.bias, w[:, d:2 * d], mid.weight, mid.bias, last.weight, last.bias)
-        slope = relu.negative_slope
-        if hc.device.type == "cpu" and hc.dtype == torch.float32 and not torch.is_grad_enabled() \
-                and hc.shape[0] <= cpu_decode.MAX_ROWS and cpu_decode.kernel() is not None:
-            # the same loop compiled, for the few rows where per-op overhead is the cost (model/cpu_decode.py)
-            weights = [cpu_decode.contiguous(t.detach().numpy().T) for t in ws]
-            return torch.from_numpy(cpu_decode.heun_flow(x0.float().numpy(), fixed.numpy(), weights, slope, steps))
-        fixed = fixed.unbind(0)  # per grid time
-        w_x, b_x, w_xt, w_mid, b_mid, w_last, b_last = (t if t.dim() == 1 else t.t() for t in ws)
-        # one fused op per layer (addmm with the bias, LeakyReLU in place): what an evaluation costs at a few
-        # rows is the number of ops it makes
+        return heun_flow(x0, fixed, ws, relu.negative_slope, steps)
 
-        def field(x: torch.Tensor, k: int) -> torch.Tensor:
-            u = F.leaky_relu_(torch.addmm(b_x, x, w_x), slope)
-            u = F.leaky_relu_(torch.addmm(fixed[k], u, w_xt), slope)
-            return torch.addmm(b_last, F.leaky_relu_(torch.addmm(b_mid, u, w_mid), slope), w_last)
 
-        return heun(field, x0.to(hc.dtype), steps, grid_index=True)
+def heun_flow(x0: torch.Tensor, fixed: torch.Tensor, ws: Sequence[torch.Tensor], slope: float,
+              steps: int) -> torch.Tensor:
+    """``FlowHead.sample``'s Heun loop: v(x, k) = last(lrelu(mid(lrelu(x-part(lrelu(noise_emb(x))) +
+    fixed[k])))). At a few float32 rows on a CPU without autograd the loop runs compiled (model/cpu_decode.py),
+    elsewhere (GPUs, training, many rows) as torch ops."""
+    if fixed.device.type == "cpu" and fixed.dtype == torch.float32 and not torch.is_grad_enabled() \
+            and fixed.shape[1] <= cpu_decode.MAX_ROWS and cpu_decode.kernel() is not None:
+        weights = [cpu_decode.contiguous(t.detach().numpy().T) for t in ws]
+        return torch.from_numpy(cpu_decode.heun_flow(x0.float().numpy(), fixed.numpy(), weights, slope, steps))
+    per_time = fixed.unbind(0)
+    w_x, b_x, w_xt, w_mid, b_mid, w_last, b_last = (t if t.dim() == 1 else t.t() for t in ws)
+    # one fused op per layer (addmm with the bias, LeakyReLU in place): what an evaluation costs at a few
+    # rows is the number of ops it makes
+
+    def field(x: torch.Tensor, k: int) -> torch.Tensor:
+        u = F.leaky_relu_(torch.addmm(b_x, x, w_x), slope)
+        u = F.leaky_relu_(torch.addmm(per_time[k], u, w_xt), slope)
+        return torch.addmm(b_last, F.leaky_relu_(torch.addmm(b_mid, u, w_mid), slope), w_last)
+
+    return heun(field, x0.to(fixed.dtype), steps, grid_index=True)
 
 
 class GaussianHead(nn.Module):
@@ -294,22 +331,67 @@ class Head(nn.Module):
 
 
 # ------------------------------------------------------------------------------------------------ model
-def loss_outputs(per_pos: torch.Tensor) -> dict[str, torch.Tensor]:
-    """A training forward's outputs from the loss at every position (N, P): the loss to optimise (the mean), and,
-    detached for the logs, the first position's (the query alone), the last's (the full context), per sample
-    and per position (the context-use curve)."""
+def loss_outputs(per_pos: torch.Tensor, positions: torch.Tensor | None = None,
+                 width: int = 0) -> dict[str, torch.Tensor]:
+    """A training forward's outputs from the loss at every trained position (N, P): the loss to optimise (the
+    mean), and, detached for the logs, the first position's (the query alone), the last's (the full context),
+    per sample and per position (the context-use curve). ``positions`` (P,): the context sizes the columns
+    stand for when only some were trained; ``per_position`` is then (N, width) with NaN elsewhere."""
+    per_position = per_pos.detach()
+    if positions is not None:
+        per_position = per_pos.new_full((per_pos.shape[0], width), float("nan"))
+        per_position[:, positions] = per_pos.detach()
     return {"loss": per_pos.mean(), "loss_query_only": per_pos[:, 0].mean().detach(),
             "loss_last": per_pos[:, -1].mean().detach(), "per_sample": per_pos.mean(1).detach(),
-            "per_position": per_pos.detach()}
+            "per_position": per_position}
 
 
 class GroupedModel(nn.Module):
-    """What every layout shares: per-group encoders and heads around one transformer."""
+    """What every layout shares: per-group encoders and heads around one transformer, and one interface.
+
+    Training: ``training_data`` (the layout's dataset and collate function), ``tokens_per_sequence``, and
+    ``loss(batch)``, which ``forward`` is (so DDP wraps it). Acting: ``new_state`` returns the layout's
+    inference state, whose ``prompt``, ``act`` and ``observe`` the agent calls."""
 
     encoder: Encoder
     transformer: Transformer
     head: Head
+    reads_nearest_prompt = True  # the agent may show it the prompt transitions nearest each observation
 
+    # ------------------------------------------------------------------------------------------ training
+    @classmethod
+    def check_data(cls, data: Any) -> None:
+        """Refuse the data options this layout cannot train with (one line naming the field)."""
+        if data.distinct_queries:
+            raise ValueError(f"data.distinct_queries needs model.layout: cached (the {cls.layout!r} layout "
+                             f"has one query slot per sequence)")
+
+    @classmethod
+    def training_data(cls, cfg: ModelConfig, data: Any, **common: Any) -> tuple[Dataset, Callable]:
+        """The dataset of [query, context] samples and its collate function, for a ``DataConfig``."""
+        cls.check_data(data)
+        return DPTDataset(data.root, cfg.context_len, data.tasks, independent_query=data.independent_query,
+                          context_query=data.context_query, nearest_windows=data.nearest_windows,
+                          nearest_span=data.nearest_span, nearest_domains=data.nearest_domains,
+                          queries=cls.queries_per_sequence(cfg, data), augment=data.augment,
+                          augment_domains=data.augment_domains, **common), collate_groups
+
+    @classmethod
+    def queries_per_sequence(cls, cfg: ModelConfig, data: Any) -> int:
+        return 1
+
+    @classmethod
+    def tokens_per_sequence(cls, cfg: ModelConfig) -> int:
+        """BOS, the query and the context."""
+        return cfg.context_len + 2
+
+    def forward(self, batch: Sequence) -> dict[str, torch.Tensor]:
+        return self.loss(batch)
+
+    def loss(self, batch: Sequence) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------------------------------- groups
     def add_group(self, group: str, obs_dim: int, act_dim: int) -> None:
         self.cfg.groups[group] = [obs_dim, act_dim]
         self.encoder.add_group(group, obs_dim, act_dim)
@@ -320,8 +402,17 @@ class GroupedModel(nn.Module):
             return sum(p.numel() for p in self.transformer.parameters()) + self.encoder.bos.numel()
         return sum(p.numel() for p in self.parameters())
 
+    # ------------------------------------------------------------------------------------------ acting
+    def new_state(self, group: str, rows: int, act_dim: int, device: torch.device,
+                  recompute: bool = False) -> "ContextState":
+        """The inference state of ``rows`` env rows of one group. ``recompute``: the agent rewrites the
+        context at every action (a retrieved context), so nothing may be kept between actions."""
+        return ContextState(self, group, device)
+
 
 class FlowDPT(GroupedModel):
+    layout = "paper"
+
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
@@ -336,7 +427,7 @@ class FlowDPT(GroupedModel):
                                          g.context_actions, g.context_rewards) for g in batch], dim=0)
         return self.transformer(tokens, last_idx)
 
-    def forward(self, batch: Sequence) -> dict[str, torch.Tensor]:
+    def loss(self, batch: Sequence) -> dict[str, torch.Tensor]:
         """Training loss: the head's loss at every position after BOS (query and each context prefix),
         averaged over positions, then over samples (a mean, not the authors' sum, so the learning rate does
         not scale with the batch size). Also the loss at the query-only position and the last position."""
@@ -348,8 +439,7 @@ class FlowDPT(GroupedModel):
             target = g.target_action.to(hg.dtype).unsqueeze(1).expand(-1, hg.shape[1], -1)
             losses.append(self.head[g.group].loss(hg, target))  # (n, L + 1)
             start += n
-        per_pos = torch.cat(losses, dim=0)
-        return loss_outputs(per_pos)
+        return loss_outputs(torch.cat(losses, dim=0))
 
     @torch.no_grad()
     def act(self, group: str, query_obs: torch.Tensor, ctx_obs: torch.Tensor, ctx_act: torch.Tensor,
@@ -375,3 +465,42 @@ class FlowDPT(GroupedModel):
         B, T, d = h.shape
         out = self.head[group].sample(h.reshape(B * T, d), steps or self.cfg.flow_steps, generator=generator)
         return out.view(B, T, -1)
+
+
+# ------------------------------------------------------------------------------------------- inference
+def tensor(a: np.ndarray, device: torch.device) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(a)).to(device)
+
+
+class ContextState:
+    """The paper layout's inference state: nothing is kept, since every context token attends to the query;
+    each action reads the agent's context (right-padded arrays) anew. The agent calls, for every layout:
+
+    - ``prompt(rows, obs, act, rew, starts)``: the offline prompts of one length, written once at a reset;
+    - ``act(rows, query, context, noise, steps)``: actions (R, a) of the env rows ``rows`` at normalised
+      queries (R, o), ``context`` being the agent's (obs, act, rew, length) arrays over every row;
+    - ``observe(mask, query, actions, rewards, dones, grows)``: the step's transitions (all rows, scaled
+      rewards) once the agent has pushed them into its own context, where ``grows`` (online).
+
+    ``context_grows``: whether the agent keeps its FIFO context for this state to read."""
+
+    context_grows = True
+
+    def __init__(self, model: GroupedModel, group: str, device: torch.device):
+        self.model, self.group, self.device = model, group, device
+
+    def prompt(self, rows: np.ndarray, obs: np.ndarray, act: np.ndarray, rew: np.ndarray,
+               starts: np.ndarray) -> None:
+        pass
+
+    def act(self, rows: np.ndarray, query: np.ndarray, context: tuple[np.ndarray, ...], noise: torch.Tensor,
+            steps: int) -> torch.Tensor:
+        obs, act, rew, length = context
+        n = int(length[rows].max())
+        t = lambda a: tensor(a, self.device)  # noqa: E731
+        return self.model.act(self.group, t(query), t(obs[rows, :n]), t(act[rows, :n]), t(rew[rows, :n]),
+                              ctx_len=t(length[rows]), noise=noise, steps=steps)
+
+    def observe(self, mask: np.ndarray, query: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
+                dones: np.ndarray, grows: bool) -> None:
+        pass

@@ -21,7 +21,8 @@ import numpy as np
 from ..collection import CollectConfig, collect
 from ..data.format import write_json_atomic
 from ..errors import FlowDPTError, UnknownTaskError
-from ..evaluation.jobs import EvalJob, other_task
+from ..evaluation.conditions import condition_jobs
+from ..evaluation.jobs import EvalJob
 from ..tasks import Task, select_tasks
 from .recipe import Recipe, SuiteBudget
 
@@ -76,24 +77,16 @@ def eval_jobs(recipe: Recipe, suites: Sequence[str], prompt_size: int) -> list[E
     ``prompt_size`` for its tasks. Its ``retrieval_lambda`` overrides the recipe's for its prompted jobs (own
     and other prompt), the condition it is chosen in; its online and empty-context jobs keep the recipe's."""
     jobs: list[EvalJob] = []
-    src = recipe.eval.prompt_source
+    gain = ("other", "empty") if recipe.eval.context_gain else ()
     for s in suites:
         b = recipe.suites[s]
-        size, lam = b.prompt_size or prompt_size, b.retrieval_lambda
         train, test = suite_tasks(s, b, "train"), suite_tasks(s, b, "test")
-        for split, tasks in (("train", evenly_spaced(train, b.eval_train_tasks)),
-                             ("test", evenly_spaced(test, b.eval_test_tasks))):
-            for t in tasks:
-                if split == "train" or b.online_test:
-                    jobs.append(EvalJob(t.name, "online", b.online_episodes, b.eval_seeds, label="online"))
-                jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, size, src,
-                                    label="own", retrieval_lambda=lam))
-                other = other_task(t, train + test) if split == "test" and recipe.eval.context_gain else None
-                if other is not None:
-                    jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, size, src,
-                                        prompt_task=other.name, label="other", retrieval_lambda=lam))
-                if split == "test" and recipe.eval.context_gain:
-                    jobs.append(EvalJob(t.name, "offline", b.offline_episodes, b.eval_seeds, 0, label="empty"))
+        common = dict(prompt_size=b.prompt_size or prompt_size, episodes=b.offline_episodes, seeds=b.eval_seeds,
+                      online_episodes=b.online_episodes, prompt_source=recipe.eval.prompt_source,
+                      pool=train + test, retrieval_lambda=b.retrieval_lambda)
+        jobs += condition_jobs(evenly_spaced(train, b.eval_train_tasks), ("online", "own"), **common)
+        jobs += condition_jobs(evenly_spaced(test, b.eval_test_tasks),
+                               (("online",) if b.online_test else ()) + ("own",) + gain, **common)
     return jobs
 
 

@@ -62,7 +62,7 @@ class CollectStage:
 class EvalStage:
     workers: int = 2
     prompt_size: int = 0               # transitions in the offline prompt; 0: the model's context length
-    prompt_source: str = "dataset"     # dataset (the end of the task's history) | demonstrator (its rollouts)
+    prompt_source: str = "demonstrator"  # demonstrator (its rollouts) | dataset (the end of the task's history)
     prompt_select: str = "auto"        # a prompt longer than the context: last | nearest | auto (as trained)
     seed: int = 0
     device: str = "auto"
@@ -71,7 +71,7 @@ class EvalStage:
     retrieval_lambda: float = 0.0      # > 0: the model's action mixed with the nearest prompt state's (REGENT)
 
     def __post_init__(self):
-        from ..evaluation.evaluate import PROMPT_SOURCES
+        from ..evaluation.prompts import PROMPT_SOURCES
         from ..inference.agent import PROMPT_SELECTS
         for name, value, allowed in (("prompt_source", self.prompt_source, PROMPT_SOURCES),
                                      ("prompt_select", self.prompt_select, PROMPT_SELECTS)):

@@ -14,7 +14,7 @@ import random
 import time
 from contextlib import nullcontext
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -25,11 +25,9 @@ from tqdm.auto import tqdm
 
 from ..atomic import atomic_write, open_append
 from ..data.catalog import metadata_for_checkpoint
-from ..data.sampler import DPTBatchSampler, DPTDataset, collate_groups
-from ..data.windows import ADDataset, collate_windows
+from ..data.sampler import DPTBatchSampler
 from ..locks import exclusive
-from ..model import build_model
-from ..model.cached import prefix_sizes
+from ..model import build_model, layout_class
 from ..errors import DatasetError, FlowDPTError, describe
 from .checkpoint import (STATE_FILE, claim_run_dir, load_training_state, load_weights, prune_checkpoints,
                          read_checkpoint_info, resolve_checkpoint, save_checkpoint, trim_metrics, verify_file)
@@ -99,7 +97,7 @@ def _set_rng_state(st: dict[str, Any], device: torch.device) -> None:
 
 class Trainer:
     def __init__(self, cfg: TrainConfig, resume: bool = False, progress: bool = True):
-        self.cfg = cfg
+        self.cfg, self.resume = cfg, resume
         self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
         self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
         if self.distributed and not dist.is_initialized():
@@ -118,26 +116,11 @@ class Trainer:
         _seed_all(cfg.seed * 1000 + self.rank)
 
         d = cfg.data
-        if d.distinct_queries and cfg.model.layout != "cached":
-            raise ValueError(f"data.distinct_queries needs model.layout: cached (the {cfg.model.layout!r} layout "
-                             f"has one query slot per sequence)")
         common = dict(split="train", weights=d.weights, obs_norm=d.obs_norm, samples_per_epoch=d.samples_per_epoch,
                       seed=cfg.seed, preload=d.preload, domain_share=d.domain_share, late_windows=d.late_windows,
                       late_fraction=d.late_fraction)
-        self.collate: Callable[[list[dict[str, Any]]], list] = collate_groups
-        if cfg.model.layout == "ad":  # chronological windows, the taken actions as targets (data/windows.py)
-            for k in ("independent_query", "context_query", "nearest_windows", "nearest_domains"):
-                if getattr(d, k):
-                    raise ValueError(f"data.{k} has no meaning for model.layout: ad (an AD window has no query); "
-                                     f"set it to 0")
-            self.dataset = ADDataset(d.root, cfg.model.context_len, d.tasks, **common)
-            self.collate = collate_windows
-        else:
-            queries = len(prefix_sizes(cfg.model.cached_queries, cfg.model.context_len)) if d.distinct_queries else 1
-            self.dataset = DPTDataset(d.root, cfg.model.context_len, d.tasks, independent_query=d.independent_query,
-                                      context_query=d.context_query, nearest_windows=d.nearest_windows,
-                                      nearest_span=d.nearest_span, nearest_domains=d.nearest_domains,
-                                      queries=queries, **common)
+        self.layout = layout_class(cfg.model.layout)  # what a sequence is: the layout's dataset and collate
+        self.dataset, self.collate = self.layout.training_data(cfg.model, d, **common)
         self.metadata = metadata_for_checkpoint(self.dataset.all_tasks, d.obs_norm)
         groups = {t.group: [t.obs_dim, t.action_dim] for t in self.dataset.all_tasks}
         if cfg.model.groups and cfg.model.groups != groups:
@@ -240,7 +223,7 @@ class Trainer:
         if self.rank != 0:
             return self._train()
         if resume is None:
-            resume = bool(getattr(self, "resume", False)) or self.step > 0
+            resume = self.resume or self.step > 0
         with exclusive(self.out, "flowdpt train"):  # a second run into the same directory refuses
             claim_run_dir(self.out, resume, fresh)
             return self._train()
@@ -256,7 +239,7 @@ class Trainer:
         if cfg.tensorboard and self.rank == 0:
             from torch.utils.tensorboard import SummaryWriter
             tb = SummaryWriter(str(self.out / "tb"))
-        seq = cfg.model.context_len + (0 if cfg.model.layout == "ad" else 2)  # AD: no BOS, no query
+        seq = self.layout.tokens_per_sequence(cfg.model)
         tokens_per_step = cfg.batch_size * seq * self.world
         bar = tqdm(total=cfg.steps, initial=self.step, desc="train", unit="step", disable=not self.progress)
         self.model.train()

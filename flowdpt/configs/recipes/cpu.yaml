@@ -37,5 +37,5 @@ train:
   steps: 12000                     # 56 min at 0.28 s a step (docs/REPRODUCE.md, fourth run; 5,500 in the third)
   save_every: 500
   log_every: 50
-eval: {workers: 2}
+eval: {workers: 2, prompt_source: dataset}  # the end of each history, as measured
 expect: {train_step_s: 0.28}

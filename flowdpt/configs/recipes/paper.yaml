@@ -30,7 +30,7 @@ train:
   steps: 500000
   save_every: 5000
   precision: auto
-eval: {workers: 16, prompt_size: 2500}
+eval: {workers: 16, prompt_size: 2500, prompt_source: dataset}
 # train_step_s is an estimate, not a measurement: 6 x 928M params x 64 x 4098 tokens = 1.46 PFLOP a step, on
 # 8 H100s (989 TFLOP/s bf16 each) at about 30 % MFU.
 expect: {train_step_s: 0.6, device: "8 x H100 (training); 16 CPU cores (collection, evaluation)", gpu_count: 8}

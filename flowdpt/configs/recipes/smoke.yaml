@@ -18,5 +18,5 @@ train:
   save_every: 10
   log_every: 10
   threads: 1
-eval: {workers: 2}
+eval: {workers: 2, prompt_source: dataset}
 expect: {train_step_s: 0.02}

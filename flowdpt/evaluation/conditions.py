@@ -1,0 +1,63 @@
+"""The conditions an evaluation job runs in: online, its own prompt, another task's prompt, an empty context.
+
+Every caller (``flowdpt eval``, the reproduction, the demo, the ablations) builds its jobs with
+``condition_jobs``, so "another task" means one thing everywhere: ``other_task``.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+from ..errors import FlowDPTError
+from ..tasks import Task, get_task
+from .jobs import EvalJob
+from .prompts import PROMPT_SOURCES
+
+CONDITIONS = ("online", "own", "other", "empty")
+
+
+def other_task(task: Task, pool: Sequence[Task]) -> Task | None:
+    """Another task of the same group for the wrong-prompt control: the one half-way round the group's sorted
+    list in ``pool``, so that it is as unlike this one as the group's naming allows (neighbours are often
+    similar). None when the pool holds no other task of the group."""
+    same = sorted((t for t in pool if t.group == task.group and t.obs_dim == task.obs_dim
+                   and t.action_dim == task.action_dim), key=lambda t: t.name)
+    names = [t.name for t in same]
+    if len(same) < 2 or task.name not in names:
+        return None
+    return same[(names.index(task.name) + len(same) // 2) % len(same)]
+
+
+def condition_jobs(tasks: Sequence[str | Task], conditions: Sequence[str], *, prompt_size: int,
+                   episodes: int, seeds: int, online_episodes: int | None = None, online_seeds: int | None = None,
+                   prompt_source: str = "demonstrator", pool: Sequence[str | Task] | None = None,
+                   retrieval_lambda: float | None = None) -> list[EvalJob]:
+    """The jobs of ``tasks`` under each of ``conditions`` (``CONDITIONS``). Offline jobs run ``episodes`` x
+    ``seeds``, online ones ``online_episodes`` x ``online_seeds`` (default: the same). ``other`` takes
+    ``other_task`` in ``pool`` (default: ``tasks``) and is left out for a task with none. ``retrieval_lambda``
+    is carried by the prompted jobs (own and other), the condition a suite's action mix is chosen in."""
+    bad = [c for c in conditions if c not in CONDITIONS]
+    if bad:
+        raise FlowDPTError(f"unknown evaluation condition {bad[0]!r}; expected one of {', '.join(CONDITIONS)}")
+    if prompt_source not in PROMPT_SOURCES:
+        raise FlowDPTError(f"unknown prompt source {prompt_source!r}; expected "
+                           f"{' or '.join(map(repr, PROMPT_SOURCES))}")
+    ts = [get_task(t) if isinstance(t, str) else t for t in tasks]
+    pool_ts = ts if pool is None else [get_task(t) if isinstance(t, str) else t for t in pool]
+    on_ep = episodes if online_episodes is None else online_episodes
+    on_s = seeds if online_seeds is None else online_seeds
+    jobs: list[EvalJob] = []
+    for t in ts:
+        for c in conditions:
+            if c == "online":
+                jobs.append(EvalJob(t.name, "online", on_ep, on_s, label="online"))
+            elif c == "own":
+                jobs.append(EvalJob(t.name, "offline", episodes, seeds, prompt_size, prompt_source, label="own",
+                                    retrieval_lambda=retrieval_lambda))
+            elif c == "other":
+                o = other_task(t, pool_ts)
+                if o is not None:
+                    jobs.append(EvalJob(t.name, "offline", episodes, seeds, prompt_size, prompt_source, o.name,
+                                        label="other", retrieval_lambda=retrieval_lambda))
+            else:
+                jobs.append(EvalJob(t.name, "offline", episodes, seeds, 0, label="empty"))
+    return jobs

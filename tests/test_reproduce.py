@@ -144,7 +144,13 @@ def test_only_suites_keeps_the_recipe_and_gives_new_suites_the_default_budget():
     mine = kin.only_suites("my-family, kinetix,my-family")
     assert list(mine.suites) == ["my-family", "kinetix"]
     assert mine.suites["my-family"] == SuiteBudget() and mine.suites["kinetix"] == kin.suites["kinetix"]
-    assert (mine.train, mine.eval, mine.collect, mine.name) == (kin.train, kin.eval, kin.collect, kin.name)
+    assert (mine.eval, mine.collect, mine.name) == (kin.eval, kin.collect, kin.name)
+    assert (mine.train.steps, mine.train.model, mine.train.optim) == (kin.train.steps, kin.train.model, kin.train.optim)
+    # the per-domain levers keep the suites that remain: a share for Kinetix, no retrieved Meta-World contexts
+    assert mine.train.data.domain_share == {"kinetix": kin.train.data.domain_share["kinetix"]}
+    assert kin.train.data.nearest_windows and not mine.train.data.nearest_windows
+    alone = kin.only_suites("point-goal").train.data
+    assert alone.domain_share is None and alone.late_windows == kin.train.data.late_windows
     assert "metaworld" in kin.suites and mine.suites["kinetix"] is not kin.suites["kinetix"]  # a copy
     assert list(kin.only_suites(["mujoco"]).suites) == ["mujoco"]
     for empty in ("", " , ", []):

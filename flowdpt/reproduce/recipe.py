@@ -135,6 +135,25 @@ class Recipe:
             raise FlowDPTError("--suites needs at least one suite name (comma-separated, e.g. --suites point-goal)")
         out = copy.deepcopy(self)
         out.suites = {n: out.suites.get(n) or SuiteBudget() for n in names}
+        # the training block's per-domain levers keep the domains of the suites that remain
+        from ..errors import UnknownTaskError
+        from ..tasks import select_tasks
+        kept: set[str] = set()
+        for n, b in out.suites.items():
+            try:
+                kept |= {t.domain for t in select_tasks(b.patterns(n))}
+            except UnknownTaskError:
+                pass  # not registered (yet): the pipeline reports it when it looks for the suite's tasks
+        d = out.train.data
+        if d.domain_share:
+            d.domain_share = {k: v for k, v in d.domain_share.items() if k in kept} or None
+        for k in ("nearest_domains", "augment_domains"):
+            if getattr(d, k) is not None:
+                setattr(d, k, [x for x in getattr(d, k) if x in kept])
+        if d.nearest_windows and d.nearest_domains == []:
+            d.nearest_windows, d.nearest_domains = 0.0, None  # no suite left that the recipe retrieves for
+        if d.augment and d.augment_domains == []:
+            d.augment, d.augment_domains = 0.0, None
         return out
 
     @classmethod

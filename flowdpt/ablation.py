@@ -43,7 +43,7 @@ MARGIN = 0.2  # the acceptance: flow IQM >= Gaussian IQM + MARGIN on the held-ou
 def head_config(head: str, out: Path, *, config: str | None, steps: int, seed: int):
     """The training config of one head: identical for both heads but for ``model.head`` and the run dir."""
     from .training import TrainConfig
-    cfg = TrainConfig.from_yaml(config or "tiny")
+    cfg = TrainConfig.from_yaml(config or "demo")
     if config is None:
         for k, v in DEFAULTS["model"].items():
             setattr(cfg.model, k, v)

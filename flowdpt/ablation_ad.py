@@ -53,7 +53,7 @@ def arm_config(arm: str, out: Path, *, family: str, data: Path, config: str | No
         cfg.data.distinct_queries, cfg.data.independent_query = False, 0.0  # DPT query options
         cfg.steps = steps or cfg.steps
     else:
-        cfg = TrainConfig.from_yaml(config or "tiny")
+        cfg = TrainConfig.from_yaml(config or "demo")
         if config is None:
             for k, v in DEFAULTS["model"].items():
                 setattr(cfg.model, k, v)

@@ -37,7 +37,7 @@ NEEDS_CONTEXT = "linear-lqr"
 def demo_config(out: Path, quick: bool, steps: int | None, seed: int,
                 layout: str = "paper") -> tuple[CollectConfig, TrainConfig]:
     collect_cfg = CollectConfig(episodes=60 if quick else 200, seed=seed)
-    train_cfg = TrainConfig.from_yaml("tiny")
+    train_cfg = TrainConfig.from_yaml("demo")
     train_cfg.model.layout = layout
     train_cfg.data.distinct_queries = layout == "cached"  # what the cached layout's query copies allow
     train_cfg.steps = steps or (150 if quick else train_cfg.steps)

@@ -7,24 +7,24 @@ from typing import Any
 
 @dataclass
 class ModelConfig:
-    n_layers: int = 4
-    n_heads: int = 4
+    n_layers: int = 4               # transformer blocks
+    n_heads: int = 4                # attention heads per block
     d_model: int = 128              # must equal obs_emb + act_emb + rew_emb
-    d_ff: int = 512
-    obs_emb: int = 63
-    act_emb: int = 63
-    rew_emb: int = 2
+    d_ff: int = 512                 # MLP hidden width
+    obs_emb: int = 63               # observation share of a token
+    act_emb: int = 63               # action share of a token
+    rew_emb: int = 2                # reward share of a token
     context_len: int = 256          # context transitions L; a sequence is [BOS, query, L context tokens]
-    qk_norm: bool = True
-    bias: bool = True
-    dropout: float = 0.0
+    qk_norm: bool = True            # LayerNorm on each head's queries and keys (the authors')
+    bias: bool = True               # biases in the transformer's Linear layers
+    dropout: float = 0.0            # attention, residual and MLP dropout while training
     head: str = "flow"              # "flow" (rectified flow, the paper) or "gaussian" (the ablation)
     layout: str = "paper"           # "paper" (query first, nothing cached), "cached" (model/cached.py) or "ad"
                                     # (the Algorithm Distillation baseline, model/ad.py)
     cached_queries: int = 32        # layout cached: query copies per training sequence (context prefixes)
     flow_steps: int = 32            # Heun steps M at inference
-    fourier_min: float = 1.0
-    fourier_max: float = 1000.0
+    fourier_min: float = 1.0        # lowest initial frequency of the flow time embedding
+    fourier_max: float = 1000.0     # highest initial frequency of the flow time embedding
     # group name -> [obs_dim, action_dim]; filled from the dataset when training starts
     groups: dict[str, list[int]] = field(default_factory=dict)
 

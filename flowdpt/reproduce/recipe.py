@@ -54,18 +54,18 @@ class SuiteBudget:
 
 @dataclass
 class CollectStage:
-    workers: int = 2
-    seed: int = 0
+    workers: int = 2                   # collection processes (one task each at a time)
+    seed: int = 0                      # the CND noise and the environments' seeds
 
 
 @dataclass
 class EvalStage:
-    workers: int = 2
+    workers: int = 2                   # evaluation processes (one batch of jobs each at a time)
     prompt_size: int = 0               # transitions in the offline prompt; 0: the model's context length
     prompt_source: str = "demonstrator"  # demonstrator (its rollouts) | dataset (the end of the task's history)
     prompt_select: str = "auto"        # a prompt longer than the context: last | nearest | auto (as trained)
-    seed: int = 0
-    device: str = "auto"
+    seed: int = 0                      # the agents' noise and the environments' seeds
+    device: str = "auto"               # auto (CUDA when there is one) | cpu | cuda
     context_gain: bool = True          # held-out tasks also run with another task's prompt and an empty context
     batch_tasks: int = 16              # tasks of one group and condition stepped through one forward per step
     retrieval_lambda: float = 0.0      # > 0: the model's action mixed with the nearest prompt state's (REGENT)
@@ -86,19 +86,19 @@ class EvalStage:
 class Expect:
     """Measured costs the dry run multiplies with (quote the machine they were measured on)."""
     train_step_s: float = 0.4          # seconds per optimizer step of this recipe's model and batch
-    device: str = "this 2-core CPU"
+    device: str = "this 2-core CPU"    # where train_step_s was measured (printed by --dry-run)
     gpu_count: int = 0                 # > 0: report GPU-hours for training (torchrun on that many GPUs)
 
 
 @dataclass
 class Recipe:
-    name: str = "custom"
-    description: str = ""
-    suites: dict[str, SuiteBudget] = field(default_factory=dict)
-    collect: CollectStage = field(default_factory=CollectStage)
-    train: TrainConfig = field(default_factory=TrainConfig)
-    eval: EvalStage = field(default_factory=EvalStage)
-    expect: Expect = field(default_factory=Expect)
+    name: str = "custom"               # printed in reports and --dry-run
+    description: str = ""              # one paragraph: what the recipe is for
+    suites: dict[str, SuiteBudget] = field(default_factory=dict)  # suite -> its data and evaluation budget
+    collect: CollectStage = field(default_factory=CollectStage)   # how the histories are collected
+    train: TrainConfig = field(default_factory=TrainConfig)       # the training run (training/config.py)
+    eval: EvalStage = field(default_factory=EvalStage)            # how the checkpoint is evaluated
+    expect: Expect = field(default_factory=Expect)                # measured costs for --dry-run
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -12,7 +12,7 @@ from ..model.config import ModelConfig
 
 @dataclass
 class DataConfig:
-    root: str = "data"
+    root: str = "data"                # the dataset folder (flowdpt collect's --out)
     tasks: str | None = None          # comma-separated globs; None: every training task in root
     weights: Any = "volume"           # volume | task | domain | {task glob: weight}
     domain_share: dict[str, float] | None = None  # with weights: domain, relative shares (default 1 each)
@@ -22,45 +22,45 @@ class DataConfig:
     nearest_span: int = 4             # ... retrieved from a span of this many windows (context_len each)
     nearest_domains: list[str] | None = None  # ... only for tasks of these domains (None: every domain)
     late_windows: float = 0.0         # share of windows from the last late_fraction of the history (near-demonstrator)
-    late_fraction: float = 0.1
+    late_fraction: float = 0.1        # ... the history's last share that counts as late
     # task augmentation (off until measured): share of samples seen through a random orthogonal map of the
     # normalised observations and a signed permutation of the actions, so the query alone no longer names the policy
     augment: float = 0.0
     augment_domains: list[str] | None = None  # ... only for tasks of these domains (None: every domain)
     distinct_queries: bool = False    # layout cached: each query copy its own query state and target
     obs_norm: str = "task"            # task (the authors') | group | none
-    num_workers: int = 0
-    samples_per_epoch: int | None = None
+    num_workers: int = 0              # DataLoader worker processes (0: samples drawn in the training process)
+    samples_per_epoch: int | None = None  # samples per epoch (None: one per transition of the training tasks)
     preload: bool | None = None       # None: in RAM when the dataset is under 2 GB
 
 
 @dataclass
 class OptimConfig:
-    lr: float = 5e-5
-    betas: tuple[float, float] = (0.9, 0.99)
-    weight_decay: float = 1e-4
-    clip_grad: float = 2.5
-    warmup_ratio: float = 0.006
-    min_lr_ratio: float = 0.0
+    lr: float = 5e-5                  # AdamW peak learning rate (the authors')
+    betas: tuple[float, float] = (0.9, 0.99)  # AdamW betas
+    weight_decay: float = 1e-4        # on Linear weights only (configure_optimizer)
+    clip_grad: float = 2.5            # gradient norm clip
+    warmup_ratio: float = 0.006       # linear warmup over this share of the steps, then cosine
+    min_lr_ratio: float = 0.0         # the cosine ends at this share of lr
 
 
 @dataclass
 class TrainConfig:
-    model: ModelConfig = field(default_factory=ModelConfig)
-    data: DataConfig = field(default_factory=DataConfig)
-    optim: OptimConfig = field(default_factory=OptimConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)  # the architecture and its layout (model/config.py)
+    data: DataConfig = field(default_factory=DataConfig)     # what a training sample is
+    optim: OptimConfig = field(default_factory=OptimConfig)  # the optimizer and its schedule
     batch_size: int = 8               # per process
     steps: int = 1000                 # optimizer updates in total
-    seed: int = 5
-    out_dir: str = "runs/flowdpt"
-    save_every: int = 500
-    keep_checkpoints: int = 2
-    log_every: int = 10
+    seed: int = 5                     # samples, initial weights and flow noise (rank r: seed * 1000 + r)
+    out_dir: str = "runs/flowdpt"     # the run folder: checkpoints/, metrics.jsonl, train_config.json
+    save_every: int = 500             # steps between checkpoints (and the last step)
+    keep_checkpoints: int = 2         # the newest checkpoints kept; older ones are removed
+    log_every: int = 10               # steps between rows of metrics.jsonl
     device: str = "auto"              # auto | cpu | cuda | cuda:N
     precision: str = "auto"           # auto (bf16 autocast on CUDA, fp32 on CPU) | fp32 | bf16
     threads: int = 0                  # CPU threads for torch (0: leave torch's default)
-    tensorboard: bool = False
-    compile: bool = False
+    tensorboard: bool = False         # also write TensorBoard events (the tensorboard extra)
+    compile: bool = False             # torch.compile the model (GPUs; slower to start)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -1,4 +1,4 @@
-# The demo's settings: the tiny model on a 2-core CPU.
+# The demo's training: the tiny preset with a 64-transition context (more distinct queries per step).
 model:
   n_layers: 4
   n_heads: 4

@@ -1,5 +1,5 @@
-# The whole system on this 2-core CPU in at most 2 hours: all seven installed suites, one tiny model,
-# held-out tasks of every suite. Budgets were measured on this machine (docs/REPRODUCE.md has the runs).
+# The whole system on a 2-core CPU in at most 2 hours: seven suites, one tiny model, held-out tasks of every suite.
+# Per-suite budgets: CND episodes per history, evaluation seeds and tasks, and measured costs for --dry-run.
 name: cpu
 description: seven suites, tiny model, collect + train + evaluate + report in <= 2 h on 2 CPU cores
 suites:
@@ -21,21 +21,18 @@ suites:
              eval_steps_per_s: 70}
 collect: {workers: 2}
 train:
-  # The cached-context layout with a query state per query copy: 32 (state, demonstrator action) pairs
-  # supervised per window instead of one, for about the cost of the paper layout's step. One pair per window
-  # left MuJoCo and Meta-World with a few thousand labelled states per group in the first two runs
-  # (docs/REPRODUCE.md, "levers").
+  # cached layout, a query state per query copy: 32 labelled states per window instead of one, at about the same cost
   model: {n_layers: 4, n_heads: 4, d_model: 128, d_ff: 512, obs_emb: 63, act_emb: 63, rew_emb: 2, context_len: 128,
           layout: cached, cached_queries: 32}
-  # Equal domain shares, tilted towards the domains furthest from their demonstrators; half the queries
-  # drawn anywhere in the task's history so that a fixed offline prompt is not out of distribution.
+  # equal domain shares tilted towards the domains furthest from their demonstrators; half the queries drawn anywhere
+  # in the history, so a fixed offline prompt is not out of distribution; group obs statistics (held-out tasks have none)
   data: {weights: domain, obs_norm: group, independent_query: 0.5, distinct_queries: true,
          domain_share: {controlgym: 0.75, sinergym: 0.5, industrial_benchmark: 0.75, metadrive: 1.0,
                         citylearn: 1.5, metaworld: 1.5, mujoco: 1.5}}
   optim: {lr: 1.5e-3, weight_decay: 0.01, warmup_ratio: 0.05, min_lr_ratio: 0.05}
   batch_size: 32
-  steps: 12000                     # 56 min at 0.28 s a step (docs/REPRODUCE.md, fourth run; 5,500 in the third)
+  steps: 12000                     # the training that fits the 2-hour budget (about 56 min on 2 cores)
   save_every: 500
   log_every: 50
-eval: {workers: 2, prompt_source: dataset}  # the end of each history, as measured
-expect: {train_step_s: 0.28}
+eval: {workers: 2, prompt_source: dataset}  # prompt: the end of each collected history, the setting its results used
+expect: {train_step_s: 0.28}  # measured seconds a step, for --dry-run's estimate

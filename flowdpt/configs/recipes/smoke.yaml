@@ -1,4 +1,4 @@
-# A few minutes on a laptop: the whole pipeline on the two built-in families. CI runs it (and kills it).
+# The whole pipeline on the two built-in families in a few minutes; CI runs it (and kills it to test resuming).
 name: smoke
 description: collect -> train -> evaluate -> report on point-goal and linear-lqr, tiny model, minutes
 suites:

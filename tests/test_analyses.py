@@ -54,6 +54,6 @@ def test_analyze_end_to_end_and_the_report_from_json_alone(run_cli, tiny_run, tm
     pngs = ["prompt_sweep.png", "online_curves.png", "belief_entropy.png", "belief_kde.png"]
     for f in pngs + ["report.md"]:
         (out / f).unlink()
-    run_cli(["analyze", "report", "--out", out])
+    run_cli(["analyze-report", out])
     assert (out / "report.md").read_text() == report
     assert all((out / f).stat().st_size > 5000 for f in pngs)

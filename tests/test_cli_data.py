@@ -12,8 +12,8 @@ def test_cli_subprocesses_run_this_checkout():
     """The CLI tests must exercise this tree, not whatever an editable install last pointed at."""
     p = subprocess.run([sys.executable, "-c", "import flowdpt.cli; print(flowdpt.cli.__file__)"], env=cli_env(),
                        capture_output=True, text=True, cwd="/", check=True)
-    assert p.stdout.strip() == str(REPO / "flowdpt" / "cli.py")
-    assert cli.__file__ == str(REPO / "flowdpt" / "cli.py")
+    assert p.stdout.strip() == str(REPO / "flowdpt" / "cli" / "__init__.py")
+    assert cli.__file__ == str(REPO / "flowdpt" / "cli" / "__init__.py")
 
 
 def test_collect_then_data_check_json_accepts(collected, run_cli, capsys):

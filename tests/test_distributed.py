@@ -53,7 +53,7 @@ def runs(collected, tmp_path_factory):
 
 
 def test_python_m_flowdpt_cli_has_a_main_guard():
-    src = (REPO / "flowdpt" / "cli.py").read_text()
+    src = (REPO / "flowdpt" / "cli" / "__main__.py").read_text()
     assert 'if __name__ == "__main__":' in src and "sys.exit(main())" in src
 
 

@@ -1,0 +1,111 @@
+"""Experiment commands, each a resumable collect -> train -> evaluate -> report run: ``reproduce``, ``ablate``
+and ``demo``."""
+from __future__ import annotations
+
+import argparse
+
+from ..errors import FlowDPTError
+
+
+def add(sub: argparse._SubParsersAction) -> None:
+    r = sub.add_parser("reproduce", help="collect -> train -> evaluate -> report for a recipe (resumable)")
+    r.add_argument("--recipe", default="cpu", help="a shipped recipe (cpu, paper, smoke) or a YAML path")
+    r.add_argument("--out", help="output directory (data/, train/, eval/, results.json, report.md)")
+    r.add_argument("--stage", action="append", choices=["collect", "train", "evaluate", "report"],
+                   help="run only this stage (repeatable); default: all four")
+    r.add_argument("--dry-run", action="store_true", help="print the plan and the expected time; run nothing")
+    r.add_argument("--workers", type=int, help="evaluation processes (default: the recipe's)")
+    r.add_argument("--shard", help="K/N: evaluate only the K-th of N slices of the jobs (a SLURM array)")
+    r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--suites", help="A[,B]: run only these suites; one the recipe does not name gets the default "
+                                    "budget (a plugin family with a shipped recipe's settings)")
+    r.set_defaults(fn=cmd_reproduce)
+
+    ab = sub.add_parser("ablate", help="ablations as one command: train the variants alike, evaluate, report")
+    ab.add_argument("what", choices=["head", "ad"], help="head: the flow head against the Gaussian head; ad: DPT "
+                                                         "against Algorithm Distillation on the same data")
+    ab.add_argument("--family", help="the task family (default: detour, the multimodal one, for head; point-goal "
+                                     "for ad)")
+    ab.add_argument("--out", required=True, help="the ablation directory (data/, one run dir per arm, eval/, "
+                                                 "the report's JSON, markdown and PNGs)")
+    ab.add_argument("--steps", type=int, help="training steps of each arm (default: the ablation's budget)")
+    ab.add_argument("--seed", type=int, default=0)
+    ab.add_argument("--config", help="a TrainConfig YAML or shipped name used for both arms (default: the "
+                                     "ablation's small model)")
+    ab.add_argument("--dpt", metavar="CKPT", help="ad: the DPT arm is this checkpoint; AD is trained with its "
+                                                  "training config (data, model, batch, steps, seed)")
+    ab.add_argument("--data", metavar="DIR", help="ad: an existing dataset holding the family (no collection)")
+    ab.add_argument("--stage", action="append", choices=["collect", "train", "evaluate", "belief", "report"],
+                    help="run only this stage (repeatable; default: all; `report` alone rebuilds the report "
+                         "from the JSON; belief: head only)")
+    ab.add_argument("--workers", type=int, default=1, help="evaluation processes")
+    ab.add_argument("--no-progress", action="store_true")
+    ab.set_defaults(fn=cmd_ablate)
+
+    d = sub.add_parser("demo", help="the end-to-end demo: collect, train tiny, evaluate held-out tasks")
+    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--quick", action="store_true", help="a 2-minute smoke version (thresholds not enforced)")
+    d.add_argument("--steps", type=int, help="training steps (default: the demo's budget)")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--layout", choices=["paper", "cached"], default="paper",
+                   help="the model layout (cached: the context's keys and values are kept between actions, "
+                        "and each training query copy has a query state of its own)")
+    d.set_defaults(fn=cmd_demo)
+
+
+def cmd_reproduce(a: argparse.Namespace) -> int:
+    from ..reproduce.recipe import Recipe
+    recipe = Recipe.load(a.recipe)
+    if a.suites is not None:
+        recipe = recipe.only_suites(a.suites)
+    if a.dry_run:
+        from ..reproduce.plan import plan, print_plan
+        print_plan(plan(recipe))
+        return 0
+    if not a.out:
+        raise FlowDPTError("flowdpt reproduce needs --out DIR (or --dry-run)")
+    from ..reproduce.pipeline import run
+    return run(recipe, a.out, a.stage, workers=a.workers, shard=a.shard, plugins=tuple(a.plugin or ()),
+               progress=not a.no_progress)
+
+
+def cmd_demo(a: argparse.Namespace) -> int:
+    from ..demo import run_demo
+    return run_demo(a.out, quick=a.quick, steps=a.steps, seed=a.seed, layout=a.layout)
+
+
+def cmd_ablate(a: argparse.Namespace) -> int:
+    from pathlib import Path
+    if a.what == "ad":
+        return _ablate_ad(a)
+    if a.dpt or a.data:
+        raise FlowDPTError("--dpt and --data belong to `flowdpt ablate ad`")
+    from ..ablation import run_head_ablation
+    res = run_head_ablation(a.family or "detour", a.out, steps=a.steps, seed=a.seed, config=a.config,
+                            stages=a.stage, workers=a.workers, progress=not a.no_progress)
+    acc = res.get("acceptance")
+    if acc:
+        print(f"prompted IQM: flow {acc['flow_iqm']:.3f}, gaussian {acc['gaussian_iqm']:.3f}, difference "
+              f"{acc['difference']:+.3f} (margin {acc['margin']:+.2f}: {'passed' if acc['passed'] else 'not met'})")
+    if (Path(a.out) / "ablation.md").exists():
+        print(f"report: {Path(a.out) / 'ablation.md'}")
+    return 0
+
+
+def _ablate_ad(a: argparse.Namespace) -> int:
+    import time
+    from pathlib import Path
+    from ..ablation_ad import LABELS, run_ad_ablation
+    t = time.perf_counter()
+    res = run_ad_ablation(a.out, family=a.family or "point-goal", dpt=a.dpt, data=a.data, steps=a.steps,
+                          seed=a.seed, config=a.config, stages=a.stage, workers=a.workers,
+                          progress=not a.no_progress)
+    for arm, r in res.get("arms", {}).items():
+        if "online" in r:
+            lo, hi = r["online"]["late_episodes"]
+            late, off = r["online"]["late"], r["offline"]["iqm"]
+            print(f"{LABELS[arm]}: online IQM episodes {lo}-{hi} {late['iqm']:.3f} [{late['low']:.3f}, "
+                  f"{late['high']:.3f}], offline prompted {off['iqm']:.3f} [{off['low']:.3f}, {off['high']:.3f}]")
+    if (Path(a.out) / "ad.md").exists():
+        print(f"report: {Path(a.out) / 'ad.md'} ({time.perf_counter() - t:.0f} s)")
+    return 0

@@ -2,8 +2,8 @@
 eval, rerun to the end and compared with an uninterrupted run, and 30 corrupted-file mutations that must all
 fail with one clean line. One kill per command rather than three of train: each command resumes differently
 (task directories certified by their JSON, checkpoints with RNG and sampler state, per-job result files), and
-a kill of each is what can go wrong in each. The full runs are ``scripts/kill_and_resume.py --kills 20`` and
-``scripts/fuzz_files.py --mutations 200``."""
+a kill of each is what can go wrong in each. The full runs are ``tests/reliability/kill_and_resume.py --kills 20``
+and ``tests/reliability/fuzz_files.py --mutations 200``."""
 from __future__ import annotations
 
 import json
@@ -15,7 +15,7 @@ import numpy as np
 
 from conftest import REPO
 
-sys.path.insert(0, str(REPO / "scripts"))
+sys.path.insert(0, str(REPO / "tests" / "reliability"))
 import fuzz_files  # noqa: E402
 import kill_and_resume  # noqa: E402
 

@@ -4,7 +4,7 @@
 equal an uninterrupted run's: every dataset array, the final checkpoint bit for bit (weights, optimizer,
 scheduler, RNG states) on CPU, every evaluation record.
 
-    python scripts/kill_and_resume.py --kills 20 --seed 0 --out /tmp/reliability/kill
+    python tests/reliability/kill_and_resume.py --kills 20 --seed 0 --out /tmp/reliability/kill
 
 Each command runs in rounds: a fresh output directory, up to ``--per-round`` kills, then a run left to finish,
 then the comparison. Rounds go on until the command has been killed ``--kills`` times. A fifth of the kills land
@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 if str(REPO) not in sys.path:  # compare with this checkout's readers, whatever flowdpt is installed
     sys.path.insert(0, str(REPO))
 TASKS = "point-goal/angle-0[0-4]*,linear-lqr/sys-03[0-3]"  # the smoke recipe's 12 tasks

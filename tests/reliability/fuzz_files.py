@@ -3,7 +3,7 @@
 ``flowdpt data check``, ``flowdpt train`` and ``Agent.load``; every one must fail with one clear line that
 names the file (no traceback, no hang, no silent success on bad data).
 
-    python scripts/fuzz_files.py --mutations 200 --seed 0 --out /tmp/reliability/fuzz
+    python tests/reliability/fuzz_files.py --mutations 200 --seed 0 --out /tmp/reliability/fuzz
 
 The checks run in a long-lived worker process that calls ``flowdpt.cli.main`` (what the ``flowdpt`` console
 script runs) and ``Agent.load`` in-process, so each check costs milliseconds instead of a torch import; a
@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TASKS = "point-goal/angle-000.0,point-goal/angle-009.0,linear-lqr/sys-030,linear-lqr/sys-031"  # all train split
 TRAIN_YAML = """\
 model: {n_layers: 1, n_heads: 2, d_model: 32, d_ff: 64, obs_emb: 15, act_emb: 15, rew_emb: 2, context_len: 8}

@@ -105,7 +105,7 @@ def test_demonstrator_is_good(ib, no_network):
         rand = np.mean([_episode(env, lambda o: rng.uniform(-1, 1, 3).astype(np.float32), seed=s)[0]
                         for s in range(2)])
         assert ret > rand + 0.5 * (task.reference["expert_score"] - task.reference["random_score"])
-        assert ret >= 1.10 * task.reference["expert_score"]  # the 5 % bar: 10 episodes, citylearn_ib_scores.py
+        assert ret >= 1.10 * task.reference["expert_score"]  # the 5 % bar: 10 episodes, score_table.py --suite ib
 
 
 def test_collect_one_task(ib, no_network, tmp_path):

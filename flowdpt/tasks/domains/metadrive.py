@@ -50,7 +50,7 @@ SCORES_FILE = "data/metadrive/scores.json"
 
 # task -> (block string, map seed, accident_prob, demonstrator). The authors' def_S / cones_S have no map seed
 # (their map followed the episode seed); we fix scenario 0. cones_C_520 really has 4 curve blocks (the authors'
-# config), unlike def_C_520. Demonstrators: chosen by measurement (scripts/score_tables/metadrive_scores.py): the
+# config), unlike def_C_520. Demonstrators: chosen by measurement (scripts/score_table.py --suite metadrive): the
 # roundabouts use "route" because the stock expert leaves the road from spawn lane 2 there and IDM from every lane.
 TASKS: dict[str, tuple[str, int, float, str]] = {
     "def_S": ("SSSSSS", 0, 0.0, "expert"),

@@ -267,7 +267,7 @@ def _make_demonstrator(task: Task, env: gym.Env) -> MetaWorldExpert:
 # ---------------------------------------------------------------------------------------------- catalog
 
 def measured_scores() -> dict[str, dict[str, Any]]:
-    """Scores measured by ``scripts/score_tables/metaworld_controlgym_scores.py --write`` (package data), keyed by
+    """Scores measured by ``scripts/score_table.py --suite metaworld --write`` (package data), keyed by
     task name."""
     return package_json(SCORES_FILE).get("tasks", {})
 

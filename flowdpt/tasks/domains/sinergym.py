@@ -10,7 +10,7 @@ steps. Every ``mixed`` weather task is test.
 What differs from the reference, on purpose:
 
 * Observations are normalised with **fixed** per-building mean/std shipped in ``data/sinergym/obs_norm.json``
-  (measured once by ``scripts/score_tables/sinergym_scores.py``), not a running mean that drifts during evaluation.
+  (measured once by ``scripts/score_table.py --suite sinergym``), not a running mean that drifts during evaluation.
 * Actions live in [-1, 1]^2 and are mapped linearly onto the real setpoint box, then clipped.
 * EnergyPlus writes its outputs into a scratch directory per env, removed on ``close()`` and at interpreter
   exit; nothing lands in the working directory.
@@ -391,7 +391,7 @@ def make_env(task: Task, seed: int | None = None, *, normalise: bool = True) -> 
         if norm is None:
             raise FlowDPTError(f"task {task.name!r}: no fixed observation normalisation is shipped for building "
                                f"{p['building']!r} ({NORM_FILE}); measure it with "
-                               f"`python scripts/score_tables/sinergym_scores.py --write`")
+                               f"`python scripts/score_table.py --suite sinergym --write`")
     return SinergymMonthEnv(p["building"], p["weather"], tuple(p["months"]), norm=norm, task_name=task.name,
                             seed=seed)
 

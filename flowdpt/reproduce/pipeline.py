@@ -3,6 +3,10 @@
 Every stage skips what is done: collection skips complete tasks, training resumes from its last checkpoint
 (and does nothing once it reached the recipe's steps), evaluation skips jobs whose result file exists, and
 the report is rebuilt from results.json alone. A suite whose package is not installed is skipped with one line.
+
+A rerun into the same folder with another recipe compares each stage's inputs with those its outputs were
+made with (``stages.json``): changed collection settings are refused (collecting again would discard
+histories), a changed training starts afresh, a changed evaluation drops results.json and reruns.
 """
 from __future__ import annotations
 
@@ -23,6 +27,8 @@ from ..data.format import write_json_atomic
 from ..errors import FlowDPTError, UnknownTaskError
 from ..evaluation.conditions import condition_jobs
 from ..evaluation.jobs import EvalJob
+from ..locks import exclusive
+from ..shards import parse_shard
 from ..tasks import Task, select_tasks
 from .recipe import Recipe, SuiteBudget
 
@@ -128,6 +134,40 @@ class Reproduction:
                       f"{sum(x['transitions'] for x in new):,} new transitions) in {time.perf_counter() - t0:.0f} s",
                       flush=True)
 
+    def runnable(self, recipe: Recipe) -> list[str]:
+        return [s for s in recipe.suites if missing_package(s, recipe.suites[s]) is None]
+
+    def compare_recipe(self, stages: Sequence[str], ranks: int = 1) -> dict[str, list[str]]:
+        """The stages about to run whose recorded inputs differ from this recipe's, with the fields; refuses
+        what cannot be redone safely (see ``changes.plan_reruns``). Reads only, so every DDP rank agrees."""
+        from .changes import plan_reruns, read_record, stage_inputs
+        self._recorded = read_record(self.out, self.runnable)
+        self._current = stage_inputs(self.recipe, self.suites)
+        stale = plan_reruns(self.out, self._recorded, self._current, stages, STAGES)
+        if "train" in stale and ranks > 1:  # every rank would have to agree on dropping the run first
+            raise FlowDPTError(f"{self.run_dir}: the recipe's training changed ({'; '.join(stale['train'][:4])}); "
+                               f"start the new run once without torchrun, or remove {self.run_dir}, then rerun")
+        return stale
+
+    def drop_stale(self, stale: dict[str, list[str]], stages: Sequence[str]) -> None:
+        """Remove the outputs the changed recipe makes stale, then record the inputs of the stages about to
+        run: in this order, a kill in between leaves the change still to be found by the next run."""
+        from ..training.checkpoint import claim_run_dir
+        from .changes import write_record
+        if stale:
+            fields = sorted({f.split(":")[0] for d in stale.values() for f in d})
+            redo = [f"{s} {'from scratch' if s == 'train' else 'again'}" for s in stale]
+            if "report" in stages:
+                redo.append("report")
+            print(f"recipe changed since {self.out} was made ({', '.join(fields[:6])}"
+                  f"{', ...' if len(fields) > 6 else ''}): rerunning {', '.join(redo)}", flush=True)
+        if "train" in stale:  # a resumed old run would mix two recipes' steps; replace it, as train's fresh does
+            with exclusive(self.run_dir, "flowdpt reproduce train"):
+                claim_run_dir(self.run_dir, resume=False, fresh=True)
+        if "evaluate" in stale:  # results.json is the old evaluation's; its job files rerun by their identity
+            (self.out / "results.json").unlink(missing_ok=True)
+        write_record(self.out, self._recorded, self._current, stages)
+
     def train_config(self):
         cfg = copy.deepcopy(self.recipe.train)
         cfg.data.root, cfg.out_dir = str(self.data), str(self.run_dir)
@@ -164,15 +204,19 @@ class Reproduction:
         ck = resolve_checkpoint(self.run_dir)
         jobs = self.jobs()
         e = self.recipe.eval
-        res = run_jobs(ck, jobs, self.eval_dir, workers=workers or e.workers, data=self.data, device=e.device,
-                       seed0=e.seed, plugins=self.plugins, progress=self.progress, batch_tasks=e.batch_tasks,
-                       shard=shard, retrieval_lambda=e.retrieval_lambda, prompt_select=e.prompt_select)
-        print(f"  evaluate: {res['done']} job(s) run, {res['skipped']} already done ({len(jobs)} in the recipe)")
-        if shard:
-            print(f"  shard {shard}: merge with `flowdpt reproduce --recipe ... --out {self.out} --stage evaluate` "
-                  f"once every shard's eval/jobs/*.json is in {self.eval_dir / 'jobs'}")
-            return None
-        return self.write_results(load_records(self.eval_dir, jobs))
+        # shards of one evaluation run side by side in one folder: each locks its own slice, a whole run the folder
+        kn = parse_shard(shard)
+        lock_dir = self.eval_dir / f".shard-{kn[0]}-of-{kn[1]}" if kn else self.eval_dir
+        with exclusive(lock_dir, f"flowdpt reproduce evaluate{f' --shard {shard}' if shard else ''}"):
+            res = run_jobs(ck, jobs, self.eval_dir, workers=workers or e.workers, data=self.data, device=e.device,
+                           seed0=e.seed, plugins=self.plugins, progress=self.progress, batch_tasks=e.batch_tasks,
+                           shard=shard, retrieval_lambda=e.retrieval_lambda, prompt_select=e.prompt_select)
+            print(f"  evaluate: {res['done']} job(s) run, {res['skipped']} already done ({len(jobs)} in the recipe)")
+            if not shard:
+                return self.write_results(load_records(self.eval_dir, jobs))
+        print(f"  shard {shard}: merge with `flowdpt reproduce --recipe ... --out {self.out} --stage evaluate` "
+              f"once every shard's eval/jobs/*.json is in {self.eval_dir / 'jobs'}")
+        return None
 
     def write_results(self, records: list[dict]) -> dict[str, Any]:
         suite_of = {}
@@ -260,11 +304,13 @@ def run(recipe: Recipe, out: str | Path, stages: Sequence[str] | None = None, *,
     if world > 1 and stages != ["train"]:
         raise FlowDPTError(f"under torchrun (WORLD_SIZE={world}) run the train stage alone (--stage train); "
                            f"collect, evaluate and report run as plain processes (they shard with --shard K/N)")
+    rep = Reproduction(recipe, out, plugins=plugins, progress=progress and rank == 0)
+    stale = rep.compare_recipe(stages, ranks=world)
     if rank != 0:  # a DDP rank other than 0 trains and writes nothing else
-        Reproduction(recipe, out, plugins=plugins, progress=False).train()
+        rep.train()
         return 0
-    rep = Reproduction(recipe, out, plugins=plugins, progress=progress)
     rep.out.mkdir(parents=True, exist_ok=True)
+    rep.drop_stale(stale, stages)
     write_json_atomic(rep.out / "recipe.json", recipe.to_dict())
     tpath = rep.out / "timings.json"
     timings = json.loads(tpath.read_text()) if tpath.exists() else {"stages": {}, "runs": []}

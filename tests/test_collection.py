@@ -249,3 +249,27 @@ def test_corrupt_or_mismatched_outputs_are_redone(tmp_path):
     assert check_dataset(out)["ok"]
     rows = collect(pattern, out, cfg, progress=False)
     assert [r["skipped"] for r in rows] == [True, True]
+
+
+def test_a_task_collected_with_other_settings_is_not_done_and_is_refused_with_its_setting(tmp_path):
+    """A second collect with another episode count or seed must not count the old task as done (its history
+    is not the one asked for), nor replace it silently: one line names the task and the setting."""
+    out, name = tmp_path / "data", "point-goal/angle-000.0"
+    d = task_dir(out, get_task(name))
+    collect(name, out, CollectConfig(episodes=2, score_episodes=1, workers=1), progress=False)
+    before = (d / "history-000.h5").read_bytes()
+    rows = collect(name, out, CollectConfig(episodes=2, score_episodes=1, workers=3), progress=False)
+    assert rows[0]["skipped"]  # workers decide no history: still done
+    from flowdpt.collection.collect import is_complete
+    for change, line in (({"episodes": 3}, "episodes: 2 -> 3"), ({"seed": 1}, "seed: 0 -> 1"),
+                         ({"schedule": "linear"}, "schedule: power -> linear")):
+        cfg = CollectConfig(**{"episodes": 2, "score_episodes": 1, "workers": 1, **change})
+        assert not is_complete(d, cfg) and is_complete(d)
+        with pytest.raises(FlowDPTError) as e:
+            collect(name, out, cfg, progress=False)
+        msg = str(e.value)
+        assert "\n" not in msg and f"task {name} was collected with other settings" in msg and line in msg, msg
+        assert (d / "history-000.h5").read_bytes() == before  # kept
+    rows = collect(name, out, CollectConfig(episodes=3, score_episodes=1, workers=1), progress=False, overwrite=True)
+    assert not rows[0]["skipped"] and json.loads(metadata_path(d).read_text())["collection"]["episodes"] == 3
+    assert collect(name, out, CollectConfig(episodes=3, score_episodes=1, workers=1), progress=False)[0]["skipped"]

@@ -113,8 +113,37 @@ def collect_history(task: Task, cfg: CollectConfig, index: int = 0) -> dict[str,
             "episode_returns": returns, "episode_success": success_l, "eps": eps_l}
 
 
-def is_complete(tdir: Path) -> bool:
-    """A task directory is complete iff its JSON says so and every file it lists has the listed length."""
+# the settings that decide a task's histories and anchors (not ``workers``); stored under "collection"
+HISTORY_SETTINGS = ("episodes", "histories", "schedule", "schedule_kwargs", "score_episodes", "seed")
+
+
+def setting_changes(tdir: Path, cfg: CollectConfig) -> list[str]:
+    """``setting: recorded -> asked`` for each history setting the task at ``tdir`` was collected with that
+    differs from ``cfg``. A setting the metadata does not record (a converted dataset) is not compared."""
+    import json
+    try:
+        done = json.loads(metadata_path(tdir).read_text()).get("collection") or {}
+    except (OSError, ValueError, AttributeError):
+        return []
+    asked = json.loads(json.dumps({k: getattr(cfg, k) for k in HISTORY_SETTINGS}))
+    return [f"{k}: {done[k]} -> {asked[k]}" for k in HISTORY_SETTINGS
+            if isinstance(done, dict) and k in done and done[k] != asked[k]]
+
+
+def refuse_other_settings(task: Task, tdir: Path, cfg: CollectConfig, others: int = 0) -> None:
+    """A task collected with other settings is not the one asked for; collecting it again would discard its
+    histories, so say so instead of skipping it as done or replacing it."""
+    diff = setting_changes(tdir, cfg)
+    if diff:
+        more = f" (and {others} more task(s))" if others else ""
+        raise FlowDPTError(f"{tdir}: task {task.name} was collected with other settings ({'; '.join(diff)}){more}; "
+                           f"its histories are kept: collect into another --out, restore the settings, or pass "
+                           f"overwrite to collect it again")
+
+
+def is_complete(tdir: Path, cfg: CollectConfig | None = None) -> bool:
+    """A task directory is complete iff its JSON says so, every file it lists has the listed length and, given
+    ``cfg``, it was collected with ``cfg``'s history settings."""
     import json
     p = metadata_path(tdir)
     if not p.exists():
@@ -122,6 +151,8 @@ def is_complete(tdir: Path) -> bool:
     try:
         meta = json.loads(p.read_text())
         if not meta.get("complete"):
+            return False
+        if cfg is not None and setting_changes(tdir, cfg):
             return False
         import h5py
         for name, info in meta["files"].items():
@@ -135,19 +166,25 @@ def is_complete(tdir: Path) -> bool:
         return False
 
 
-def collect_task(task_name: str, out: str, cfg: CollectConfig, plugins: tuple[str, ...] = ()) -> dict[str, Any]:
-    """Collect one task into ``out`` unless it is complete already. Returns a summary row."""
+def collect_task(task_name: str, out: str, cfg: CollectConfig, plugins: tuple[str, ...] = (),
+                 overwrite: bool = False) -> dict[str, Any]:
+    """Collect one task into ``out`` unless it is complete already. Returns a summary row. A task collected
+    with other history settings is refused, or collected again with ``overwrite``."""
     load_plugins(plugins)
     task = get_task(task_name)
     tdir = task_dir(out, task)
-    if is_complete(tdir):  # checked before locking too, so that skipping a complete task touches nothing
-        return _collect_task(task, tdir, cfg)
+    if not overwrite:
+        refuse_other_settings(task, tdir, cfg)
+    if is_complete(tdir, cfg):  # checked before locking too, so that skipping a complete task touches nothing
+        return _collect_task(task, tdir, cfg, overwrite)
     with exclusive(tdir, f"flowdpt collect {task.name}"):  # two runs on one task: the second refuses
-        return _collect_task(task, tdir, cfg)
+        return _collect_task(task, tdir, cfg, overwrite)
 
 
-def _collect_task(task, tdir: Path, cfg: CollectConfig) -> dict[str, Any]:
-    if is_complete(tdir):
+def _collect_task(task, tdir: Path, cfg: CollectConfig, overwrite: bool = False) -> dict[str, Any]:
+    if not overwrite:
+        refuse_other_settings(task, tdir, cfg)  # again under the lock: another run may have finished it
+    if is_complete(tdir, cfg):
         for stale in tdir.glob("*.partial"):
             stale.unlink()  # never part of a complete task; `data check` would flag it forever otherwise
         return {"task": task.name, "skipped": True}
@@ -203,9 +240,10 @@ def _collect_task(task, tdir: Path, cfg: CollectConfig) -> dict[str, Any]:
 
 
 def collect(patterns: str, out: str | Path, cfg: CollectConfig | None = None, *, plugins: tuple[str, ...] = (),
-            progress: bool = True, shard: str | None = None) -> list[dict[str, Any]]:
+            progress: bool = True, shard: str | None = None, overwrite: bool = False) -> list[dict[str, Any]]:
     """Collect every task matching ``patterns`` into ``out``, in parallel, skipping complete tasks.
-    ``shard="K/N"`` keeps the K-th of N disjoint slices of the task list (one SLURM array job each)."""
+    ``shard="K/N"`` keeps the K-th of N disjoint slices of the task list (one SLURM array job each).
+    A task collected with other history settings is refused before any work (``overwrite``: collected again)."""
     cfg = cfg or CollectConfig()
     load_plugins(plugins)
     tasks = select_tasks(patterns)
@@ -219,12 +257,15 @@ def collect(patterns: str, out: str | Path, cfg: CollectConfig | None = None, *,
     for t in tasks:
         if not t.runnable:
             t.make_env()  # raises the clear missing-suite error
+    other = [t for t in tasks if not overwrite and setting_changes(task_dir(out, t), cfg)]
+    if other:
+        refuse_other_settings(other[0], task_dir(out, other[0]), cfg, others=len(other) - 1)
     workers = cfg.workers or min(os.cpu_count() or 1, len(tasks))
     rows: list[dict[str, Any]] = []
     bar = tqdm(total=len(tasks), desc="collect", unit="task", disable=not progress)
     if workers <= 1:
         for t in tasks:
-            rows.append(collect_task(t.name, str(out), cfg, plugins))
+            rows.append(collect_task(t.name, str(out), cfg, plugins, overwrite))
             bar.update()
     else:
         # fork is cheap, but not after JAX has started its threads in this process (Kinetix): a forked child
@@ -232,7 +273,7 @@ def collect(patterns: str, out: str | Path, cfg: CollectConfig | None = None, *,
         fork = "fork" in mp.get_all_start_methods() and "jax" not in sys.modules
         ctx = mp.get_context("fork" if fork else "spawn")
         with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            futs = [pool.submit(collect_task, t.name, str(out), cfg, plugins) for t in tasks]
+            futs = [pool.submit(collect_task, t.name, str(out), cfg, plugins, overwrite) for t in tasks]
             for fut in as_completed(futs):
                 rows.append(fut.result())
                 bar.update()

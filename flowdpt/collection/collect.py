@@ -141,11 +141,12 @@ def refuse_other_settings(task: Task, tdir: Path, cfg: CollectConfig, others: in
                            f"overwrite to collect it again")
 
 
-def is_complete(tdir: Path, cfg: CollectConfig | None = None) -> bool:
+def is_complete(tdir: Path, cfg: CollectConfig | None = None, name: str | None = None) -> bool:
     """A task directory is complete iff its JSON says so, every file it lists has the listed length and, given
-    ``cfg``, it was collected with ``cfg``'s history settings."""
+    ``cfg``, it was collected with ``cfg``'s history settings. ``name``: the task folder's name where ``tdir``
+    is a temp folder (the JSON is ``<name>.json``)."""
     import json
-    p = metadata_path(tdir)
+    p = Path(tdir) / f"{name}.json" if name else metadata_path(tdir)
     if not p.exists():
         return False
     try:

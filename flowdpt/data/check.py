@@ -1,6 +1,8 @@
 """``flowdpt data check``: validate a dataset directory file by file, one clear line per problem."""
 from __future__ import annotations
 
+import errno
+import os
 from pathlib import Path
 from typing import Any
 
@@ -79,35 +81,102 @@ def check_dataset(root: str | Path, deep: bool = True) -> dict[str, Any]:
             "episodes": episodes, "transitions": transitions, "errors": errors, "per_task": tasks}
 
 
+MERGING = ".merging"   # a task being copied into the merged folder (a unique name per try)
+MERGED = ".merged"     # a source task of a --move across file systems, already in the merged folder
+
+
 def merge_datasets(out: str | Path, sources: list[str | Path], move: bool = False) -> int:
     """Gather the complete task directories of several collection shards under ``out`` (same relative
-    paths). A task found complete in two places is an error unless the copies hold the same files."""
+    paths). A task found complete in two places is an error unless the copies hold the same files.
+
+    A kill at any point loses nothing and the same command finishes the merge: a task is either where it
+    was or complete in ``out``. ``move`` renames a task into place (one atomic step on one file system; across
+    file systems it is copied, made durable and renamed, and only then removed from its source). A copy that
+    a kill left half-way is removed, a complete one put in place, on the next run."""
+    from ..locks import exclusive
+    out = Path(out)
+    with exclusive(out, f"flowdpt data merge{' --move' if move else ''}"):
+        _recover(out, list(map(Path, sources)))
+        merged = 0
+        for src in map(Path, sources):
+            if not src.is_dir():
+                raise DatasetError(f"{src}: no such dataset directory")
+            for d in find_task_dirs(src):
+                merged += _merge_task(d, out / d.relative_to(src), move)
+        return merged
+
+
+def _is_temp(p: Path) -> bool:
+    return p.is_dir() and not p.is_symlink() and p.name.endswith((MERGING, MERGED))
+
+
+def _recover(out: Path, sources: list[Path]) -> None:
+    """Finish or undo what a killed merge left: a complete copy in ``out`` is renamed onto its task (unless
+    the task is there already), a partial one removed; a moved source's leftover is removed (its task is in
+    ``out``, put there before the source was renamed)."""
+    import shutil
+    from ..atomic import fsync_dir
+    from ..collection.collect import is_complete
+    for tmp in sorted(p for p in out.rglob(f"*{MERGING}") if _is_temp(p)):
+        stem = tmp.name[: -len(MERGING)]
+        dest = tmp.with_name(stem[1:].rsplit(".", 1)[0] if stem.startswith(".") else stem)  # .NAME.TOKEN or NAME
+        if not dest.exists() and is_complete(tmp, name=dest.name):
+            tmp.rename(dest)
+            print(f"data merge: {dest} recovered from an interrupted merge", flush=True)
+        else:
+            shutil.rmtree(tmp)
+        fsync_dir(tmp.parent)
+    for src in sources:
+        for left in sorted(p for p in src.rglob(f"*{MERGED}") if _is_temp(p)) if src.is_dir() else ():
+            shutil.rmtree(left)
+
+
+def _merge_task(d: Path, dest: Path, move: bool) -> int:
     import json
     import shutil
-    out = Path(out)
-    merged = 0
-    for src in map(Path, sources):
-        if not src.is_dir():
-            raise DatasetError(f"{src}: no such dataset directory")
-        for d in find_task_dirs(src):
-            mp = metadata_path(d)
-            meta = json.loads(mp.read_text()) if mp.exists() else {}
-            if not meta.get("complete"):
-                raise DatasetError(f"{d}: not a complete task (its collection did not finish); rerun that shard's "
-                                   f"`flowdpt collect` first")
-            dest = out / d.relative_to(src)
-            if dest.exists():
-                old = json.loads(metadata_path(dest).read_text()) if metadata_path(dest).exists() else {}
-                if old.get("files") == meta.get("files"):
-                    continue
-                raise DatasetError(f"{dest} exists and differs from {d}: two shards collected the same task")
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            tmp = dest.with_name(dest.name + ".merging")
-            shutil.rmtree(tmp, ignore_errors=True)
-            if move:
-                shutil.move(str(d), str(tmp))
-            else:
-                shutil.copytree(d, tmp)
-            tmp.rename(dest)
-            merged += 1
-    return merged
+    import tempfile
+    from ..atomic import fsync_dir, fsync_file
+    mp = metadata_path(d)
+    meta = json.loads(mp.read_text()) if mp.exists() else {}
+    if not meta.get("complete"):
+        raise DatasetError(f"{d}: not a complete task (its collection did not finish); rerun that shard's "
+                           f"`flowdpt collect` first")
+    if dest.exists():
+        old = json.loads(metadata_path(dest).read_text()) if metadata_path(dest).exists() else {}
+        if old.get("files") != meta.get("files"):
+            raise DatasetError(f"{dest} exists and differs from {d}: two shards collected the same task")
+        if move:  # a move killed after its copy was in place: the source's copy is the one left to remove
+            _remove_source(d)
+        return 0
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    if move:
+        try:
+            os.rename(d, dest)  # one step: the task is in the source or in out, never in between
+            fsync_dir(dest.parent)
+            fsync_dir(d.parent)
+            return 1
+        except OSError as e:
+            if e.errno != errno.EXDEV:
+                raise
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=MERGING, dir=dest.parent))
+    shutil.copytree(d, tmp, dirs_exist_ok=True)
+    for p in tmp.rglob("*"):
+        if p.is_file() and not p.is_symlink():
+            fsync_file(p)
+    fsync_dir(tmp)
+    tmp.rename(dest)
+    fsync_dir(dest.parent)
+    if move:  # across file systems: out holds the task durably; only now does the source go
+        _remove_source(d)
+    return 1
+
+
+def _remove_source(d: Path) -> None:
+    """Rename first, so that a kill during the removal leaves a ``.merged`` folder, not a torn task."""
+    import shutil
+    import tempfile
+    from ..atomic import fsync_dir
+    left = Path(tempfile.mkdtemp(prefix=f".{d.name}.", suffix=MERGED, dir=d.parent))
+    os.replace(d, left)
+    fsync_dir(d.parent)
+    shutil.rmtree(left)

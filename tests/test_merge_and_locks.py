@@ -121,3 +121,72 @@ def test_merge_refuses_a_folder_in_use_and_takes_over_a_killed_holders_lock(tmp_
     assert (out / LOCK_FILE).exists()  # the killed holder's file, no longer locked
     assert merge_datasets(out, srcs, move=True) == 2 * N
     assert not (out / LOCK_FILE).exists()
+
+
+def test_convert_refuses_a_folder_in_use_and_takes_over_a_killed_holders_lock(tmp_path):
+    from flowdpt.interop.authors import from_authors
+    from test_convert import write_authors
+    src, out = write_authors(tmp_path / "authors"), tmp_path / "ours"
+    p = _holder(out)
+    try:
+        with pytest.raises(FlowDPTError) as e:
+            from_authors(src, out)
+        assert "\n" not in str(e.value) and f"{out} is in use by a test holder" in str(e.value)
+        assert [x.name for x in out.iterdir()] == [LOCK_FILE]  # nothing written beside the holder
+    finally:
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+    from_authors(src, out)  # the dead holder's lock file does not make `out` a used folder
+    assert (out / "model.safetensors").exists() and not (out / LOCK_FILE).exists()
+    with pytest.raises(FlowDPTError, match="already exists and is not an empty folder"):
+        from_authors(src, out)  # a finished conversion is still never replaced
+    bad = tmp_path / "never"
+    with pytest.raises(FlowDPTError):
+        from_authors(tmp_path / "missing", bad)
+    assert not bad.exists()  # a failed conversion leaves no folder behind
+
+
+def test_analyze_refuses_a_folder_in_use(tmp_path):
+    from flowdpt.evaluation import analyses
+    p = _holder(tmp_path / "an")
+    try:
+        with pytest.raises(FlowDPTError, match="in use by a test holder"):
+            analyses.save(tmp_path / "an", {"analysis": "belief"})
+        assert not (tmp_path / "an" / "belief.json").exists()
+    finally:
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+    analyses.save(tmp_path / "an", {"analysis": "belief"})
+    assert (tmp_path / "an" / "belief.json").exists() and not (tmp_path / "an" / LOCK_FILE).exists()
+
+
+def test_demonstrator_resume_unpickles_only_what_flowdpt_wrote(tmp_path):
+    """`demonstrators train --resume` loads sb3_model.zip / vec_normalize.pkl only if their SHA-256 is the one
+    recorded when flowdpt wrote them: a pickle put there by someone else is refused, never run."""
+    pytest.importorskip("stable_baselines3")
+    pytest.importorskip("mujoco")
+    import pickle
+    from flowdpt.demonstrators.train import CHECKSUMS, train_demonstrator
+    out = tmp_path / "demo"
+    kw = dict(algo="sac", eval_every=100, eval_episodes=1, progress=False)
+    train_demonstrator("Swimmer-v4", out, steps=100, **kw)  # Swimmer: VecNormalize too
+    sums = json.loads((out / CHECKSUMS).read_text())
+    assert set(sums) == {"sb3_model.zip", "vec_normalize.pkl"} and all(len(v) == 1 for v in sums.values())
+    train_demonstrator("Swimmer-v4", out, steps=200, resume=True, **kw)  # its own files: resumed
+    assert json.loads((out / "train_log.json").read_text())["evals"][-1]["steps"] == 200
+
+    marker = tmp_path / "ran"
+
+    class Evil:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+    good = (out / "vec_normalize.pkl").read_bytes()
+    (out / "vec_normalize.pkl").write_bytes(pickle.dumps(Evil()))
+    with pytest.raises(FlowDPTError) as e:
+        train_demonstrator("Swimmer-v4", out, steps=300, resume=True, **kw)
+    assert "\n" not in str(e.value) and "vec_normalize.pkl: SHA-256" in str(e.value) and "refusing" in str(e.value)
+    assert not marker.exists()
+    (out / "vec_normalize.pkl").write_bytes(good)
+    (out / CHECKSUMS).unlink()
+    with pytest.raises(FlowDPTError, match=r"vec_normalize.pkl: no checksum recorded"):
+        train_demonstrator("Swimmer-v4", out, steps=300, resume=True, **kw)

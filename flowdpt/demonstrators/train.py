@@ -9,7 +9,6 @@ it; SAC's replay buffer is not saved, so a resumed run refills it). Needs ``pip 
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -17,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from ..atomic import atomic_path, atomic_write
 from ..errors import FlowDPTError, MissingExtraError
 from ..tasks.actor import NumpyActor
 from ..tasks.base import policy_episodes
@@ -86,15 +86,70 @@ def export_actor(model, action_space, obs_rms=None, clip_obs: float = 10.0) -> d
 
 
 def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    with atomic_path(path, suffix=".partial.npz") as tmp:  # numpy adds .npz to a name without it
+        np.savez(tmp, **arrays)
+
+
+CHECKSUMS = "checksums.json"  # SHA-256 of the pickles this program wrote into the folder
+PICKLES = ("sb3_model.zip", "vec_normalize.pkl")
+
+
+def _read_checksums(out: Path) -> dict[str, list[str]]:
+    try:
+        d = json.loads((out / CHECKSUMS).read_text())
+    except (OSError, ValueError):
+        return {}
+    return {k: [x for x in v if isinstance(x, str)] for k, v in d.items() if isinstance(v, list)} \
+        if isinstance(d, dict) else {}
+
+
+def _allow(path: Path, sums: list[str]) -> None:
+    from ..atomic import atomic_write
+    rec = _read_checksums(path.parent)
+    rec[path.name] = sums
+    atomic_write(path.parent / CHECKSUMS, json.dumps(rec, indent=1))
+
+
+def save_pickle(path: Path, write, suffix: str = ".partial") -> None:
+    """Write a pickle with ``write(temp_path)`` and record its SHA-256, so that ``--resume`` loads only what
+    this program wrote. The new checksum is allowed before the rename and the old one dropped after it: a kill
+    at any point leaves the file on disk with a recorded checksum."""
+    from ..data.format import file_sha256
+    with atomic_path(path, suffix=suffix) as tmp:
+        write(tmp)
+        new = file_sha256(tmp)
+        _allow(path, [new] + [x for x in _read_checksums(path.parent).get(path.name, []) if x != new][:1])
+    _allow(path, [new])
+
+
+def verify_pickle(path: Path) -> None:
+    """Refuse to unpickle ``path`` unless its SHA-256 is one recorded when this program wrote it (a
+    downloaded or edited folder could hold a pickle that runs code)."""
+    from ..data.format import file_sha256
+    want = _read_checksums(path.parent).get(path.name)
+    if not want:
+        raise FlowDPTError(f"{path}: no checksum recorded for it in {path.parent / CHECKSUMS}; a pickle flowdpt "
+                           f"did not write is never loaded (it could run code): remove it, or train without --resume")
+    got = file_sha256(path)
+    if got not in want:
+        raise FlowDPTError(f"{path}: SHA-256 {got[:12]}... differs from the {want[0][:12]}... recorded when "
+                           f"flowdpt wrote it; refusing to unpickle it: remove it, or train without --resume")
 
 
 def train_demonstrator(env_id: str, out: str | Path, *, steps: int | None = None, seed: int = 0,
                        algo: str | None = None, eval_every: int = 10_000, eval_episodes: int = 5,
                        resume: bool = False, progress: bool = True) -> Path:
-    """Train ``env_id`` (a Gymnasium id, e.g. ``Hopper-v4``) and return the path of the best exported actor."""
+    """Train ``env_id`` (a Gymnasium id, e.g. ``Hopper-v4``) and return the path of the best exported actor.
+    Holds ``out``'s lock: two trainings into one folder would overwrite each other's model."""
+    from ..locks import exclusive
+    out = Path(out)
+    with exclusive(out, f"flowdpt demonstrators train {env_id}"):
+        return _train_demonstrator(env_id, out, steps=steps, seed=seed, algo=algo, eval_every=eval_every,
+                                   eval_episodes=eval_episodes, resume=resume, progress=progress)
+
+
+def _train_demonstrator(env_id: str, out: Path, *, steps: int | None, seed: int, algo: str | None,
+                        eval_every: int, eval_episodes: int, resume: bool, progress: bool) -> Path:
     try:
         import gymnasium as gym
         import stable_baselines3 as sb3
@@ -107,8 +162,6 @@ def train_demonstrator(env_id: str, out: str | Path, *, steps: int | None = None
     if algo not in ("sac", "td3", "ppo"):
         raise FlowDPTError(f"algo must be sac, td3 or ppo, got {algo!r}")
     steps = int(steps or recipe.steps)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     best_path, log_path, zip_path = out / f"{env_id}.npz", out / "train_log.json", out / "sb3_model.zip"
     norm_path = out / "vec_normalize.pkl"
     env, eval_env = gym.make(env_id), gym.make(env_id)
@@ -116,11 +169,15 @@ def train_demonstrator(env_id: str, out: str | Path, *, steps: int | None = None
     if recipe.normalize:
         from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
         venv = DummyVecEnv([lambda: gym.make(env_id)])
-        env = (VecNormalize.load(str(norm_path), venv) if resume and norm_path.exists()
-               else VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=kwargs_gamma(recipe)))
+        if resume and norm_path.exists():
+            verify_pickle(norm_path)
+            env = VecNormalize.load(str(norm_path), venv)
+        else:
+            env = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=kwargs_gamma(recipe))
     cls = {"sac": sb3.SAC, "td3": sb3.TD3, "ppo": sb3.PPO}[algo]
     kwargs = dict(recipe.kwargs) if algo == recipe.algo else {}
     if resume and zip_path.exists():
+        verify_pickle(zip_path)
         model = cls.load(zip_path, env=env, device="cpu")
         log = json.loads(log_path.read_text()) if log_path.exists() else {"evals": []}
     else:
@@ -148,12 +205,10 @@ def train_demonstrator(env_id: str, out: str | Path, *, steps: int | None = None
                               trained_steps=np.array(self.num_timesteps), eval_return=np.array(mean))
                 _save_npz_atomic(best_path, arrays)
                 log["best"] = {"steps": int(self.num_timesteps), "mean_return": mean}
-            self.model.save(zip_path)
+            save_pickle(zip_path, self.model.save, ".partial.zip")  # SB3 adds .zip to a name without it
             if vec is not None:
-                vec.save(str(norm_path))
-            tmp = log_path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(log, indent=1))
-            os.replace(tmp, log_path)
+                save_pickle(norm_path, lambda tmp: vec.save(str(tmp)))
+            atomic_write(log_path, json.dumps(log, indent=1))
             if progress:
                 print(f"{env_id} {self.num_timesteps:>8d} steps: return {mean:.1f} (best {best:.1f}), "
                       f"{(time.perf_counter() - t0) / 60:.1f} min", flush=True)

@@ -21,6 +21,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..data.format import write_json_atomic
+from ..locks import exclusive
 from ..errors import FlowDPTError
 from .evaluate import _offline_runs
 from .jobs import EvalJob, load_records, run_jobs
@@ -64,7 +65,8 @@ def prompt_sweep(checkpoint: str | Path, tasks: Sequence[str], out: Path, *, con
                  seed0: int = 0, plugins: tuple[str, ...] = ()) -> dict[str, Any]:
     sizes = sweep_sizes(context_len)
     jobs = [EvalJob(t, "offline", episodes, seeds, k, source, label="sweep") for t in tasks for k in sizes]
-    run_jobs(checkpoint, jobs, out / "jobs", workers=workers, data=data, seed0=seed0, plugins=plugins)
+    with exclusive(out, "flowdpt analyze prompt-sweep"):
+        run_jobs(checkpoint, jobs, out / "jobs", workers=workers, data=data, seed0=seed0, plugins=plugins)
     runs = _offline_runs(load_records(out / "jobs", jobs))
     fams = {}
     for fam, rs in sorted(group_records(runs, "family").items()):
@@ -81,7 +83,8 @@ def online_curves(checkpoint: str | Path, train: Sequence[str], test: Sequence[s
     train = [t for t in train if t not in set(test)]  # a task named in both is analysed once, as held out
     jobs = [EvalJob(t, "online", episodes, seeds, label="online") for t in list(train) + list(test)]
     jobs += [EvalJob(t, "offline", 2, seeds, context_len, source, label="own") for t in train]
-    run_jobs(checkpoint, jobs, out / "jobs", workers=workers, data=data, seed0=seed0, plugins=plugins)
+    with exclusive(out, "flowdpt analyze online"):
+        run_jobs(checkpoint, jobs, out / "jobs", workers=workers, data=data, seed0=seed0, plugins=plugins)
     recs = load_records(out / "jobs", jobs)
     online = [r for r in recs if r["mode"] == "online"]
     offline = _offline_runs([r for r in recs if r["mode"] == "offline"])
@@ -147,7 +150,8 @@ def belief(agent, tasks: Sequence[str], *, sizes: Sequence[int] = BELIEF_SIZES, 
 # ---------------------------------------------------------------------------------------------- report
 def save(out: Path, result: dict[str, Any]) -> Path:
     path = out / f"{result['analysis']}.json"
-    write_json_atomic(path, result)
+    with exclusive(out, "flowdpt analyze"):
+        write_json_atomic(path, result)
     return path
 
 
@@ -159,6 +163,11 @@ def write_report(out: str | Path) -> Path:
     """report.md and the PNGs from whatever ``<analysis>.json`` files are in ``out``."""
     from .plots import plot_offline, plot_online
     out = Path(out)
+    with exclusive(out, "flowdpt analyze-report"):
+        return _write_report(out, plot_offline, plot_online)
+
+
+def _write_report(out: Path, plot_offline, plot_online) -> Path:
     found = {a: json.loads((out / f"{a}.json").read_text()) for a in ANALYSES if (out / f"{a}.json").exists()}
     if not found:
         raise FlowDPTError(f"{out}: no analysis results ({', '.join(a + '.json' for a in ANALYSES)}) to report")

@@ -253,21 +253,36 @@ def _segment_of(group: str, present: set[str]) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- from theirs
-def refuse_foreign_dir(out: Path) -> None:
+def refuse_foreign_dir(out: Path, ignore: tuple[str, ...] = ()) -> None:
     """The output of a conversion replaces ``out`` as a whole: refuse one that holds anything (or is not a
     folder, or is a link) rather than delete a folder this conversion did not create."""
     refuse_symlink(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+    if out.exists() and (not out.is_dir() or any(p.name not in ignore for p in out.iterdir())):
         raise FlowDPTError(f"{out}: already exists and is not an empty folder; convert writes a new folder, "
                            f"so remove it or choose another --out")
 
 
 def from_authors(src: str | Path, out: str | Path) -> ConversionReport:
-    """Convert the authors' checkpoint directory ``src`` into a flowdpt checkpoint at ``out``."""
+    """Convert the authors' checkpoint directory ``src`` into a flowdpt checkpoint at ``out``, holding
+    ``out``'s lock (its lock file alone does not make ``out`` a used folder)."""
+    from ..locks import LOCK_FILE, exclusive
+    out = Path(out)
+    refuse_foreign_dir(out, ignore=(LOCK_FILE,))  # before the lock, which would make the folder
+    created = not out.exists()
+    try:
+        with exclusive(out, "flowdpt convert from-authors"):
+            return _from_authors(Path(src), out)
+    except BaseException:
+        if created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()  # the lock's folder: a failed conversion leaves nothing behind
+        raise
+
+
+def _from_authors(src: Path, out: Path) -> ConversionReport:
     from ..data.catalog import pooled_stats
+    from ..locks import LOCK_FILE
     from ..training.checkpoint import save_checkpoint
-    src, out = Path(src), Path(out)
-    refuse_foreign_dir(out)
+    refuse_foreign_dir(out, ignore=(LOCK_FILE,))
     pth, cpath, mpath = src / AUTHORS_MODEL, src / AUTHORS_CONFIG, src / AUTHORS_META
     raw_cfg, meta = _read_json(cpath), _read_json(mpath)
     sd = load_authors_state_dict(pth)
@@ -441,10 +456,11 @@ def to_authors(ckpt: str | Path, out: str | Path) -> ConversionReport:
         meta[name] = mm
         report.tasks[name] = t
     report.groups = {theirs[g]: g for g in cfg.groups}
+    from ..locks import exclusive
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    with atomic_path(out / AUTHORS_MODEL) as tmp:
-        torch.save(sd, tmp)
-    atomic_write(out / AUTHORS_CONFIG, json.dumps(_authors_config(cfg, conv.get("config")), indent=2))
-    atomic_write(out / AUTHORS_META, json.dumps(meta, indent=1))
+    with exclusive(out, "flowdpt convert to-authors"):
+        with atomic_path(out / AUTHORS_MODEL) as tmp:
+            torch.save(sd, tmp)
+        atomic_write(out / AUTHORS_CONFIG, json.dumps(_authors_config(cfg, conv.get("config")), indent=2))
+        atomic_write(out / AUTHORS_META, json.dumps(meta, indent=1))
     return report

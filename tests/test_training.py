@@ -5,8 +5,10 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from contextlib import nullcontext
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from safetensors import safe_open
@@ -327,3 +329,33 @@ def test_distinct_queries_train_the_cached_layout_and_are_refused_by_the_paper_o
     paper = tiny_train_config(collected.root, tmp_path / "paper", steps=3, data={"distinct_queries": True})
     with pytest.raises(ValueError, match="distinct_queries needs model.layout: cached"):
         Trainer(paper, progress=False)
+
+
+def test_the_other_context_gain_is_logged_at_saves_and_leaves_training_draw_for_draw(collected, tmp_path,
+                                                                                      monkeypatch):
+    """Each save step's log row holds the model-alone context gain on training tasks, per domain; computing it
+    changes no training draw (the losses and weights equal a run without it), and with its own context as the
+    "other" one it is exactly 0 (the two passes share their flow noise)."""
+    import flowdpt.training.context_gain as cg
+    import flowdpt.training.trainer as trainer_mod
+    from flowdpt.training import train
+    from flowdpt.training.checkpoint import load_checkpoint
+    kw = dict(steps=12, save_every=6, log_every=3)
+    ck = train(tiny_train_config(collected.root, tmp_path / "with", **kw), progress=False)
+    rows = [json.loads(x) for x in (tmp_path / "with" / "metrics.jsonl").read_text().splitlines()]
+    gains = {r["step"]: r["other_context_gain"] for r in rows if "other_context_gain" in r}
+    assert sorted(gains) == [6, 12]
+    assert set(gains[12]) == {"point-goal", "linear-lqr"} and all(np.isfinite(v) for v in gains[12].values())
+    with monkeypatch.context() as m:
+        m.setattr(trainer_mod, "other_context_gain", lambda *a, **k: {})
+        ck0 = train(tiny_train_config(collected.root, tmp_path / "without", **kw), progress=False)
+    rows0 = [json.loads(x) for x in (tmp_path / "without" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["loss"] for r in rows] == [r["loss"] for r in rows0]
+    w, w0 = load_checkpoint(ck, "cpu")[0].state_dict(), load_checkpoint(ck0, "cpu")[0].state_dict()
+    assert all(torch.equal(w[k], w0[k]) for k in w)
+    model, cfg = load_checkpoint(ck, "cpu")[0], tiny_train_config(collected.root, tmp_path / "with", **kw)
+    from flowdpt.model import layout_class
+    dataset, collate = layout_class(cfg.model.layout).training_data(cfg.model, cfg.data, split="train", seed=3)
+    monkeypatch.setattr(cg, "other_task_index", lambda tasks, ti: ti)
+    same = cg.other_context_gain(model, dataset, collate, torch.device("cpu"), nullcontext)
+    assert same and all(v == 0.0 for v in same.values())

@@ -334,13 +334,13 @@ class DPTDataset(Dataset):
         if self.nearest_windows and self.nearest_task[ti] and rng.random() < self.nearest_windows:
             out = self._nearest_sample(ti, rng)
         else:
-            out = self._window_sample(ti, rng)
+            out = self.window_sample(ti, rng)
         # drawn last, so an augmented sample is the same sample seen through a transform; no draw at 0
         if self.augment and self.augment_task[ti] and rng.random() < self.augment:
             out = augmented(out, rng)
         return out
 
-    def _window_sample(self, ti: int, rng: np.random.Generator) -> dict[str, Any]:
+    def window_sample(self, ti: int, rng: np.random.Generator) -> dict[str, Any]:
         """A sample whose context is a window of the history (see the class docstring)."""
         t, fi, reader, ranges = self.window(ti, rng)
         obs, act = reader.read(OBS_KEY, ranges), reader.read(ACT_KEY, ranges)

@@ -123,6 +123,7 @@ class PendingToken:
 class ADModel(GroupedModel):
     layout = "ad"
     reads_nearest_prompt = False  # a prompt is a chronological stream, never reordered
+    has_query = False  # a window of the stream: no context to swap for another task's
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()

@@ -357,6 +357,7 @@ class GroupedModel(nn.Module):
     transformer: Transformer
     head: Head
     reads_nearest_prompt = True  # the agent may show it the prompt transitions nearest each observation
+    has_query = True  # a sample is a query and its context (which another task's context can replace)
 
     # ------------------------------------------------------------------------------------------ training
     @classmethod

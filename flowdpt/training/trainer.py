@@ -33,6 +33,7 @@ from .checkpoint import (STATE_FILE, claim_run_dir, load_training_state, load_we
                          read_checkpoint_info, resolve_checkpoint, save_checkpoint, trim_metrics, verify_file)
 from .config import TrainConfig
 from .context_curve import ContextCurve
+from .context_gain import other_context_gain
 
 
 def configure_optimizer(model: torch.nn.Module, lr: float, betas, weight_decay: float) -> torch.optim.AdamW:
@@ -275,6 +276,11 @@ class Trainer:
                     row.update(step=self.step, lr=self.scheduler.get_last_lr()[0], grad_norm=float(gnorm),
                                tokens_per_s=tokens_per_step * (self.step - n_last) / max(dt, 1e-9),
                                time=time.time(), context_curve=curve.flush())
+                    saving = (cfg.save_every and self.step % cfg.save_every == 0) or self.step == cfg.steps
+                    if saving and self.rank == 0 and self.layout.has_query:
+                        # does the model read its context? (training tasks only; the training RNG is untouched)
+                        row["other_context_gain"] = other_context_gain(self.model, self.dataset, self.collate,
+                                                                       self.device, self.autocast)
                     if self.rank == 0:
                         metrics.write(json.dumps(row) + "\n")
                         metrics.flush()

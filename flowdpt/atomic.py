@@ -7,6 +7,7 @@ never share a temp name; and no write goes through a symbolic link, so a downloa
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import tempfile
@@ -116,3 +117,13 @@ def open_append(path: str | Path) -> IO[str]:
             refuse_symlink(path)
         raise FlowDPTError(f"{path}: cannot open for appending ({e.strerror})") from None
     return os.fdopen(fd, "a")
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes: collect records it per history, readers compare it (a flipped bit in
+    an array is valid HDF5 holding a wrong number; only a checksum tells)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()

@@ -68,7 +68,7 @@ def test_eval_online_writes_results_and_plot(run_cli, tiny_run):
     meta = json.loads((tiny_run.ckpt / "metadata.json").read_text())
     p = run_cli(["eval", tiny_run.ckpt, "--tasks", "test", "--mode", "online", "--episodes", 2, "--seeds", 2,
                  "--device", "cpu"], check=0)
-    out = tiny_run.ckpt.parent / f"eval-{tiny_run.ckpt.name}-online"  # the default: beside the checkpoint
+    out = tiny_run.out / "eval" / f"{tiny_run.ckpt.name}-online"  # the default: the run's eval/, not the checkpoint
     res = json.loads((out / "results.json").read_text())
     _check_records(res, meta, "online")
     assert sorted({r["episode"] for r in res["records"]}) == [1, 2]
@@ -91,7 +91,7 @@ def test_eval_retrieval_policies_have_their_own_directories(run_cli, tiny_run):
     run_cli(long + ["--retrieval-lambda", 10, "--prompt-select", "nearest"], check=0)
     meta = json.loads((tiny_run.ckpt / "metadata.json").read_text())
     for d in ("offline-retrieval", "offline-mix10", "offline-mix10-nearest"):
-        res = tiny_run.ckpt.parent / f"eval-{tiny_run.ckpt.name}-{d}" / "results.json"
+        res = tiny_run.out / "eval" / f"{tiny_run.ckpt.name}-{d}" / "results.json"
         _check_records(json.loads(res.read_text()), meta, "offline")
     p = run_cli(common + ["--policy", "retrieval", "--empty-context"])
     assert p.returncode != 0 and "retrieval policy acts from a prompt" in p.stderr

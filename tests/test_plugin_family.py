@@ -71,4 +71,9 @@ def test_the_model_alone_recipe_is_cpu_kinetix_without_the_mix():
     kin, mine = Recipe.load("cpu-kinetix"), Recipe.load(REPO / "examples" / "plugins" / "model-alone.yaml")
     mine = mine.only_suites(FAMILY)
     assert mine.eval.retrieval_lambda == 0 and kin.eval.retrieval_lambda > 0
-    assert mine.train == kin.train and list(mine.suites) == [FAMILY]
+    assert list(mine.suites) == [FAMILY]
+    # the training block is cpu-kinetix's, less its per-domain levers of the suites left out
+    assert (mine.train.model, mine.train.optim, mine.train.steps) == (kin.train.model, kin.train.optim, kin.train.steps)
+    keep = ("late_windows", "context_query", "independent_query", "distinct_queries", "weights", "obs_norm")
+    assert all(getattr(mine.train.data, k) == getattr(kin.train.data, k) for k in keep)
+    assert mine.train.data.domain_share is None and not mine.train.data.nearest_windows

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from ..console import print_table
 from ..errors import FlowDPTError
@@ -22,8 +23,8 @@ def add(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--prompt-source", choices=["dataset", "demonstrator"], default="demonstrator",
                    help="demonstrator: its rollouts; dataset: the end of the task's history in --data")
     e.add_argument("--data", help="dataset directory for --prompt-source dataset")
-    e.add_argument("--out", default=None, help="output directory (default: eval-<checkpoint>-<mode> beside the "
-                                               "checkpoint)")
+    e.add_argument("--out", default=None, help="output directory (default: <run>/eval/<checkpoint>-<mode>, "
+                                               "or eval-<checkpoint>-<mode> beside a checkpoint outside a run)")
     e.add_argument("--device", default="auto")
     e.add_argument("--steps", type=int, help="Heun steps (default: the checkpoint's, 32)")
     e.add_argument("--seed", type=int, default=0)
@@ -109,8 +110,7 @@ def cmd_eval(a: argparse.Namespace) -> int:
     # the retrieval baseline's results never share a directory with the model's (the job keys are the same)
     suffix = "-retrieval" if a.policy == "retrieval" else f"-mix{a.retrieval_lambda:g}" if a.retrieval_lambda else ""
     suffix += f"-{a.prompt_select}" if a.prompt_select != "auto" and a.policy == "model" else ""
-    # beside the checkpoint, not in it: a checkpoint folder is replaced whole when it is saved again
-    out = Path(a.out) if a.out else ck.parent / f"eval-{ck.name}-{a.mode}{suffix}"
+    out = Path(a.out) if a.out else default_eval_dir(ck, f"{a.mode}{suffix}")
     done = run_jobs(ck, jobs, out, workers=a.workers, data=a.data, device=a.device, seed0=a.seed,
                     plugins=tuple(a.plugin or ()), steps=a.steps, batch_tasks=a.batch_tasks, shard=a.shard,
                     policy=a.policy, retrieval_lambda=a.retrieval_lambda, prompt_select=a.prompt_select)
@@ -200,3 +200,12 @@ def cmd_analyze_report(a: argparse.Namespace) -> int:
     from ..evaluation import analyses
     print(f"report: {analyses.write_report(Path(a.dir))}")
     return 0
+
+
+def default_eval_dir(ck: Path, what: str) -> Path:
+    """Where ``flowdpt eval`` writes without ``--out``: ``<run>/eval/<checkpoint>-<what>`` for a training run's
+    checkpoint, else ``eval-<checkpoint>-<what>`` beside it; never inside it, since a checkpoint folder is
+    replaced whole when it is saved again."""
+    if ck.parent.name == "checkpoints":
+        return ck.parent.parent / "eval" / f"{ck.name}-{what}"
+    return ck.parent / f"eval-{ck.name}-{what}"

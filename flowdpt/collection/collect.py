@@ -21,7 +21,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .. import __version__
-from ..data.format import file_sha256, history_files, metadata_path, read_layout, write_history, write_json_atomic
+from ..data.format import (file_sha256, history_files, metadata_path, task_complete, write_history,
+                           write_json_atomic)
 from ..errors import FlowDPTError
 from ..locks import exclusive
 from ..shards import take_shard
@@ -142,27 +143,13 @@ def refuse_other_settings(task: Task, tdir: Path, cfg: CollectConfig, others: in
 
 
 def is_complete(tdir: Path, cfg: CollectConfig | None = None, name: str | None = None) -> bool:
-    """A task directory is complete iff its JSON says so, every file it lists has the listed length and, given
-    ``cfg``, it was collected with ``cfg``'s history settings. ``name``: the task folder's name where ``tdir``
-    is a temp folder (the JSON is ``<name>.json``)."""
-    import json
-    p = Path(tdir) / f"{name}.json" if name else metadata_path(tdir)
-    if not p.exists():
+    """A task directory is complete iff its histories are (``data.format.task_complete``) and, given ``cfg``,
+    it was collected with ``cfg``'s history settings. ``name``: the task folder's name where ``tdir`` is a temp
+    folder (the JSON is ``<name>.json``)."""
+    if not task_complete(tdir, name):
         return False
     try:
-        meta = json.loads(p.read_text())
-        if not meta.get("complete"):
-            return False
-        if cfg is not None and setting_changes(tdir, cfg):
-            return False
-        import h5py
-        for name, info in meta["files"].items():
-            with h5py.File(tdir / name, "r") as f:
-                if read_layout(f).length != info["transitions"]:
-                    return False
-            if info.get("sha256") and file_sha256(tdir / name) != info["sha256"]:
-                return False  # damaged since: collected again
-        return set(meta["files"]) == {f.name for f in history_files(tdir)}
+        return cfg is None or not setting_changes(tdir, cfg)
     except Exception:
         return False
 

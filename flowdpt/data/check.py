@@ -116,11 +116,11 @@ def _recover(out: Path, sources: list[Path]) -> None:
     ``out``, put there before the source was renamed)."""
     import shutil
     from ..atomic import fsync_dir
-    from ..collection.collect import is_complete
+    from .format import task_complete
     for tmp in sorted(p for p in out.rglob(f"*{MERGING}") if _is_temp(p)):
         stem = tmp.name[: -len(MERGING)]
         dest = tmp.with_name(stem[1:].rsplit(".", 1)[0] if stem.startswith(".") else stem)  # .NAME.TOKEN or NAME
-        if not dest.exists() and is_complete(tmp, name=dest.name):
+        if not dest.exists() and task_complete(tmp, name=dest.name):
             tmp.rename(dest)
             print(f"data merge: {dest} recovered from an interrupted merge", flush=True)
         else:

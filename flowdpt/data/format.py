@@ -6,7 +6,6 @@ files and ``<basename(dir)>.json``.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import re
 from contextlib import contextmanager
@@ -17,7 +16,7 @@ from typing import Any, Iterator, Iterable
 import h5py
 import numpy as np
 
-from ..atomic import atomic_path, atomic_write
+from ..atomic import atomic_path, atomic_write, file_sha256  # noqa: F401 (file_sha256: also this module's API)
 from ..errors import DatasetError, first_line
 
 GROUP_SIZE = 10_000
@@ -208,16 +207,6 @@ def check_file_values(f: h5py.File, lay: HistoryLayout, name: str) -> None:
             check_values(name, k, f[g][k][()], int(start))
 
 
-def file_sha256(path: str | Path) -> str:
-    """Hex SHA-256 of a file's bytes: collect records it per history, readers compare it (a flipped bit in
-    an array is valid HDF5 holding a wrong number; only a checksum tells)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def verify_sha256(path: str | Path, expected: str | None) -> None:
     """Raise a DatasetError naming ``path`` unless its SHA-256 is ``expected`` (None: nothing recorded)."""
     if expected is not None and file_sha256(path) != expected:
@@ -386,3 +375,26 @@ def find_task_dirs(root: str | Path) -> Iterator[Path]:
 
 def history_files(task_dir: str | Path) -> list[Path]:
     return sorted(Path(task_dir).glob("*.h5"))
+
+
+def task_complete(tdir: str | Path, name: str | None = None) -> bool:
+    """A task directory is complete iff its JSON says so and every history it lists is there, of the listed
+    length and checksum, with no other. ``name``: the task folder's name where ``tdir`` is a temp folder (the
+    JSON is ``<name>.json``)."""
+    tdir = Path(tdir)
+    p = tdir / f"{name}.json" if name else metadata_path(tdir)
+    if not p.exists():
+        return False
+    try:
+        meta = json.loads(p.read_text())
+        if not meta.get("complete"):
+            return False
+        for fname, info in meta["files"].items():
+            with h5py.File(tdir / fname, "r") as f:
+                if read_layout(f).length != info["transitions"]:
+                    return False
+            if info.get("sha256") and file_sha256(tdir / fname) != info["sha256"]:
+                return False  # damaged since: collected again
+        return set(meta["files"]) == {f.name for f in history_files(tdir)}
+    except Exception:
+        return False

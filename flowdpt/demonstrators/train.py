@@ -114,7 +114,7 @@ def save_pickle(path: Path, write, suffix: str = ".partial") -> None:
     """Write a pickle with ``write(temp_path)`` and record its SHA-256, so that ``--resume`` loads only what
     this program wrote. The new checksum is allowed before the rename and the old one dropped after it: a kill
     at any point leaves the file on disk with a recorded checksum."""
-    from ..data.format import file_sha256
+    from ..atomic import file_sha256
     with atomic_path(path, suffix=suffix) as tmp:
         write(tmp)
         new = file_sha256(tmp)
@@ -125,7 +125,7 @@ def save_pickle(path: Path, write, suffix: str = ".partial") -> None:
 def verify_pickle(path: Path) -> None:
     """Refuse to unpickle ``path`` unless its SHA-256 is one recorded when this program wrote it (a
     downloaded or edited folder could hold a pickle that runs code)."""
-    from ..data.format import file_sha256
+    from ..atomic import file_sha256
     want = _read_checksums(path.parent).get(path.name)
     if not want:
         raise FlowDPTError(f"{path}: no checksum recorded for it in {path.parent / CHECKSUMS}; a pickle flowdpt "

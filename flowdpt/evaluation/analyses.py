@@ -110,7 +110,7 @@ def belief(agent, tasks: Sequence[str], *, sizes: Sequence[int] = BELIEF_SIZES, 
     transitions of the task's demonstrator prompt; each query's samples share one seeded noise draw."""
     import torch
     from ..tasks import get_task
-    from .evaluate import make_prompt
+    from .prompts import make_prompt
     sizes = sorted({min(int(k), agent.context_len) for k in sizes})
     out: dict[str, Any] = {"analysis": "belief", "sizes": sizes, "samples": samples, "source": source, "tasks": {}}
     for name in tasks:

@@ -27,6 +27,8 @@ from tqdm.auto import tqdm
 
 from ..data.format import file_sha256, write_json_atomic
 from ..errors import FlowDPTError
+from ..locks import exclusive
+from ..shards import parse_shard
 
 
 @dataclass(frozen=True)
@@ -70,10 +72,29 @@ class EvalJob:
         return re.sub(r"[^A-Za-z0-9._=-]+", "_", "__".join(parts))
 
 
+def data_identity(data: str | Path | None, jobs: Sequence[EvalJob]) -> str | None:
+    """One SHA-256 over the task metadata (which holds each history's SHA-256) of the tasks whose histories
+    build the jobs' dataset prompts; None when no job reads a dataset. By content, not path: a copy of the
+    data gives the same results, another collection in the same place does not."""
+    need = {j.prompt_task or j.task for j in jobs
+            if j.mode == "offline" and j.prompt_size and j.prompt_source == "dataset"}
+    if not data or not need:
+        return None
+    import hashlib
+
+    from ..data.catalog import scan
+    from ..data.format import metadata_path
+    h = hashlib.sha256()
+    for t in sorted((t for t in scan(data) if t.name in need), key=lambda t: t.name):
+        h.update(t.name.encode() + b"\0" + file_sha256(metadata_path(t.task_dir)).encode())
+    return h.hexdigest()
+
+
 def run_identity(checkpoint: str | Path, *, seed0: int, steps: int | None, policy: str, retrieval_lambda: float,
                  prompt_select: str, device: str, batch_tasks: int, data: str | None) -> dict[str, Any]:
     """What, besides a job's own fields, decides its records: the checkpoint's weights, config and metadata (one
-    SHA-256 over the three files) and the run's settings. ``device`` "auto" counts as the device it picks."""
+    SHA-256 over the three files) and the run's settings. ``device`` "auto" counts as the device it picks;
+    ``data`` is the dataset prompts' ``data_identity``."""
     import hashlib
 
     import torch
@@ -87,7 +108,7 @@ def run_identity(checkpoint: str | Path, *, seed0: int, steps: int | None, polic
     return {"checkpoint": h.hexdigest(), "seed": int(seed0), "steps": steps, "policy": policy,
             "retrieval_lambda": float(retrieval_lambda), "prompt_select": prompt_select,
             "device": torch.device(device).type, "batch_tasks": int(batch_tasks),
-            "data": str(Path(data).resolve()) if data else None}
+            "data": data}
 
 
 def _differs(a: Mapping[str, Any], b: Mapping[str, Any]) -> list[str]:
@@ -223,43 +244,47 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
     from ..shards import take_shard
     out_dir = Path(out_dir)
     (out_dir / "jobs").mkdir(parents=True, exist_ok=True)
-    keys = [j.key for j in jobs]
-    if len(set(keys)) != len(keys):
-        raise FlowDPTError("evaluation jobs must be distinct; got duplicates: "
-                           f"{sorted({k for k in keys if keys.count(k) > 1})[:3]}")
-    mine = take_shard(batch_jobs(jobs, batch_tasks), shard, key=lambda b: b[0].key)
-    data = str(data) if data else None
-    identity = run_identity(checkpoint, seed0=seed0, steps=steps, policy=policy, retrieval_lambda=retrieval_lambda,
-                            prompt_select=prompt_select, device=device, batch_tasks=batch_tasks, data=data)
-    stale = [job_path(out_dir, j) for b in mine for j in b
-             if _valid(job_path(out_dir, j)) and not _valid(job_path(out_dir, j), identity)]
-    if stale:
-        other = _read_identity(stale[0])
-        print(f"eval: {len(stale)} result(s) in {out_dir} were made with another "
-              f"{', '.join(_differs(other, identity))}; they are rerun", flush=True)
-    # counted per result file: a batch killed between two of its writes reruns whole (its jobs share one
-    # batched rollout), but only its jobs without a file of this identity count as run
-    need = {j.key for b in mine for j in b if not _valid(job_path(out_dir, j), identity)}
-    todo = [b for b in mine if any(j.key in need for j in b)]
-    todo.sort(key=_cost, reverse=True)  # longest first, so the last batch to finish is a short one
-    n_todo = len(need)
-    bar = tqdm(total=n_todo, desc="eval", unit="job", disable=not progress)
-    if workers <= 1 or len(todo) <= 1:
-        _init_worker(str(checkpoint), device, seed0, plugins, threads=0, steps=steps, policy=policy, acting=acting)
-        for b in todo:
-            _work(b, str(out_dir), data, seed0, plugins, identity)
-            bar.update(sum(j.key in need for j in b))
-    else:
-        failed = _run_pool(todo, str(checkpoint), str(out_dir), data, device, seed0, plugins, workers, bar, steps,
-                           need=need, policy=policy, acting=acting, identity=identity)
-        if failed:
-            bar.close()
-            lines = "; ".join(f"{k}: {e}" for k, e in sorted(failed.items())[:3])
-            raise FlowDPTError(f"{len(failed)} of {n_todo} evaluation job(s) failed ({lines}{'; ...' if len(failed) > 3 else ''}); "
-                               f"the other jobs' results are kept, rerun the same command to retry the failed ones")
-    bar.close()
-    return {"done": n_todo, "skipped": sum(len(b) for b in mine) - n_todo, "batches": len(todo),
-            "identity": identity}
+    # two evaluations into one folder would race on its result files; shards of one run side by side
+    kn = parse_shard(shard)
+    with exclusive(out_dir / f".shard-{kn[0]}-of-{kn[1]}" if kn else out_dir, "flowdpt eval"):
+        keys = [j.key for j in jobs]
+        if len(set(keys)) != len(keys):
+            raise FlowDPTError("evaluation jobs must be distinct; got duplicates: "
+                               f"{sorted({k for k in keys if keys.count(k) > 1})[:3]}")
+        mine = take_shard(batch_jobs(jobs, batch_tasks), shard, key=lambda b: b[0].key)
+        data = str(data) if data else None
+        identity = run_identity(checkpoint, seed0=seed0, steps=steps, policy=policy, retrieval_lambda=retrieval_lambda,
+                                prompt_select=prompt_select, device=device, batch_tasks=batch_tasks,
+                                data=data_identity(data, jobs))
+        stale = [job_path(out_dir, j) for b in mine for j in b
+                 if _valid(job_path(out_dir, j)) and not _valid(job_path(out_dir, j), identity)]
+        if stale:
+            other = _read_identity(stale[0])
+            print(f"eval: {len(stale)} result(s) in {out_dir} were made with another "
+                  f"{', '.join(_differs(other, identity))}; they are rerun", flush=True)
+        # counted per result file: a batch killed between two of its writes reruns whole (its jobs share one
+        # batched rollout), but only its jobs without a file of this identity count as run
+        need = {j.key for b in mine for j in b if not _valid(job_path(out_dir, j), identity)}
+        todo = [b for b in mine if any(j.key in need for j in b)]
+        todo.sort(key=_cost, reverse=True)  # longest first, so the last batch to finish is a short one
+        n_todo = len(need)
+        bar = tqdm(total=n_todo, desc="eval", unit="job", disable=not progress)
+        if workers <= 1 or len(todo) <= 1:
+            _init_worker(str(checkpoint), device, seed0, plugins, threads=0, steps=steps, policy=policy, acting=acting)
+            for b in todo:
+                _work(b, str(out_dir), data, seed0, plugins, identity)
+                bar.update(sum(j.key in need for j in b))
+        else:
+            failed = _run_pool(todo, str(checkpoint), str(out_dir), data, device, seed0, plugins, workers, bar, steps,
+                               need=need, policy=policy, acting=acting, identity=identity)
+            if failed:
+                bar.close()
+                lines = "; ".join(f"{k}: {e}" for k, e in sorted(failed.items())[:3])
+                raise FlowDPTError(f"{len(failed)} of {n_todo} evaluation job(s) failed ({lines}{'; ...' if len(failed) > 3 else ''}); "
+                                   f"the other jobs' results are kept, rerun the same command to retry the failed ones")
+        bar.close()
+        return {"done": n_todo, "skipped": sum(len(b) for b in mine) - n_todo, "batches": len(todo),
+                "identity": identity}
 
 
 def _run_pool(todo: list[list[EvalJob]], checkpoint: str, out_dir: str, data: str | None, device: str, seed0: int,

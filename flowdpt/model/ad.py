@@ -32,7 +32,7 @@ from torch.utils.data import Dataset
 
 from ..data.windows import ADDataset, collate_windows
 from .config import ModelConfig
-from .flowdpt import Block, ContextState, Encoder, GroupedModel, Head, Transformer, loss_outputs, module_key, tensor
+from .flowdpt import Block, ContextState, Encoder, GroupedModel, loss_outputs, module_key, tensor
 
 
 # ------------------------------------------------------------------------------------------------ ALiBi
@@ -125,12 +125,10 @@ class ADModel(GroupedModel):
     reads_nearest_prompt = False  # a prompt is a chronological stream, never reordered
     has_query = False  # a window of the stream: no context to swap for another task's
 
+    encoder_class = ADEncoder
+
     def __init__(self, cfg: ModelConfig):
-        super().__init__()
-        self.cfg = cfg
-        self.encoder = ADEncoder(cfg)
-        self.transformer = Transformer(cfg)  # the blocks, ln_f and init of the DPT model
-        self.head = Head(cfg)
+        super().__init__(cfg)
         self._slopes: torch.Tensor | None = None  # not a buffer: a checkpoint holds weights only
 
     def slopes(self, device: torch.device) -> torch.Tensor:

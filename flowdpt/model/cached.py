@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from .config import ModelConfig
-from .flowdpt import (Block, ContextState, Encoder, GroupedModel, Head, Transformer, _norm, loss_outputs, module_key,
+from .flowdpt import (Block, ContextState, Encoder, GroupedModel, _norm, loss_outputs, module_key,
                       tensor)
 
 
@@ -97,13 +97,7 @@ def prefix_sizes(copies: int, L: int) -> torch.Tensor:
 
 class CachedFlowDPT(GroupedModel):
     layout = "cached"
-
-    def __init__(self, cfg: ModelConfig):
-        super().__init__()
-        self.cfg = cfg
-        self.encoder = CachedEncoder(cfg)
-        self.transformer = Transformer(cfg)  # the blocks, ln_f and init of the paper model
-        self.head = Head(cfg)
+    encoder_class = CachedEncoder
 
     @classmethod
     def check_data(cls, data: Any) -> None:

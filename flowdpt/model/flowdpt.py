@@ -353,11 +353,16 @@ class GroupedModel(nn.Module):
     ``loss(batch)``, which ``forward`` is (so DDP wraps it). Acting: ``new_state`` returns the layout's
     inference state, whose ``prompt``, ``act`` and ``observe`` the agent calls."""
 
-    encoder: Encoder
-    transformer: Transformer
-    head: Head
+    encoder_class: type[Encoder] = Encoder  # how the layout turns transitions into tokens
     reads_nearest_prompt = True  # the agent may show it the prompt transitions nearest each observation
     has_query = True  # a sample is a query and its context (which another task's context can replace)
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = self.encoder_class(cfg)
+        self.transformer = Transformer(cfg)  # the same blocks, ln_f and init in every layout
+        self.head = Head(cfg)
 
     # ------------------------------------------------------------------------------------------ training
     @classmethod
@@ -413,13 +418,6 @@ class GroupedModel(nn.Module):
 
 class FlowDPT(GroupedModel):
     layout = "paper"
-
-    def __init__(self, cfg: ModelConfig):
-        super().__init__()
-        self.cfg = cfg
-        self.encoder = Encoder(cfg)
-        self.transformer = Transformer(cfg)
-        self.head = Head(cfg)
 
     def hidden(self, batch: Sequence, last_idx: torch.Tensor | None = None) -> torch.Tensor:
         """Encode each group's rows with its own encoders, run the transformer once over the whole batch.

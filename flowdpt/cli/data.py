@@ -28,6 +28,8 @@ def add(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--workers", type=int, default=0, help="parallel processes (0: one per core)")
     c.add_argument("--shard", help="K/N: collect only the K-th of N disjoint slices of the task list")
+    c.add_argument("--overwrite", action="store_true",
+                   help="collect again the tasks that were collected with other settings (else refused)")
     c.set_defaults(fn=cmd_collect)
 
     data = sub.add_parser("data", help="dataset tools").add_subparsers(dest="sub", required=True)
@@ -71,7 +73,7 @@ def cmd_collect(a: argparse.Namespace) -> int:
                         score_episodes=a.score_episodes, seed=a.seed, workers=a.workers)
     with warnings.catch_warnings(record=True) as caught:  # shown as one plain line each, not with source lines
         warnings.simplefilter("always", UserWarning)
-        rows = collect(a.tasks, a.out, cfg, plugins=tuple(a.plugin or ()), shard=a.shard)
+        rows = collect(a.tasks, a.out, cfg, plugins=tuple(a.plugin or ()), shard=a.shard, overwrite=a.overwrite)
     for w in caught:
         if issubclass(w.category, UserWarning) and str(w.message).startswith("collect:"):
             print(f"warning: {w.message}", file=sys.stderr)

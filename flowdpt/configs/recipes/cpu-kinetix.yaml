@@ -2,7 +2,7 @@
 # everything not named here is `cpu`'s (`base`, merged key by key). Measured runs: docs/runs/.
 base: cpu
 name: cpu-kinetix
-description: eight suites (cpu + Kinetix), tiny model, retrieved contexts, retrieval-mixed acting (its mix chosen per suite on training tasks); collect 24-38 + train 21-35 + evaluate 21-31 min on 2 CPU cores (measured; from a clean clone as it ships 65.5 and 87.9 min on two machines, 95.5 min on a slower one before the per-suite mix, docs/REPRODUCE.md)
+description: eight suites (cpu + Kinetix), tiny model, retrieved contexts, retrieval-mixed acting (its mix chosen per suite on training tasks); 65-90 min on 2 CPU cores (measured from clean clones, docs/REPRODUCE.md)
 suites:
   kinetix: {train_episodes: 50, test_episodes: 10, score_episodes: 5, eval_seeds: 2, online_episodes: 2,
             eval_train_tasks: 6, collect_steps_per_s: 400, eval_steps_per_s: 60}

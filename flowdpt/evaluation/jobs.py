@@ -256,15 +256,14 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
         identity = run_identity(checkpoint, seed0=seed0, steps=steps, policy=policy, retrieval_lambda=retrieval_lambda,
                                 prompt_select=prompt_select, device=device, batch_tasks=batch_tasks,
                                 data=data_identity(data, jobs))
-        stale = [job_path(out_dir, j) for b in mine for j in b
-                 if _valid(job_path(out_dir, j)) and not _valid(job_path(out_dir, j), identity)]
+        found = {j.key: _read(job_path(out_dir, j)) for b in mine for j in b}  # each result file read once
+        stale = [d.get("identity") or {} for d in found.values() if d is not None and d.get("identity") != identity]
         if stale:
-            other = _read_identity(stale[0])
             print(f"eval: {len(stale)} result(s) in {out_dir} were made with another "
-                  f"{', '.join(_differs(other, identity))}; they are rerun", flush=True)
+                  f"{', '.join(_differs(stale[0], identity))}; they are rerun", flush=True)
         # counted per result file: a batch killed between two of its writes reruns whole (its jobs share one
         # batched rollout), but only its jobs without a file of this identity count as run
-        need = {j.key for b in mine for j in b if not _valid(job_path(out_dir, j), identity)}
+        need = {k for k, d in found.items() if d is None or d.get("identity") != identity}
         todo = [b for b in mine if any(j.key in need for j in b)]
         todo.sort(key=_cost, reverse=True)  # longest first, so the last batch to finish is a short one
         n_todo = len(need)
@@ -342,11 +341,6 @@ def _read(path: Path) -> dict | None:
     except (OSError, ValueError):
         return None
     return d if isinstance(d, dict) and isinstance(d.get("records"), list) else None
-
-
-def _read_identity(path: Path) -> dict[str, Any]:
-    d = _read(path)
-    return (d or {}).get("identity") or {}
 
 
 def _valid(path: Path, identity: Mapping[str, Any] | None = None) -> bool:

@@ -36,6 +36,7 @@ def test_every_shipped_recipe_dry_runs(name, capsys):
         assert suite in out
     if name == "cpu-kinetix":  # the suites' own prompt sizes and action mixes are named
         assert "offline prompt 512, citylearn: 729; action mix λ 10, industrial_benchmark: 0, controlgym: 0.1" in out
+        assert re.search(r"\d+ evaluation jobs \(\d+ of them the own prompt with the mix, the rest the model alone\)", out)
 
 
 def test_the_report_header_names_the_suites_own_prompt_sizes_and_action_mixes():
@@ -44,8 +45,9 @@ def test_the_report_header_names_the_suites_own_prompt_sizes_and_action_mixes():
                "c": {"prompt_size": 0, "retrieval_lambda": 0.1}, "d": {"prompt_size": 64}}  # d: an older results.json
     assert suite_overrides(budgets, "prompt_size") == "b: 729, d: 64"
     assert suite_overrides(budgets, "retrieval_lambda") == "b: 0, c: 0.1"  # 0 is a choice, None is unset
-    assert "λ = 10 (b: 0, c: 0.1 for their own and other prompts)" in _mix_sentence(10.0, "b: 0, c: 0.1")
-    assert "λ = 0 (c: 0.1 for" in _mix_sentence(0.0, "c: 0.1")  # mixing in one suite only
+    assert "λ = 10 (b: 0, c: 0.1);" in _mix_sentence(10.0, "b: 0, c: 0.1")
+    assert "λ = 0 (c: 0.1);" in _mix_sentence(0.0, "c: 0.1")  # mixing in one suite only
+    assert "model alone" in _mix_sentence(0.0, "c: 0.1") and "predate" not in _mix_sentence(0.0, "c: 0.1")
     assert _mix_sentence(0.0, "") == ""  # no mix anywhere: no sentence
 
 
@@ -190,24 +192,37 @@ def test_a_suite_prompt_size_overrides_the_recipe_one_for_its_prompted_jobs():
         Recipe.from_dict({"suites": {"point-goal": {"prompt_size": -5}}})
 
 
-def test_a_suite_retrieval_lambda_overrides_the_recipe_one_for_its_prompted_jobs():
-    """A suite's ``retrieval_lambda`` reaches its own- and other-prompt jobs (and their keys: a new condition,
-    a new result file); its online and empty jobs, and every job of a suite without one, keep the recipe's
-    (None), with the keys they had. 0 is a value (the model alone), not "unset"."""
-    recipe = Recipe.from_dict({"suites": {"point-goal": {"tasks": "point-goal/angle-00*", "retrieval_lambda": 0},
-                                          "linear-lqr": {"tasks": "linear-lqr/*"}},
-                               "eval": {"prompt_size": 16, "retrieval_lambda": 10}})
+def test_a_recipe_with_a_mix_runs_the_model_alone_and_the_mix_apart():
+    """Where a suite's action mix is > 0 (its own ``retrieval_lambda``, else the recipe's), its own-prompt jobs
+    run twice: as ``own``, the model alone (λ 0, since the run's agent mixes), and as ``mix``, with the mix.
+    Online and other-prompt jobs are the model alone too (the mix reads an online agent's growing context);
+    empty contexts have nothing to mix and keep their keys. A suite set to 0 runs no mix. With no λ anywhere
+    the jobs are those of before: no ``mix`` job, no λ on any job or key."""
+    smoke = Reproduction(Recipe.load("smoke"), "unused").jobs()
+    assert {j.label for j in smoke} == {"online", "own", "other", "empty"}
+    assert {j.retrieval_lambda for j in smoke} == {None} and not [j for j in smoke if re.search(r"__l[0-9]", j.key)]
+    recipe = Recipe.load("smoke")
+    recipe.eval.retrieval_lambda = 10.0
+    recipe.suites["point-goal"].retrieval_lambda = 0.0
     jobs = Reproduction(recipe, "unused").jobs()
     lams = {(j.task.split("/")[0], j.label, j.retrieval_lambda) for j in jobs}
-    assert {lam for s, lab, lam in lams if s == "point-goal" and lab in ("own", "other")} == {0.0}
-    assert {lam for s, lab, lam in lams if s == "linear-lqr" or lab in ("online", "empty")} == {None}
+    assert {(s, lab) for s, lab, lam in lams if lab == "mix"} == {("linear-lqr", "mix")}
+    assert {lam for s, lab, lam in lams if lab == "mix"} == {10.0}
+    assert {lam for s, lab, lam in lams if lab in ("online", "own", "other")} == {0.0}
+    assert {lam for s, lab, lam in lams if lab == "empty"} == {None}
+    mix = [j for j in jobs if j.label == "mix"]  # the own-prompt jobs of the suite with a mix, once more
+    assert [replace(j, label="own", retrieval_lambda=0.0) for j in mix] == \
+        [j for j in jobs if j.label == "own" and j.task.startswith("linear-lqr")]
+    assert [replace(j, retrieval_lambda=None) for j in jobs if j.label != "mix"] == smoke  # no other extra job
     own = next(j for j in jobs if j.label == "own" and j.task.startswith("point-goal"))
     assert "__l0__" in own.key and replace(own, retrieval_lambda=None).key == own.key.replace("__l0", "")
-    assert not [j.key for j in jobs if j.retrieval_lambda is None and re.search(r"__l[0-9]", j.key)]
     with pytest.raises(FlowDPTError, match="suites.point-goal: .*suite retrieval_lambda must be >= 0.*got -1"):
         Recipe.from_dict({"suites": {"point-goal": {"retrieval_lambda": -1}}})
     with pytest.raises(FlowDPTError, match="job for 'point-goal/angle-000.0': retrieval_lambda must be >= 0"):
         replace(own, retrieval_lambda=-0.5)
+    from flowdpt.evaluation.conditions import condition_jobs
+    with pytest.raises(FlowDPTError, match="condition 'mix' needs mix_lambda > 0.*got 0"):
+        condition_jobs(["point-goal/angle-000.0"], ("own", "mix"), prompt_size=4, episodes=1, seeds=1, mix_lambda=0)
 
 
 def test_batches_share_group_and_condition_and_do_not_depend_on_job_order():
@@ -338,6 +353,47 @@ def test_report_is_rebuilt_from_results_alone(trained, tmp_path):
         assert (out / png).stat().st_size > 5000
     timings = json.loads((out / "timings.json").read_text())
     assert set(timings["stages"]) == {"evaluate", "report"}
+
+
+def test_the_report_states_the_model_alone_and_the_mix_in_a_column_of_its_own(trained, tmp_path):
+    """A recipe with a mix, evaluated for real on the smoke checkpoint: results.json keeps the model alone
+    (own, other, online) and the own prompt with the mix, apart; the headline table has the model alone in its
+    columns and the mix in its own. An older results.json (its own prompts mixed, no ``mix`` records: as
+    such a run wrote it) shows the model-alone cells as missing, and one without any mix has no mix column."""
+    from flowdpt.evaluation.report import _table, summarize_reproduction, write_report
+    recipe = Recipe.load("smoke").only_suites(["point-goal"])
+    b = recipe.suites["point-goal"]
+    b.eval_train_tasks, b.eval_seeds, b.online_episodes, b.offline_episodes = 1, 1, 1, 1
+    recipe.eval.retrieval_lambda, recipe.eval.workers = 10.0, 1
+    out = tmp_path / "mix"
+    for d in ("data", "train"):
+        shutil.copytree(trained / d, out / d)
+    assert run(recipe, out, ["evaluate"], progress=False) == 0
+    res = json.loads((out / "results.json").read_text())
+    by = {c: sorted((r["task"], r["seed"], r["episode"], r["raw"]) for r in res["records"] if r["condition"] == c)
+          for c in ("own", "mix", "other", "empty", "online")}
+    assert all(by.values()) and [x[:3] for x in by["mix"]] == [x[:3] for x in by["own"]]
+    assert by["mix"] != by["own"]  # the mix acted: λ 10 reached its jobs, and not the model-alone ones
+    text = write_report(res, out).read_text()
+    head = next(x for x in text.splitlines() if x.startswith("| suite |")).split(" | ")
+    assert head.index("own prompt + retrieval mix") == head.index("gain vs empty") + 1
+    rows = {r["split"]: r for r in summarize_reproduction(res)["rows"]}
+    assert set(rows) == {"train", "test"} and all(r["mix_lambda"] == 10.0 for r in rows.values())
+    assert all(r["offline"] is not None and r["offline_mix"] is not None for r in rows.values())
+    assert "gain_other" in rows["test"] and "model alone" in text and "predate" not in text
+
+    old = {**res, "records": [{**r, "condition": "own"} if r["condition"] == "mix" else r for r in res["records"]
+                              if r["condition"] != "own"]}  # what the code before the model-alone jobs wrote
+    legacy = summarize_reproduction(old)
+    assert legacy["legacy"]
+    for r in legacy["rows"]:  # the mixed own prompts fill the mix column; the model-alone cells are missing
+        assert r["offline_mix"].iqm == rows[r["split"]]["offline_mix"].iqm
+        assert all(r.get(k) is None for k in ("offline", "offline_other", "online_first", "gain_other"))
+    (tmp_path / "old").mkdir()
+    assert "predate the model-alone jobs" in write_report(old, tmp_path / "old").read_text()
+
+    alone = {**res, "retrieval_lambda": 0.0, "records": [r for r in res["records"] if r["condition"] != "mix"]}
+    assert "retrieval mix" not in _table(summarize_reproduction(alone)["rows"])  # no mix: no column
 
 
 def test_process_envs_match_in_process_envs(trained):

@@ -1,7 +1,9 @@
-"""The conditions an evaluation job runs in: online, its own prompt, another task's prompt, an empty context.
+"""The conditions an evaluation job runs in: online, its own prompt, another task's prompt, an empty context,
+and its own prompt with REGENT's action mix.
 
 Every caller (``flowdpt eval``, the reproduction, the demo, the ablations) builds its jobs with
-``condition_jobs``, so "another task" means one thing everywhere: ``other_task``.
+``condition_jobs``, so "another task" means one thing everywhere: ``other_task`` (``tasks.base.halfway_round``,
+which training's context gain uses too).
 """
 from __future__ import annotations
 
@@ -9,35 +11,39 @@ from typing import Sequence
 
 from ..errors import FlowDPTError
 from ..tasks import Task, get_task
+from ..tasks.base import halfway_round
 from .jobs import EvalJob
 from .prompts import PROMPT_SOURCES
 
-CONDITIONS = ("online", "own", "other", "empty")
+CONDITIONS = ("online", "own", "other", "empty", "mix")
 
 
 def other_task(task: Task, pool: Sequence[Task]) -> Task | None:
-    """Another task of the same group for the wrong-prompt control: the one half-way round the group's sorted
-    list in ``pool``, so that it is as unlike this one as the group's naming allows (neighbours are often
-    similar). None when the pool holds no other task of the group."""
-    same = sorted((t for t in pool if t.group == task.group and t.obs_dim == task.obs_dim
-                   and t.action_dim == task.action_dim), key=lambda t: t.name)
-    names = [t.name for t in same]
-    if len(same) < 2 or task.name not in names:
-        return None
-    return same[(names.index(task.name) + len(same) // 2) % len(same)]
+    """Another task of the same group (and shapes) in ``pool`` for the wrong-prompt control: the one half-way
+    round the group's sorted list (``halfway_round``). None when the pool holds no other task of the group."""
+    same = {t.name: t for t in pool if t.group == task.group and t.obs_dim == task.obs_dim
+            and t.action_dim == task.action_dim}
+    name = halfway_round(list(same), task.name)
+    return None if name is None else same[name]
 
 
 def condition_jobs(tasks: Sequence[str | Task], conditions: Sequence[str], *, prompt_size: int,
                    episodes: int, seeds: int, online_episodes: int | None = None, online_seeds: int | None = None,
                    prompt_source: str = "demonstrator", pool: Sequence[str | Task] | None = None,
-                   retrieval_lambda: float | None = None) -> list[EvalJob]:
+                   retrieval_lambda: float | None = None, mix_lambda: float | None = None) -> list[EvalJob]:
     """The jobs of ``tasks`` under each of ``conditions`` (``CONDITIONS``). Offline jobs run ``episodes`` x
     ``seeds``, online ones ``online_episodes`` x ``online_seeds`` (default: the same). ``other`` takes
-    ``other_task`` in ``pool`` (default: ``tasks``) and is left out for a task with none. ``retrieval_lambda``
-    is carried by the prompted jobs (own and other), the condition a suite's action mix is chosen in."""
+    ``other_task`` in ``pool`` (default: ``tasks``) and is left out for a task with none.
+    ``retrieval_lambda`` is carried by the online, own and other jobs (None: the run's; 0: the model alone in
+    a run that mixes; the mix needs a context, so empty jobs never carry one). ``mix`` is the own prompt with
+    REGENT's action mix ``mix_lambda`` (> 0), apart from ``own``, so that the model alone and the mix are
+    both measured."""
     bad = [c for c in conditions if c not in CONDITIONS]
     if bad:
         raise FlowDPTError(f"unknown evaluation condition {bad[0]!r}; expected one of {', '.join(CONDITIONS)}")
+    if "mix" in conditions and not (mix_lambda and mix_lambda > 0):
+        raise FlowDPTError(f"evaluation condition 'mix' needs mix_lambda > 0 (the action mix's weight), "
+                           f"got {mix_lambda!r}")
     if prompt_source not in PROMPT_SOURCES:
         raise FlowDPTError(f"unknown prompt source {prompt_source!r}; expected "
                            f"{' or '.join(map(repr, PROMPT_SOURCES))}")
@@ -49,7 +55,10 @@ def condition_jobs(tasks: Sequence[str | Task], conditions: Sequence[str], *, pr
     for t in ts:
         for c in conditions:
             if c == "online":
-                jobs.append(EvalJob(t.name, "online", on_ep, on_s, label="online"))
+                jobs.append(EvalJob(t.name, "online", on_ep, on_s, label="online", retrieval_lambda=retrieval_lambda))
+            elif c == "mix":
+                jobs.append(EvalJob(t.name, "offline", episodes, seeds, prompt_size, prompt_source, label="mix",
+                                    retrieval_lambda=float(mix_lambda)))
             elif c == "own":
                 jobs.append(EvalJob(t.name, "offline", episodes, seeds, prompt_size, prompt_source, label="own",
                                     retrieval_lambda=retrieval_lambda))

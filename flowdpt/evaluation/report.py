@@ -1,5 +1,6 @@
 """The reproduction report: per suite and split, online (first and last episode) and offline IQM with 95 %
-stratified-bootstrap CIs, the context gain, the paper's numbers beside ours, and the figures.
+stratified-bootstrap CIs, the context gain, the paper's numbers beside ours, and the figures. The headline is
+the model alone (the paper's agent); REGENT's action mix, where a suite runs one, is a column of its own.
 
 Everything is computed from ``results.json`` alone, so ``--stage report`` rebuilds it without rerunning.
 """
@@ -48,10 +49,46 @@ def _view(suite: str, domain: str, split: str) -> str:
     return split
 
 
+def suite_mixes(res: Mapping[str, Any]) -> dict[str, float]:
+    """Each suite's action mix as the results were made with it: its budget's ``retrieval_lambda``, else the
+    run's (0: the model alone)."""
+    run = float(res.get("retrieval_lambda") or 0.0)
+    budgets = res.get("budgets") or {}
+    suites = set(budgets) | {r["suite"] for r in res["records"]}
+    own = {s: (budgets.get(s) or {}).get("retrieval_lambda") for s in suites}
+    return {s: run if own[s] is None else float(own[s]) for s in sorted(suites)}
+
+
+def model_alone_records(res: Mapping[str, Any]) -> tuple[list[dict], bool]:
+    """The records by condition as the report reads them, and whether ``res`` predates the model-alone jobs.
+
+    Since the mix has a column of its own, ``online``/``own``/``other`` are the model alone and ``mix`` is the
+    own prompt with the mix. An older results.json of a run that mixed has no ``mix`` record: its prompted
+    jobs ran with their suite's mix and its online jobs with the run's (the mix reads the growing context).
+    Those records are not the model alone: own prompts become the ``mix`` cells, the other prompts and the
+    mixed online episodes are left out, so their model-alone cells show as missing."""
+    recs = list(res["records"])
+    mixes = suite_mixes(res)
+    if any(r.get("condition") == "mix" for r in recs) or not any(mixes.values()):
+        return recs, False
+    run = float(res.get("retrieval_lambda") or 0.0)
+    out = []
+    for r in recs:
+        mixed = mixes.get(r["suite"], run) > 0
+        if r.get("condition") == "own" and mixed:
+            out.append({**r, "condition": "mix"})
+        elif not ((r.get("condition") == "other" and mixed) or (r["mode"] == "online" and run > 0)):
+            out.append(r)
+    return out, True
+
+
 def summarize_reproduction(res: Mapping[str, Any], seed: int = 0) -> dict[str, Any]:
-    """Per (suite, split) row: online first/last episode, offline own prompt, other task's prompt, context
-    gain (per task: own - other, and own - online episode 1), with the IQM and its CI."""
-    recs = res["records"]
+    """Per (suite, split) row, the model alone: online first/last episode, offline own prompt, other task's
+    prompt, empty context, context gain (per task: own - other, own - empty), with the IQM and its CI; and
+    the own prompt with the action mix (``offline_mix``, its ``mix_lambda``) where the suite ran one.
+    ``legacy``: the results predate the model-alone jobs (``model_alone_records``)."""
+    recs, legacy = model_alone_records(res)
+    mixes = suite_mixes(res)
     cells: dict[tuple[str, str], list[dict]] = {}
     for r in recs:
         cells.setdefault((r["suite"], _view(r["suite"], r["family"], r["split"])), []).append(r)
@@ -61,6 +98,7 @@ def summarize_reproduction(res: Mapping[str, Any], seed: int = 0) -> dict[str, A
         own = [r for r in rs if r.get("condition") == "own"]
         other = [r for r in rs if r.get("condition") == "other"]
         empty = [r for r in rs if r.get("condition") == "empty"]
+        mix = [r for r in rs if r.get("condition") == "mix"]
         gains = context_gain_table(own, rs)
         row: dict[str, Any] = {"suite": suite, "split": split, "tasks": len({r["task"] for r in rs})}
         if online:
@@ -69,18 +107,21 @@ def summarize_reproduction(res: Mapping[str, Any], seed: int = 0) -> dict[str, A
             row["online_first"] = _iqm([r for r in online if r["episode"] == 1], seed)
             row["online_last"] = _iqm([r for r in online if r["episode"] == last], seed)
         row["offline"] = _iqm(own, seed)
-        for key, recs in (("other", other), ("empty", empty)):
-            if recs:
-                per = {t: g[f"gain_{key}"] for t, g in gains.items() if f"gain_{key}" in g}
-                row[f"offline_{key}"] = _iqm(recs, seed)
+        for key, control in (("other", other), ("empty", empty)):
+            if control:
+                row[f"offline_{key}"] = _iqm(control, seed)
+            per = {t: g[f"gain_{key}"] for t, g in gains.items() if f"gain_{key}" in g}
+            if per:
                 row[f"gain_{key}"] = float(np.mean(list(per.values())))
                 row[f"gain_{key}_per_task"] = per
+        if mix:
+            row["offline_mix"], row["mix_lambda"] = _iqm(mix, seed), mixes.get(suite)
         paper = PAPER_TEST.get(suite) if split.startswith("test") else PAPER_TRAIN.get(suite)
         if split == "test (ML1 goals)":
             paper = (PAPER_ML1_ONLINE, None)
         row["paper_online"], row["paper_offline"] = paper if paper else (None, None)
         rows.append(row)
-    return {"rows": rows, "per_task": {t: v for t, v in task_means(
+    return {"rows": rows, "legacy": legacy, "per_task": {t: v for t, v in task_means(
         [r for r in recs if r.get("condition") == "own"]).items()}}
 
 
@@ -93,27 +134,32 @@ def _num(x: float | None) -> str:
 
 
 def _table(rows: list[dict[str, Any]]) -> str:
+    """The headline table: the model alone, and the own prompt with the action mix where a suite ran one."""
+    mixed = any("offline_mix" in r for r in rows)
     head = ("| suite | split | tasks | online ep. 1 | online last ep. | offline (own prompt) | offline (other task's "
-            "prompt) | offline (empty context) | gain vs other | gain vs empty | paper online | paper offline |")
-    lines = [head, "|" + "---|" * 12]
+            "prompt) | offline (empty context) | gain vs other | gain vs empty | "
+            + ("own prompt + retrieval mix | " if mixed else "") + "paper online | paper offline |")
+    lines = [head, "|" + "---|" * (12 + mixed)]
     for r in rows:
         last = f" (ep. {r['online_episodes']})" if "online_episodes" in r else ""
+        lam = f" (λ {r['mix_lambda']:g})" if r.get("mix_lambda") is not None else ""
         lines.append(f"| {r['suite']} | {r['split']} | {r['tasks']} | {_cell(r.get('online_first'))} | "
                      f"{_cell(r.get('online_last'))}{last} | {_cell(r.get('offline'))} | "
                      f"{_cell(r.get('offline_other'))} | {_cell(r.get('offline_empty'))} | "
                      f"{_num(r.get('gain_other'))} | {_num(r.get('gain_empty'))} | "
-                     f"{_num(r.get('paper_online'))} | {_num(r.get('paper_offline'))} |")
+                     + (f"{_cell(r.get('offline_mix'))}{lam} | " if mixed else "")
+                     + f"{_num(r.get('paper_online'))} | {_num(r.get('paper_offline'))} |")
     return "\n".join(lines)
 
 
-def _plots(res: Mapping[str, Any], rows: list[dict[str, Any]], out: Path) -> list[str]:
+def _plots(records: Sequence[Mapping[str, Any]], rows: list[dict[str, Any]], out: Path) -> list[str]:
     from .plots import plot_online
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     made = []
     for split in ("train", "test"):
-        online = [r for r in res["records"] if r["mode"] == "online" and r["split"] == split]
+        online = [r for r in records if r["mode"] == "online" and r["split"] == split]
         curves = {}
         for suite in sorted({r["suite"] for r in online}):
             curves[suite] = aggregate([r for r in online if r["suite"] == suite], x="episode").curve
@@ -177,14 +223,20 @@ def suite_overrides(budgets: dict[str, dict[str, Any]], key: str) -> str:
                      if v.get(key) is not None and (key != "prompt_size" or v[key]))
 
 
-def _mix_sentence(lam: float, per_suite: str) -> str:
-    """The report's line on REGENT's action mix: the recipe's lambda and the suites' own."""
+def _mix_sentence(lam: float, per_suite: str, legacy: bool = False) -> str:
+    """The report's line on REGENT's action mix: the recipe's lambda and the suites' own, and, for results
+    from before the model-alone jobs, which cells that leaves empty."""
     if not lam and not per_suite:
         return ""
-    return (f" Actions mixed with the nearest prompt state's, weight exp(−λ d / d_max), λ = {lam:g}"
-            + (f" ({per_suite} for their own and other prompts)" if per_suite else "")
-            + "; λ = 0: the model alone (`eval.retrieval_lambda`, `suites.<s>.retrieval_lambda`, REGENT's "
-            "interpolation).")
+    return (" Every column but *own prompt + retrieval mix* is the model alone (the paper's agent). That column: "
+            f"the own prompt, actions mixed with the nearest prompt state's, weight exp(−λ d / d_max), λ = {lam:g}"
+            + (f" ({per_suite})" if per_suite else "")
+            + "; a suite with λ = 0 runs no mix (`eval.retrieval_lambda`, `suites.<s>.retrieval_lambda`, REGENT's "
+            "interpolation)."
+            + (" These results predate the model-alone jobs: their prompted jobs ran with the mix, and their online "
+               "ones too where λ > 0 (the mix reads the growing context), so those model-alone cells are empty "
+               "(–) and the own prompts fill the mix column; rerun the evaluate stage to fill them."
+               if legacy else ""))
 
 
 def write_report(res: Mapping[str, Any], out: str | Path, timings: Mapping[str, Any] | None = None,
@@ -194,7 +246,7 @@ def write_report(res: Mapping[str, Any], out: str | Path, timings: Mapping[str, 
     out = Path(out)
     summ = summarize_reproduction(res)
     rows = summ["rows"]
-    figs = _plots(res, rows, out)
+    figs = _plots(model_alone_records(res)[0], rows, out)
     if context_curves:
         _curve_plot(context_curves, out / "context_curve.png")
         figs.append("context_curve.png")
@@ -216,7 +268,8 @@ def write_report(res: Mapping[str, Any], out: str | Path, timings: Mapping[str, 
                 "auto": " Of a prompt longer than the context, the model sees at every step the transitions nearest "
                         "the observation for the groups trained on retrieved contexts (`data.nearest_domains`), "
                         "its last transitions elsewhere (`eval.prompt_select: auto`)."}.get(res.get("prompt_select"), "")
-             + _mix_sentence(res.get("retrieval_lambda") or 0.0, suite_overrides(b, "retrieval_lambda")),
+             + (_mix_sentence(res.get("retrieval_lambda") or 0.0, suite_overrides(b, "retrieval_lambda"),
+                              summ["legacy"]) if any("offline_mix" in r for r in rows) else ""),
              "", _table(rows), ""]
     if timings and timings.get("stages"):
         st = timings["stages"]

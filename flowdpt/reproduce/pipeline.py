@@ -77,22 +77,33 @@ def evenly_spaced(tasks: Sequence[Task], k: int) -> list[Task]:
     return out
 
 
+def suite_mix(recipe: Recipe, suite: str) -> float:
+    """The action mix of ``suite``'s prompted jobs: its own ``retrieval_lambda``, else the recipe's."""
+    lam = recipe.suites[suite].retrieval_lambda
+    return recipe.eval.retrieval_lambda if lam is None else lam
+
+
 def eval_jobs(recipe: Recipe, suites: Sequence[str], prompt_size: int) -> list[EvalJob]:
     """The recipe's evaluation: training tasks online + offline, held-out tasks offline (own prompt, another
     task's prompt and an empty context, for the context gain) and online. A suite's ``prompt_size`` overrides
-    ``prompt_size`` for its tasks. Its ``retrieval_lambda`` overrides the recipe's for its prompted jobs (own
-    and other prompt), the condition it is chosen in; its online and empty-context jobs keep the recipe's."""
+    ``prompt_size`` for its tasks. Every job is the model alone (the paper's agent); a suite whose action mix
+    (``suite_mix``) is > 0 also runs its own-prompt jobs with the mix, as the ``mix`` condition. The model-alone
+    jobs carry λ 0 where the recipe or the suite sets a λ (the run's agent acts with the recipe's, and online
+    the mix would read the growing context); where neither does, they carry None, with the keys they had."""
     jobs: list[EvalJob] = []
     gain = ("other", "empty") if recipe.eval.context_gain else ()
     for s in suites:
         b = recipe.suites[s]
         train, test = suite_tasks(s, b, "train"), suite_tasks(s, b, "test")
+        lam = suite_mix(recipe, s)
+        mix = ("mix",) if lam > 0 else ()
+        alone = 0.0 if recipe.eval.retrieval_lambda > 0 or b.retrieval_lambda is not None else None
         common = dict(prompt_size=b.prompt_size or prompt_size, episodes=b.offline_episodes, seeds=b.eval_seeds,
                       online_episodes=b.online_episodes, prompt_source=recipe.eval.prompt_source,
-                      pool=train + test, retrieval_lambda=b.retrieval_lambda)
-        jobs += condition_jobs(evenly_spaced(train, b.eval_train_tasks), ("online", "own"), **common)
+                      pool=train + test, retrieval_lambda=alone, mix_lambda=lam if mix else None)
+        jobs += condition_jobs(evenly_spaced(train, b.eval_train_tasks), ("online", "own") + mix, **common)
         jobs += condition_jobs(evenly_spaced(test, b.eval_test_tasks),
-                               (("online",) if b.online_test else ()) + ("own",) + gain, **common)
+                               (("online",) if b.online_test else ()) + ("own",) + mix + gain, **common)
     return jobs
 
 

@@ -57,7 +57,7 @@ def plan(recipe: Recipe) -> dict[str, Any]:
            "context_len": tc.model.context_len, "batch_size": tc.batch_size, "steps": tc.steps,
            "prompt_size": prompt, "retrieval_lambda": recipe.eval.retrieval_lambda,
            "budgets": {s: vars(recipe.suites[s]) for s in suites},
-           "eval_jobs": len(jobs), "device": recipe.expect.device,
+           "eval_jobs": len(jobs), "mix_jobs": sum(j.label == "mix" for j in jobs), "device": recipe.expect.device,
            "expected_s": {"collect": collect_s, "train": train_s, "evaluate": eval_s}}
     if recipe.expect.gpu_count:
         out["train_gpu_hours"] = train_s * recipe.expect.gpu_count / 3600
@@ -76,7 +76,9 @@ def print_plan(p: dict[str, Any]) -> None:
           + (f", {sizes}" if sizes else "")
           + (f"; action mix λ {p['retrieval_lambda']:g}" + (f", {mixes}" if mixes else "")
              if p["retrieval_lambda"] or mixes else "")
-          + f"; {p['eval_jobs']} evaluation jobs")
+          + f"; {p['eval_jobs']} evaluation jobs"
+          + (f" ({p['mix_jobs']} of them the own prompt with the mix, the rest the model alone)"
+             if p.get("mix_jobs") else ""))
     e = p["expected_s"]
     total = sum(e.values())
     print(f"expected on {p['device']}: collect {e['collect'] / 60:.0f} min, train {e['train'] / 60:.0f} min, "

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Callable, NamedTuple, Protocol
+from typing import Any, Callable, NamedTuple, Protocol, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -135,3 +135,13 @@ def ring_split(n_train: int, n_test: int) -> tuple[list[float], list[float]]:
     train = [360.0 * k / n_train for k in range(n_train)]
     test = [360.0 * (k + 0.5) / n_train for k in range(0, n_train, n_train // n_test)]
     return train, test
+
+
+def halfway_round(names: Sequence[str], name: str) -> str | None:
+    """The name half-way round ``names`` (one group's task names) from ``name``, in sorted order: the "other
+    task" of the wrong-prompt controls, in evaluation and in training's context gain, as unlike ``name`` as the
+    group's naming allows (neighbours are often similar). None when ``name`` is alone or not among ``names``."""
+    ring = sorted(names)
+    if len(ring) < 2 or name not in ring:
+        return None
+    return ring[(ring.index(name) + len(ring) // 2) % len(ring)]

@@ -15,15 +15,17 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from ..tasks.base import halfway_round
+
 SEED = 0xC0DE  # the diagnostic's windows and flow noise: the same at every step, so steps compare
 
 
 def other_task_index(tasks: list[Any], ti: int) -> int | None:
-    """The index of the task half-way round ``tasks[ti]``'s group in name order, or None if it is alone."""
-    same = sorted((i for i, t in enumerate(tasks) if t.group == tasks[ti].group), key=lambda i: tasks[i].name)
-    if len(same) < 2:
-        return None
-    return same[(same.index(ti) + len(same) // 2) % len(same)]
+    """The index of the task half-way round ``tasks[ti]``'s group in name order (``halfway_round``, the
+    evaluation's rule), or None if it is alone."""
+    same = {t.name: i for i, t in enumerate(tasks) if t.group == tasks[ti].group}
+    name = halfway_round(list(same), tasks[ti].name)
+    return None if name is None else same[name]
 
 
 @torch.no_grad()

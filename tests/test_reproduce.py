@@ -36,7 +36,8 @@ def test_every_shipped_recipe_dry_runs(name, capsys):
         assert suite in out
     if name == "cpu-kinetix":  # the suites' own prompt sizes and action mixes are named
         assert "offline prompt 512, citylearn: 729; action mix λ 10, industrial_benchmark: 0, controlgym: 0.1" in out
-        assert re.search(r"\d+ evaluation jobs \(\d+ of them the own prompt with the mix, the rest the model alone\)", out)
+        assert re.search(r"\d+ evaluation jobs \(\d+ of them the own prompt with the mix, the rest the model "
+                         r"alone\)", out)
 
 
 def test_the_report_header_names_the_suites_own_prompt_sizes_and_action_mixes():

@@ -8,7 +8,9 @@ never share a temp name; and no write goes through a symbolic link, so a downloa
 from __future__ import annotations
 
 import hashlib
+import hmac
 import os
+import secrets
 import shutil
 import tempfile
 from contextlib import contextmanager
@@ -26,6 +28,18 @@ def refuse_symlink(path: str | Path) -> None:
     if os.path.islink(path):
         raise FlowDPTError(f"{path}: is a symbolic link (to {os.readlink(path)}); refusing to write through it, "
                            f"remove the link or choose another output folder")
+
+
+def real_dirs(root: str | Path, path: str | Path) -> Path:
+    """Create ``path``'s folders below ``root`` (which the user chose, and may be a link), refusing any of
+    them that is a symbolic link: a downloaded ``jobs -> /elsewhere`` would put every write there."""
+    root, path = Path(root), Path(path)
+    cur = root
+    for part in path.relative_to(root).parts:
+        cur = cur / part
+        refuse_symlink(cur)
+        cur.mkdir(parents=True, exist_ok=True)
+    return path
 
 
 def fsync_dir(directory: str | Path) -> None:
@@ -117,6 +131,39 @@ def open_append(path: str | Path) -> IO[str]:
             refuse_symlink(path)
         raise FlowDPTError(f"{path}: cannot open for appending ({e.strerror})") from None
     return os.fdopen(fd, "a")
+
+
+def cache_dir() -> Path:
+    """flowdpt's per-user folder: ``$FLOWDPT_CACHE``, else ``~/.cache/flowdpt``."""
+    return Path(os.environ.get("FLOWDPT_CACHE") or Path.home() / ".cache" / "flowdpt")
+
+
+def file_signature(path: str | Path) -> str:
+    """HMAC-SHA-256 of a file's bytes under a secret key kept in this user's cache folder (made on first use,
+    readable by the user only). A folder from elsewhere can carry a checksum file naming its own files'
+    SHA-256, but not a signature: only this user's flowdpt can make one."""
+    key_path = cache_dir() / "signing.key"
+    if not key_path.exists():
+        key_path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            fd = os.open(key_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+        except FileExistsError:
+            pass  # another process made it first
+        else:
+            with os.fdopen(fd, "wb") as f:
+                f.write(secrets.token_bytes(32))
+                f.flush()
+                os.fsync(f.fileno())
+    refuse_symlink(key_path)
+    key = key_path.read_bytes()
+    if len(key) != 32:
+        raise FlowDPTError(f"{key_path}: a signing key is 32 bytes, found {len(key)}; remove it (files signed "
+                           f"with it will have to be written again)")
+    mac = hmac.new(key, digestmod=hashlib.sha256)
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            mac.update(chunk)
+    return "hmac-sha256:" + mac.hexdigest()
 
 
 def file_sha256(path: str | Path) -> str:

@@ -65,3 +65,26 @@ def test_records_of_two_identities_are_never_merged(tiny_run, tmp_path):
         load_records(tmp_path / "a", jobs, identity=b["identity"])
     stored = json.loads(job_path(tmp_path / "a", jobs[0]).read_text())["identity"]
     assert stored == a["identity"] and stored["checkpoint"] != b["identity"]["checkpoint"]
+
+
+def test_dataset_prompts_rerun_once_their_task_is_collected_again(tiny_run, tmp_path, capsys):
+    """The reused-folder table's data row: offline jobs whose prompts come from the dataset carry the data's
+    identity, so after their task is collected again with other settings (``collect --overwrite``, another
+    seed) the same folder reruns them and reports what a fresh folder reports."""
+    from flowdpt.collection import CollectConfig, collect
+    data = tmp_path / "data"
+    shutil.copytree(tiny_run.data, data)
+    task = "linear-lqr/sys-002"
+    jobs = condition_jobs([task], ("own",), prompt_size=32, episodes=1, seeds=2, prompt_source="dataset")
+    common = dict(data=data, device="cpu", progress=False)
+    run_jobs(tiny_run.ckpt, jobs, tmp_path / "reused", **common)
+    first = load_records(tmp_path / "reused", jobs)
+    meta = json.loads((data / "linear-lqr" / "sys-002" / "sys-002.json").read_text())["collection"]
+    collect(task, data, CollectConfig(episodes=meta["episodes"], score_episodes=meta["score_episodes"],
+                                      seed=meta["seed"] + 1, workers=1), progress=False, overwrite=True)
+    capsys.readouterr()
+    assert run_jobs(tiny_run.ckpt, jobs, tmp_path / "reused", **common)["done"] == len(jobs)
+    assert "made with another data" in capsys.readouterr().out
+    run_jobs(tiny_run.ckpt, jobs, tmp_path / "fresh", **common)
+    reused, fresh = load_records(tmp_path / "reused", jobs), load_records(tmp_path / "fresh", jobs)
+    assert _raw(reused) == _raw(fresh) and _raw(reused) != _raw(first)

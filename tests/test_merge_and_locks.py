@@ -161,8 +161,9 @@ def test_analyze_refuses_a_folder_in_use(tmp_path):
 
 
 def test_demonstrator_resume_unpickles_only_what_flowdpt_wrote(tmp_path):
-    """`demonstrators train --resume` loads sb3_model.zip / vec_normalize.pkl only if their SHA-256 is the one
-    recorded when flowdpt wrote them: a pickle put there by someone else is refused, never run."""
+    """`demonstrators train --resume` loads sb3_model.zip / vec_normalize.pkl only if their signature is the one
+    this user's flowdpt recorded when it wrote them: a pickle put there by someone else is refused, never run,
+    also when it comes with a checksums.json naming its own SHA-256."""
     pytest.importorskip("stable_baselines3")
     pytest.importorskip("mujoco")
     import pickle
@@ -184,7 +185,14 @@ def test_demonstrator_resume_unpickles_only_what_flowdpt_wrote(tmp_path):
     (out / "vec_normalize.pkl").write_bytes(pickle.dumps(Evil()))
     with pytest.raises(FlowDPTError) as e:
         train_demonstrator("Swimmer-v4", out, steps=300, resume=True, **kw)
-    assert "\n" not in str(e.value) and "vec_normalize.pkl: SHA-256" in str(e.value) and "refusing" in str(e.value)
+    msg = str(e.value)
+    assert "\n" not in msg and "vec_normalize.pkl: its signature is not" in msg and "refusing" in msg
+    assert not marker.exists()
+    import hashlib
+    forged = {**sums, "vec_normalize.pkl": [hashlib.sha256((out / "vec_normalize.pkl").read_bytes()).hexdigest()]}
+    (out / CHECKSUMS).write_text(json.dumps(forged))
+    with pytest.raises(FlowDPTError, match="its signature is not"):
+        train_demonstrator("Swimmer-v4", out, steps=300, resume=True, **kw)
     assert not marker.exists()
     (out / "vec_normalize.pkl").write_bytes(good)
     (out / CHECKSUMS).unlink()

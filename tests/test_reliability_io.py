@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from flowdpt import cli
-from flowdpt.atomic import atomic_path, atomic_write, open_append
+from flowdpt.atomic import atomic_path, atomic_write, file_signature, open_append, real_dirs
 from flowdpt.data.format import file_sha256, write_history
 from flowdpt.errors import DatasetError, FlowDPTError
 from flowdpt.locks import LOCK_FILE, exclusive
@@ -150,6 +150,31 @@ def test_atomic_path_uses_unique_temp_names_and_keeps_the_old_file_on_error(tmp_
             t.write_text("half")
             raise RuntimeError("killed mid-write")
     assert p.read_text() == "from a" and sorted(x.name for x in tmp_path.iterdir()) == ["h.h5"]
+
+
+def test_real_dirs_refuses_a_linked_folder_below_the_root_not_the_root(tmp_path):
+    """A downloaded ``jobs -> /elsewhere`` would take every write there; the root is the user's choice."""
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (tmp_path / "root").symlink_to(outside)
+    assert real_dirs(tmp_path / "root", tmp_path / "root" / "a" / "b").is_dir()
+    (outside / "a" / "link").symlink_to(outside)
+    with pytest.raises(FlowDPTError, match=r"a/link: is a symbolic link"):
+        real_dirs(tmp_path / "root", tmp_path / "root" / "a" / "link" / "c")
+    assert not (outside / "c").exists()
+
+
+def test_a_file_signature_needs_this_users_key(tmp_path, monkeypatch):
+    """Two users (two cache folders) sign the same bytes differently, so a signature cannot be forged by
+    copying a SHA-256; one user's signature is stable."""
+    f = tmp_path / "f.pkl"
+    f.write_bytes(b"payload")
+    monkeypatch.setenv("FLOWDPT_CACHE", str(tmp_path / "user-a"))
+    a = file_signature(f)
+    assert a == file_signature(f) and a.startswith("hmac-sha256:") and file_sha256(f) not in a
+    assert (tmp_path / "user-a" / "signing.key").stat().st_mode & 0o077 == 0
+    monkeypatch.setenv("FLOWDPT_CACHE", str(tmp_path / "user-b"))
+    assert file_signature(f) != a
 
 
 # ----------------------------------------------------------------------------------------------- locks

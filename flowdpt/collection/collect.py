@@ -21,6 +21,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .. import __version__
+from ..atomic import real_dirs
 from ..data.format import (file_sha256, history_files, metadata_path, task_complete, write_history,
                            write_json_atomic)
 from ..errors import FlowDPTError
@@ -161,6 +162,7 @@ def collect_task(task_name: str, out: str, cfg: CollectConfig, plugins: tuple[st
     load_plugins(plugins)
     task = get_task(task_name)
     tdir = task_dir(out, task)
+    real_dirs(out, tdir)  # a linked domain or task folder would take the histories elsewhere
     if not overwrite:
         refuse_other_settings(task, tdir, cfg)
     if is_complete(tdir, cfg):  # checked before locking too, so that skipping a complete task touches nothing

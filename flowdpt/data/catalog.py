@@ -8,22 +8,17 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..atomic import atomic_path
+from ..atomic import atomic_path, cache_dir
 from ..errors import DatasetError, UnknownTaskError
 from .authors import read_stats_json, stats_for
 from .format import (OBS_KEY, STEP_KEY, check_file_values, check_listed_files, episode_starts, find_task_dirs,
                      history_files, metadata_path, open_h5, read_layout, read_metadata, verify_sha256)
-
-
-def cache_dir() -> Path:
-    return Path(os.environ.get("FLOWDPT_CACHE", Path.home() / ".cache" / "flowdpt"))
 
 
 @dataclass

@@ -90,7 +90,7 @@ def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
         np.savez(tmp, **arrays)
 
 
-CHECKSUMS = "checksums.json"  # SHA-256 of the pickles this program wrote into the folder
+CHECKSUMS = "checksums.json"  # signatures (atomic.file_signature) of the pickles this program wrote there
 PICKLES = ("sb3_model.zip", "vec_normalize.pkl")
 
 
@@ -111,29 +111,29 @@ def _allow(path: Path, sums: list[str]) -> None:
 
 
 def save_pickle(path: Path, write, suffix: str = ".partial") -> None:
-    """Write a pickle with ``write(temp_path)`` and record its SHA-256, so that ``--resume`` loads only what
-    this program wrote. The new checksum is allowed before the rename and the old one dropped after it: a kill
-    at any point leaves the file on disk with a recorded checksum."""
-    from ..atomic import file_sha256
+    """Write a pickle with ``write(temp_path)`` and record its signature, so that ``--resume`` loads only what
+    this user's flowdpt wrote. The new signature is allowed before the rename and the old one dropped after it:
+    a kill at any point leaves the file on disk with a recorded signature."""
+    from ..atomic import file_signature
     with atomic_path(path, suffix=suffix) as tmp:
         write(tmp)
-        new = file_sha256(tmp)
+        new = file_signature(tmp)
         _allow(path, [new] + [x for x in _read_checksums(path.parent).get(path.name, []) if x != new][:1])
     _allow(path, [new])
 
 
 def verify_pickle(path: Path) -> None:
-    """Refuse to unpickle ``path`` unless its SHA-256 is one recorded when this program wrote it (a
-    downloaded or edited folder could hold a pickle that runs code)."""
-    from ..atomic import file_sha256
+    """Refuse to unpickle ``path`` unless its signature is one this user's flowdpt recorded when it wrote it (a
+    downloaded or edited folder could hold a pickle that runs code, and a checksum file of its own)."""
+    from ..atomic import file_signature
     want = _read_checksums(path.parent).get(path.name)
     if not want:
         raise FlowDPTError(f"{path}: no checksum recorded for it in {path.parent / CHECKSUMS}; a pickle flowdpt "
                            f"did not write is never loaded (it could run code): remove it, or train without --resume")
-    got = file_sha256(path)
-    if got not in want:
-        raise FlowDPTError(f"{path}: SHA-256 {got[:12]}... differs from the {want[0][:12]}... recorded when "
-                           f"flowdpt wrote it; refusing to unpickle it: remove it, or train without --resume")
+    if file_signature(path) not in want:
+        raise FlowDPTError(f"{path}: its signature is not the one recorded when this user's flowdpt wrote it (a "
+                           f"folder from elsewhere, or an edited file); refusing to unpickle it: remove it, or train "
+                           f"without --resume")
 
 
 def train_demonstrator(env_id: str, out: str | Path, *, steps: int | None = None, seed: int = 0,

@@ -25,6 +25,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
+from ..atomic import real_dirs
 from ..data.format import file_sha256, write_json_atomic
 from ..errors import FlowDPTError
 from ..locks import exclusive
@@ -243,7 +244,8 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
                                f"empty context (e.g. {bad[0]}); run it offline with a prompt size > 0")
     from ..shards import take_shard
     out_dir = Path(out_dir)
-    (out_dir / "jobs").mkdir(parents=True, exist_ok=True)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    real_dirs(out_dir, out_dir / "jobs")
     # two evaluations into one folder would race on its result files; shards of one run side by side
     kn = parse_shard(shard)
     with exclusive(out_dir / f".shard-{kn[0]}-of-{kn[1]}" if kn else out_dir, "flowdpt eval"):

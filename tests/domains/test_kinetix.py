@@ -114,6 +114,15 @@ def test_env_steps_through_an_episode_to_kinetix_end(suite, no_network):
         kx.KinetixTaskEnv("s/h0_weak_thrust").step(np.zeros(6))
 
 
+def test_check_env_passes_and_a_seeded_run_repeats(suite, no_network):
+    """Kinetix's row of tests/domains/test_env_checks.py, here so that JAX starts after the other suites' tests
+    (and the step it compiles is the one the tests above use)."""
+    from envcheck import check_task_env
+    res = check_task_env("kinetix/s-h0-weak-thrust-v1", steps=50)
+    assert res.api == "ok", res.api
+    assert res.deterministic, f"a seeded run did not repeat ({res.difference})"
+
+
 @pytest.mark.parametrize("name", SHIPPED_S[:1])
 def test_shipped_demonstrator_loads_and_solves_its_level(suite, name):
     task = get_task(name)

@@ -140,6 +140,10 @@ class MetaDriveTaskEnv(gym.Env):
             "horizon": self.horizon, "traffic_density": 0.0, "accident_prob": self.accident_prob,
             "random_spawn_lane_index": False,  # we draw the spawn lane ourselves, from reset's seed
             "vehicle_config": {"lidar": dict(LIDAR)},
+            # build the vehicle (and every object) anew at each reset: a recycled vehicle keeps some physics
+            # state, so an episode differed from the same seed's in a fresh env (1e-9 at its first step, 1e-3
+            # after 1000), i.e. it depended on the episodes before it
+            "force_destroy": True,
         }
         self.md = cls(self.config)
         self._closed = False

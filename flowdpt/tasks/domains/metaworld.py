@@ -38,6 +38,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from ...atomic import cache_dir as flowdpt_cache
 from ...errors import FlowDPTError, MissingExtraError
 from . import INSTALL_ALL, package_json
 from ..base import Task
@@ -83,8 +84,7 @@ def import_metaworld():
 
 def cache_dir() -> Path:
     """Where built goal tables are cached: under ``$FLOWDPT_CACHE``, else ``~/.cache/flowdpt``."""
-    root = os.environ.get("FLOWDPT_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "flowdpt")
-    return Path(root) / f"metaworld-{_installed_version() or SUITE_VERSION}"
+    return flowdpt_cache() / f"metaworld-{_installed_version() or SUITE_VERSION}"
 
 
 def _installed_version() -> str | None:

@@ -134,6 +134,9 @@ def _import_sinergym(task_name: str):
     # global `print` shadows the builtin for those modules only
     for mod in (eplus_env, simulator):
         mod.print = _silent
+    if not getattr(simulator.EnergyPlus, "_flowdpt_lockstep", False):
+        simulator.EnergyPlus._process_action = _process_action_lockstep
+        simulator.EnergyPlus._flowdpt_lockstep = True
     if not getattr(modeling.WeatherData, "_flowdpt_text_epw", False):
         modeling.WeatherData = _text_epw_reader(modeling.WeatherData)
     return modeling, eplus_env
@@ -159,6 +162,30 @@ def _text_epw_reader(weather_data_cls):
 
 def _silent(*args: Any, **kwargs: Any) -> None:
     pass
+
+
+def _process_action_lockstep(self: Any, state_argument: int) -> None:
+    """SinerGym's action callback, made to wait for the step's action.
+
+    SinerGym 3.5.1's callback applies an action only if one is queued already, else it lets the timestep pass
+    with the old setpoints; whether the step's action had arrived depended on thread timing, so the same seed
+    and actions gave other observations from run to run (an action applied one or more timesteps late, or
+    never). Here EnergyPlus waits for the action after each observation it sends (or for the simulation to
+    be stopped), so an action always acts from the next timestep on and a seeded run repeats exactly."""
+    from queue import Empty
+    if self.simulation_complete:
+        return
+    self._init_system(self.energyplus_state)
+    if not self.system_ready:
+        return
+    while not self.simulation_complete:
+        try:
+            action = self.act_queue.get(timeout=0.05)
+        except Empty:
+            continue
+        for i, handle in enumerate(self.actuator_handlers.values()):
+            self.exchange.set_actuator_value(state=state_argument, actuator_handle=handle, actuator_value=action[i])
+        return
 
 
 @contextmanager

@@ -26,8 +26,8 @@ import numpy as np
 
 from flowdpt.evaluation.jobs import load_records, run_jobs
 from flowdpt.evaluation.scores import beats, task_means
-from flowdpt.reproduce.pipeline import Reproduction, eval_jobs
-from flowdpt.reproduce.recipe import Recipe
+from flowdpt.experiments.recipe import Recipe
+from flowdpt.experiments.reproduce import Reproduction, eval_jobs
 from flowdpt.tasks import get_task
 from flowdpt.training.checkpoint import resolve_checkpoint
 

@@ -174,7 +174,7 @@ def test_demo_quick_end_to_end(run_cli, tmp_path):
     assert all("context_free_fails" in row for row in res["table"])
     assert _is_png(out / "online.png") and _is_png(out / "offline.png")
     assert (out / "run" / "checkpoints" / "latest").exists()
-    assert "offline_prompted" in p.stdout and "[1/3]" in p.stdout and "[3/3]" in p.stdout
+    assert "offline_prompted" in p.stdout and "[collect]" in p.stdout and "[evaluate]" in p.stdout
     held = {r["task"] for r in res["records"]["online"]}
     from flowdpt.tasks import get_task
     assert held and all(get_task(t).split == "test" for t in held)

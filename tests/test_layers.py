@@ -1,7 +1,7 @@
 """The package's layers: data flows one way, so a lower layer never imports a higher one.
 
 Imports are read statically (``ast``), function-local ones included, so a lazy import that would close a
-cycle (``demo`` importing ``cli`` while ``cli`` imports ``demo``) fails here as a top-level one would.
+cycle (``experiments`` importing ``cli`` while ``cli`` imports ``experiments``) fails here as a top-level one would.
 """
 from __future__ import annotations
 
@@ -26,8 +26,7 @@ LAYERS: list[set[str]] = [
     {"training"},
     {"inference"},             # the agent loads a training checkpoint
     {"evaluation", "interop"},
-    {"ablation", "bench", "demo", "reproduce"},
-    {"ablation_ad"},           # the AD baseline's ablation reuses the head ablation's runner
+    {"bench", "experiments"},  # experiments: the demo, the ablations and reproduce, on one stage runner
     {"cli"},
 ]
 RANK = {unit: i for i, layer in enumerate(LAYERS) for unit in layer}
@@ -89,8 +88,8 @@ def test_no_layer_imports_a_higher_or_a_sibling_one():
 
 def test_the_import_reader_resolves_relative_and_lazy_imports():
     """The check can fail: a function-local relative import of a higher layer is read and resolved."""
-    lazy = "import numpy\nfrom . import base\n\ndef f():\n    from ..cli import main\n    import flowdpt.demo\n"
+    lazy = "import numpy\nfrom . import base\n\ndef f():\n    from ..cli import main\n    import flowdpt.experiments.demo\n"
     assert _imported(lazy, "flowdpt.tasks.point_goal") == [
-        (2, "flowdpt.tasks.base"), (5, "flowdpt.cli.main"), (6, "flowdpt.demo")]
+        (2, "flowdpt.tasks.base"), (5, "flowdpt.cli.main"), (6, "flowdpt.experiments.demo")]
     assert _imported("from .registry import get_task\n", "flowdpt.tasks", is_package=True) == [
         (1, "flowdpt.tasks.registry.get_task")]

@@ -67,7 +67,7 @@ def test_a_plugin_family_goes_through_a_shipped_recipe_with_suites(run_cli, tmp_
 
 
 def test_the_model_alone_recipe_is_cpu_kinetix_without_the_mix():
-    from flowdpt.reproduce import Recipe
+    from flowdpt.experiments.recipe import Recipe
     kin, mine = Recipe.load("cpu-kinetix"), Recipe.load(REPO / "examples" / "plugins" / "model-alone.yaml")
     mine = mine.only_suites(FAMILY)
     assert mine.eval.retrieval_lambda == 0 and kin.eval.retrieval_lambda > 0

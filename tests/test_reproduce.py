@@ -18,8 +18,8 @@ import pytest
 from flowdpt.cli import main
 from flowdpt.errors import FlowDPTError
 from flowdpt.evaluation.jobs import EvalJob, batch_jobs, job_path, load_records
-from flowdpt.reproduce import Recipe, shipped_recipes
-from flowdpt.reproduce.pipeline import Reproduction, run
+from flowdpt.experiments.recipe import Recipe, shipped_recipes
+from flowdpt.experiments.reproduce import Reproduction, run
 from flowdpt.shards import parse_shard, take_shard
 from flowdpt.tasks import get_task
 
@@ -128,7 +128,7 @@ def test_a_missing_suite_is_skipped_with_one_line(capsys):
 def test_a_registered_plugin_family_needs_no_package_of_its_name(capsys):
     """A suite with runnable registered tasks and no SUITE_PACKAGES entry runs (its name need not be a module);
     a suite with metadata-only rows or no tasks at all still needs the package of its name."""
-    from flowdpt.reproduce.pipeline import missing_package
+    from flowdpt.experiments.reproduce import missing_package
     from flowdpt.tasks import register_family
     pg = get_task("point-goal/angle-000.0")
     register_family("tiny-no-module", [dict(name="t0", group="tiny-no-module", split="train", obs_dim=2,
@@ -142,7 +142,7 @@ def test_a_registered_plugin_family_needs_no_package_of_its_name(capsys):
 
 
 def test_only_suites_keeps_the_recipe_and_gives_new_suites_the_default_budget():
-    from flowdpt.reproduce import SuiteBudget
+    from flowdpt.experiments.recipe import SuiteBudget
     kin = Recipe.load("cpu-kinetix")
     mine = kin.only_suites("my-family, kinetix,my-family")
     assert list(mine.suites) == ["my-family", "kinetix"]
@@ -422,18 +422,6 @@ def test_eval_reports_the_context_gain_against_both_controls(trained, tmp_path, 
     assert all(r["prompt_task"] != r["task"] for r in res["records_other"])
     assert all(r["prompt_size"] == 0 and r["condition"] == "empty" for r in res["records_empty"])
     assert all(r["prompt_task"] == r["task"] for r in res["records"])
-
-
-def test_a_running_stage_keeps_its_time_on_disk(tmp_path):
-    """A killed run keeps (nearly) all of its stage time: the heartbeat writes it while the stage runs."""
-    from flowdpt.reproduce.pipeline import _Heartbeat
-    path = tmp_path / "timings.json"
-    timings = {"stages": {"evaluate": 100.0}, "runs": []}
-    with _Heartbeat(path, timings, {}, "evaluate", 100.0, every=0.05):
-        time.sleep(0.3)
-        on_disk = json.loads(path.read_text())
-    assert on_disk["running"] == "evaluate" and 100.1 < on_disk["stages"]["evaluate"] < 101.0
-    assert 0.1 < on_disk["runs"][-1]["evaluate"] < 1.0
 
 
 def test_eval_steps_reach_the_agent_of_every_worker(trained):

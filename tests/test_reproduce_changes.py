@@ -8,9 +8,9 @@ import pytest
 import yaml
 
 from flowdpt.errors import FlowDPTError
-from flowdpt.reproduce import Recipe
-from flowdpt.reproduce.changes import plan_reruns, stage_inputs
-from flowdpt.reproduce.pipeline import STAGES, run
+from flowdpt.experiments.recipe import Recipe
+from flowdpt.experiments.reproduce import STAGES, run, stage_inputs
+from flowdpt.experiments.stages import plan_reruns
 
 TINY = {"name": "tiny",
         "suites": {"point-goal": {"tasks": "point-goal/angle-00[04]*", "train_episodes": 3, "test_episodes": 1,
@@ -57,13 +57,13 @@ def test_a_rerun_with_another_recipe_retrains_from_scratch_and_refuses_data_chan
 
     assert run(recipe(eval__seed=3), out, ["collect", "train"], progress=False) == 0  # eval not run: not stale
     text = capsys.readouterr().out
-    assert "recipe changed" not in text and "at step 2 already" in text
+    assert "recipe changed" not in text and "[train] done already" in text
 
     assert run(recipe(train__steps=4, train__optim={"lr": 1e-3}), out, ["collect", "train"], progress=False) == 0
     text = capsys.readouterr().out
     line = next(x for x in text.splitlines() if x.startswith("recipe changed"))
     assert "train.optim.lr, train.steps" in line and "rerunning train from scratch" in line, line
-    assert "resumed from" not in text and "0 new" in text  # the data kept, the old run not continued
+    assert "resumed from" not in text and "[collect] done already" in text  # the data kept, the old run not continued
     assert sorted(p.name for p in ck.iterdir() if p.name.startswith("step-")) == ["step-0000002", "step-0000004"]
     assert (ck / "step-0000002" / "model.safetensors").read_bytes() != old_weights  # the new run's own step 2
     rows = [json.loads(x) for x in (out / "train" / "metrics.jsonl").read_text().splitlines()]
@@ -73,7 +73,7 @@ def test_a_rerun_with_another_recipe_retrains_from_scratch_and_refuses_data_chan
     assert json.loads((out / "stages.json").read_text())["train"]["train.steps"] == 4
 
     assert run(recipe(train__steps=4, train__optim={"lr": 1e-3}), out, ["train"], progress=False) == 0
-    assert "at step 4 already" in capsys.readouterr().out  # the same recipe again: nothing redone
+    assert "[train] done already" in capsys.readouterr().out  # the same recipe again: nothing redone
 
     before = {p: p.stat().st_mtime_ns for p in (out / "data").rglob("*") if p.is_file()}
     with pytest.raises(FlowDPTError) as e:

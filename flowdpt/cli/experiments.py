@@ -54,58 +54,35 @@ def add(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_reproduce(a: argparse.Namespace) -> int:
-    from ..reproduce.recipe import Recipe
+    from ..experiments.recipe import Recipe
     recipe = Recipe.load(a.recipe)
     if a.suites is not None:
         recipe = recipe.only_suites(a.suites)
     if a.dry_run:
-        from ..reproduce.plan import plan, print_plan
+        from ..experiments.dry_run import plan, print_plan
         print_plan(plan(recipe))
         return 0
     if not a.out:
         raise FlowDPTError("flowdpt reproduce needs --out DIR (or --dry-run)")
-    from ..reproduce.pipeline import run
+    from ..experiments.reproduce import run
     return run(recipe, a.out, a.stage, workers=a.workers, shard=a.shard, plugins=tuple(a.plugin or ()),
                progress=not a.no_progress)
 
 
 def cmd_demo(a: argparse.Namespace) -> int:
-    from ..demo import run_demo
+    from ..experiments.demo import run_demo
     return run_demo(a.out, quick=a.quick, steps=a.steps, seed=a.seed, layout=a.layout)
 
 
 def cmd_ablate(a: argparse.Namespace) -> int:
-    from pathlib import Path
+    common = dict(steps=a.steps, seed=a.seed, config=a.config, stages=a.stage, workers=a.workers,
+                  progress=not a.no_progress)
     if a.what == "ad":
-        return _ablate_ad(a)
-    if a.dpt or a.data:
+        from ..experiments.ablate import run_ad_ablation
+        run_ad_ablation(a.out, family=a.family or "point-goal", dpt=a.dpt, data=a.data, **common)
+    elif a.dpt or a.data:
         raise FlowDPTError("--dpt and --data belong to `flowdpt ablate ad`")
-    from ..ablation import run_head_ablation
-    res = run_head_ablation(a.family or "detour", a.out, steps=a.steps, seed=a.seed, config=a.config,
-                            stages=a.stage, workers=a.workers, progress=not a.no_progress)
-    acc = res.get("acceptance")
-    if acc:
-        print(f"prompted IQM: flow {acc['flow_iqm']:.3f}, gaussian {acc['gaussian_iqm']:.3f}, difference "
-              f"{acc['difference']:+.3f} (margin {acc['margin']:+.2f}: {'passed' if acc['passed'] else 'not met'})")
-    if (Path(a.out) / "ablation.md").exists():
-        print(f"report: {Path(a.out) / 'ablation.md'}")
-    return 0
-
-
-def _ablate_ad(a: argparse.Namespace) -> int:
-    import time
-    from pathlib import Path
-    from ..ablation_ad import LABELS, run_ad_ablation
-    t = time.perf_counter()
-    res = run_ad_ablation(a.out, family=a.family or "point-goal", dpt=a.dpt, data=a.data, steps=a.steps,
-                          seed=a.seed, config=a.config, stages=a.stage, workers=a.workers,
-                          progress=not a.no_progress)
-    for arm, r in res.get("arms", {}).items():
-        if "online" in r:
-            lo, hi = r["online"]["late_episodes"]
-            late, off = r["online"]["late"], r["offline"]["iqm"]
-            print(f"{LABELS[arm]}: online IQM episodes {lo}-{hi} {late['iqm']:.3f} [{late['low']:.3f}, "
-                  f"{late['high']:.3f}], offline prompted {off['iqm']:.3f} [{off['low']:.3f}, {off['high']:.3f}]")
-    if (Path(a.out) / "ad.md").exists():
-        print(f"report: {Path(a.out) / 'ad.md'} ({time.perf_counter() - t:.0f} s)")
+    else:
+        from ..experiments.ablate import run_head_ablation
+        run_head_ablation(a.family or "detour", a.out, **common)
     return 0

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from .pipeline import eval_jobs, missing_package, suite_tasks
+from .reproduce import eval_jobs, missing_package, suite_tasks
 from .recipe import Recipe
 
 

@@ -1,8 +1,9 @@
 """``flowdpt reproduce``: collect -> train -> evaluate -> report for one recipe, resumable stage by stage.
 
-Every stage skips what is done: collection skips complete tasks, training resumes from its last checkpoint
-(and does nothing once it reached the recipe's steps), evaluation skips jobs whose result file exists, and
-the report is rebuilt from results.json alone. A suite whose package is not installed is skipped with one line.
+The stages run under ``experiments.stages.Runner``: a done stage is skipped, and an unfinished one skips what it
+has done (collection complete tasks, training resumes from its last checkpoint, evaluation skips jobs whose
+result file exists); the report is rebuilt from results.json alone. A suite whose package is not installed is
+skipped with one line.
 
 A rerun into the same folder with another recipe compares each stage's inputs with those its outputs were
 made with (``stages.json``): changed collection settings are refused (collecting again would discard
@@ -11,10 +12,10 @@ histories), a changed training starts afresh, a changed evaluation drops results
 from __future__ import annotations
 
 import copy
+import dataclasses
 import importlib.util
 import json
 import os
-import threading
 import time
 import warnings
 from pathlib import Path
@@ -31,6 +32,7 @@ from ..locks import exclusive
 from ..shards import parse_shard
 from ..tasks import Task, select_tasks
 from .recipe import Recipe, SuiteBudget
+from .stages import RECORD, Runner, Stage, differences, flat
 
 STAGES = ("collect", "train", "evaluate", "report")
 # the Python package each suite needs (None: flowdpt ships what it needs)
@@ -107,6 +109,61 @@ def eval_jobs(recipe: Recipe, suites: Sequence[str], prompt_size: int) -> list[E
     return jobs
 
 
+# ------------------------------------------------------------------------------------- what a rerun redoes
+# Each stage's outputs are made from some of the recipe's fields: collection from the suites' data budgets and
+# the collect seed; training from those and the train section; evaluation from those, the eval section and the
+# suites' evaluation fields. Fields that change no number (worker counts, logging, measured costs, the recipe's
+# name) are left out.
+DATA_FIELDS = ("tasks", "train_episodes", "test_episodes", "score_episodes")
+EVAL_FIELDS = ("eval_seeds", "online_episodes", "offline_episodes", "eval_train_tasks", "eval_test_tasks",
+               "online_test", "prompt_size", "retrieval_lambda")
+# training fields that change no weight (or are set from --out and the suites)
+TRAIN_IGNORED = {"out_dir", "data.root", "data.tasks", "threads", "tensorboard", "keep_checkpoints", "log_every",
+                 "save_every"}
+
+
+def stage_inputs(recipe: Recipe, suites: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """{stage: {recipe field: value}} for ``suites`` (the recipe's suites that run here). A stage's inputs
+    include those of the stages before it: new data means a new training, a new checkpoint a new evaluation."""
+    collect: dict[str, Any] = {"collect.seed": recipe.collect.seed}
+    evaluate: dict[str, Any] = {}
+    for s in suites:
+        b = recipe.suites[s]
+        collect.update({f"suites.{s}.{k}": getattr(b, k) for k in DATA_FIELDS})
+        evaluate.update({f"suites.{s}.{k}": getattr(b, k) for k in EVAL_FIELDS})
+    train = {**collect, **flat("train", recipe.train.to_dict(), TRAIN_IGNORED)}
+    evaluate.update(flat("eval", {k: v for k, v in dataclasses.asdict(recipe.eval).items() if k != "workers"}))
+    return {"collect": collect, "train": train, "evaluate": {**train, **evaluate}}
+
+
+def legacy_record(out: Path) -> dict[str, dict[str, Any]] | None:
+    """The record of a folder from before ``stages.json``, which holds recipe.json only: every stage was made
+    from it, with its suites that run here."""
+    path = out / "recipe.json"
+    if (out / RECORD).exists() or not path.exists():
+        return None
+    try:
+        old = Recipe.from_dict(json.loads(path.read_text()))
+    except (ValueError, TypeError, FlowDPTError) as e:
+        raise FlowDPTError(f"{path}: cannot be read as the record of this folder's recipe ({e}); expected the file "
+                           f"flowdpt reproduce wrote, or use another --out") from None
+    return stage_inputs(old, [s for s, b in old.suites.items() if missing_package(s, b) is None])
+
+
+def refuse_data_changes(out: Path, recorded: dict[str, Any] | None, current: dict[str, dict]) -> None:
+    """Refuses (one line) a change to data already collected: a budget of a suite in both recipes, or the
+    seed. A suite added or dropped changes no history on disk."""
+    if not recorded or "collect" not in recorded:
+        return
+    old, new = recorded["collect"], current["collect"]
+    shared = [k for k in set(old) | set(new) if not k.startswith("suites.") or (k in old and k in new)]
+    bad = differences({k: old[k] for k in shared if k in old}, {k: new[k] for k in shared if k in new})
+    if bad:
+        raise FlowDPTError(f"{out}: the recipe's data settings differ from those {out / 'data'} was collected with "
+                           f"({'; '.join(bad)}); collecting again would discard histories, so use another --out "
+                           f"(or restore the recipe, or remove {out / 'data'})")
+
+
 # ---------------------------------------------------------------------------------------------- stages
 class Reproduction:
     def __init__(self, recipe: Recipe, out: str | Path, *, plugins: tuple[str, ...] = (), progress: bool = True):
@@ -145,66 +202,33 @@ class Reproduction:
                       f"{sum(x['transitions'] for x in new):,} new transitions) in {time.perf_counter() - t0:.0f} s",
                       flush=True)
 
-    def runnable(self, recipe: Recipe) -> list[str]:
-        return [s for s in recipe.suites if missing_package(s, recipe.suites[s]) is None]
+    def runner(self, workers: int | None = None, shard: str | None = None) -> Runner:
+        """The four stages under their change rules: changed collection settings are refused (before anything
+        runs), a changed training starts afresh and a changed evaluation drops results.json."""
+        inputs, results = stage_inputs(self.recipe, self.suites), self.out / "results.json"
+        final = self.run_dir / "checkpoints" / f"step-{self.recipe.train.steps:07d}"
+        say = f"recipe {self.recipe.name!r} -> {self.out}"
+        runner = Runner(self.out, [
+            Stage("collect", self.collect, inputs["collect"], redo=lambda: None, say=say),  # new suites beside
+            Stage("train", self.train, inputs["train"], [final], redo=self.drop_run, redone="from scratch", say=say),
+            Stage("evaluate", lambda: self.evaluate(workers, shard) is not None, inputs["evaluate"], [results],
+                  redo=lambda: results.unlink(missing_ok=True), say=say),
+            Stage("report", self.report, say=say)], noun="recipe", record=legacy_record(self.out))
+        refuse_data_changes(self.out, runner.recorded, runner.current)
+        return runner
 
-    def compare_recipe(self, stages: Sequence[str], ranks: int = 1) -> dict[str, list[str]]:
-        """The stages about to run whose recorded inputs differ from this recipe's, with the fields; refuses
-        what cannot be redone safely (see ``changes.plan_reruns``). Reads only, so every DDP rank agrees."""
-        from .changes import plan_reruns, read_record, stage_inputs
-        self._recorded = read_record(self.out, self.runnable)
-        self._current = stage_inputs(self.recipe, self.suites)
-        stale = plan_reruns(self.out, self._recorded, self._current, stages, STAGES)
-        if "train" in stale and ranks > 1:  # every rank would have to agree on dropping the run first
-            raise FlowDPTError(f"{self.run_dir}: the recipe's training changed ({'; '.join(stale['train'][:4])}); "
-                               f"start the new run once without torchrun, or remove {self.run_dir}, then rerun")
-        return stale
-
-    def drop_stale(self, stale: dict[str, list[str]], stages: Sequence[str]) -> None:
-        """Remove the outputs the changed recipe makes stale, then record the inputs of the stages about to
-        run: in this order, a kill in between leaves the change still to be found by the next run."""
+    def drop_run(self) -> None:
+        """A resumed old run would mix two recipes' steps: replace it, as train's --fresh does."""
         from ..training.checkpoint import claim_run_dir
-        from .changes import write_record
-        if stale:
-            fields = sorted({f.split(":")[0] for d in stale.values() for f in d})
-            redo = [f"{s} {'from scratch' if s == 'train' else 'again'}" for s in stale]
-            if "report" in stages:
-                redo.append("report")
-            print(f"recipe changed since {self.out} was made ({', '.join(fields[:6])}"
-                  f"{', ...' if len(fields) > 6 else ''}): rerunning {', '.join(redo)}", flush=True)
-        if "train" in stale:  # a resumed old run would mix two recipes' steps; replace it, as train's fresh does
-            with exclusive(self.run_dir, "flowdpt reproduce train"):
-                claim_run_dir(self.run_dir, resume=False, fresh=True)
-        if "evaluate" in stale:  # results.json is the old evaluation's; its job files rerun by their identity
-            (self.out / "results.json").unlink(missing_ok=True)
-        write_record(self.out, self._recorded, self._current, stages)
+        with exclusive(self.run_dir, "flowdpt reproduce train"):
+            claim_run_dir(self.run_dir, resume=False, fresh=True)
 
-    def train_config(self):
+    def train(self) -> None:
+        from ..training import train
         cfg = copy.deepcopy(self.recipe.train)
         cfg.data.root, cfg.out_dir = str(self.data), str(self.run_dir)
-        patterns = [p for s in self.suites for p in self.recipe.suites[s].patterns(s).split(",")]
-        cfg.data.tasks = ",".join(patterns)
-        return cfg
-
-    def train(self) -> Path:
-        from ..training import train
-        from ..training.checkpoint import resolve_checkpoint
-        cfg = self.train_config()
-        final = self._final_checkpoint(cfg.steps)
-        if final is not None:
-            print(f"  train: {final} is at step {cfg.steps} already")
-            return final
-        path = train(cfg, resume=True, progress=self.progress)
-        return Path(path) if path else resolve_checkpoint(self.run_dir)
-
-    def _final_checkpoint(self, steps: int) -> Path | None:
-        from ..training.checkpoint import resolve_checkpoint
-        try:
-            ck = resolve_checkpoint(self.run_dir)
-        except FlowDPTError:
-            return None
-        step = int(ck.name.split("-")[-1]) if ck.name.startswith("step-") else -1
-        return ck if step >= steps else None
+        cfg.data.tasks = ",".join(p for s in self.suites for p in self.recipe.suites[s].patterns(s).split(","))
+        train(cfg, resume=True, progress=self.progress)
 
     def jobs(self) -> list[EvalJob]:
         return eval_jobs(self.recipe, self.suites, self.prompt_size)
@@ -276,79 +300,26 @@ class Reproduction:
         return {s: {k: float(np.mean(v)) for k, v in c.items()} for s, c in sorted(acc.items())}
 
 
-class _Heartbeat:
-    """Writes the running stage's elapsed time to timings.json every ``every`` seconds."""
-
-    def __init__(self, path: Path, timings: dict, this_run: dict, stage: str, base: float, every: float = 15.0):
-        self.path, self.timings, self.this_run, self.stage, self.base, self.every = \
-            path, timings, this_run, stage, base, every
-        self.t0 = time.perf_counter()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._beat, daemon=True)
-
-    def elapsed(self) -> float:
-        return time.perf_counter() - self.t0
-
-    def _beat(self) -> None:
-        while not self._stop.wait(self.every):
-            t = self.elapsed()
-            snap = {**self.timings, "stages": {**self.timings["stages"], self.stage: self.base + t},
-                    "runs": self.timings["runs"] + [{**self.this_run, self.stage: t}], "running": self.stage}
-            write_json_atomic(self.path, snap)
-
-    def __enter__(self) -> "_Heartbeat":
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join()
-
-
 def run(recipe: Recipe, out: str | Path, stages: Sequence[str] | None = None, *, workers: int | None = None,
         shard: str | None = None, plugins: tuple[str, ...] = (), progress: bool = True) -> int:
-    stages = list(stages or STAGES)
-    bad = [s for s in stages if s not in STAGES]
-    if bad:
-        raise FlowDPTError(f"unknown stage(s) {bad}; expected some of {', '.join(STAGES)}")
     rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
-    if world > 1 and stages != ["train"]:
+    if world > 1 and list(stages or ()) != ["train"]:
         raise FlowDPTError(f"under torchrun (WORLD_SIZE={world}) run the train stage alone (--stage train); "
                            f"collect, evaluate and report run as plain processes (they shard with --shard K/N)")
     rep = Reproduction(recipe, out, plugins=plugins, progress=progress and rank == 0)
-    stale = rep.compare_recipe(stages, ranks=world)
+    runner = rep.runner(workers, shard)
+    stale = runner.plan(stages)
+    if "train" in stale and world > 1:  # every rank would have to agree on dropping the run first
+        raise FlowDPTError(f"{rep.run_dir}: the recipe's training changed ({'; '.join(stale['train'][:4])}); "
+                           f"start the new run once without torchrun, or remove {rep.run_dir}, then rerun")
     if rank != 0:  # a DDP rank other than 0 trains and writes nothing else
-        rep.train()
+        if not runner.done("train"):
+            rep.train()
         return 0
-    rep.out.mkdir(parents=True, exist_ok=True)
-    rep.drop_stale(stale, stages)
+    runner.start()
     write_json_atomic(rep.out / "recipe.json", recipe.to_dict())
-    tpath = rep.out / "timings.json"
-    timings = json.loads(tpath.read_text()) if tpath.exists() else {"stages": {}, "runs": []}
-    this_run: dict[str, float] = {}
-    for stage in STAGES:
-        if stage not in stages:
-            continue
-        print(f"[{stage}] recipe {recipe.name!r} -> {rep.out}", flush=True)
-        # wall seconds summed over every run of the stage, so a resumed stage counts all the work it did; a
-        # heartbeat keeps the running stage's time on disk, so a killed run loses at most a few seconds of it
-        base = timings["stages"].get(stage, 0.0)
-        with _Heartbeat(tpath, timings, this_run, stage, base) as hb:
-            if stage == "evaluate":
-                rep.evaluate(workers=workers, shard=shard)
-            else:
-                getattr(rep, stage)()
-        dt = hb.elapsed()
-        this_run[stage] = dt
-        timings["stages"][stage] = base + dt
-        write_json_atomic(tpath, {**timings, "runs": timings["runs"] + [this_run]})
-        print(f"[{stage}] {dt / 60:.1f} min (all runs of this stage: {timings['stages'][stage] / 60:.1f} min)",
-              flush=True)
-        if stage == "evaluate" and shard:
-            break
-    timings["runs"].append(this_run)
-    write_json_atomic(tpath, timings)
-    if "report" in this_run:
+    runner.run()
+    if "report" in runner.requested:
         rep.report()  # rewrite with the final timings
         print(f"report: {rep.out / 'report.md'}")
     return 0

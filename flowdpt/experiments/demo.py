@@ -10,20 +10,18 @@
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import numpy as np
 
-from .collection import CollectConfig, collect
-from .console import print_table
-from .evaluation.conditions import condition_jobs
-from .evaluation.evaluate import summarize
-from .evaluation.jobs import load_records, run_jobs
-from .evaluation.scores import aggregate, group_records, iqm_ci, iqm_episode_range, run_matrix, task_means
-from .tasks import select_tasks
-from .training import TrainConfig, train
-from .training.checkpoint import read_checkpoint_info
+from ..atomic import atomic_write
+from ..console import print_table
+from ..evaluation.conditions import condition_jobs
+from ..evaluation.evaluate import summarize
+from ..evaluation.scores import aggregate, group_records, iqm_ci, iqm_episode_range, run_matrix, task_means
+from ..tasks import select_tasks
+from ..training import TrainConfig, train
+from .stages import Runner, Stage, collect_families, evaluate, final_checkpoint, flat, stage_seconds
 
 FAMILIES = ("point-goal", "linear-lqr")
 THRESHOLDS = {"online_late": 0.8, "online_gain": 0.2, "offline": 0.7, "wrong_prompt_drop": 0.5,
@@ -32,64 +30,73 @@ THRESHOLDS = {"online_late": 0.8, "online_gain": 0.2, "offline": 0.7, "wrong_pro
 # the query alone scores about random on its held-out systems. The demo reports on how many it is at or below
 # random, and checks that the right prompt beats an empty context by a margin there.
 NEEDS_CONTEXT = "linear-lqr"
-
-
-def demo_config(out: Path, quick: bool, steps: int | None, seed: int,
-                layout: str = "paper") -> tuple[CollectConfig, TrainConfig]:
-    collect_cfg = CollectConfig(episodes=60 if quick else 200, seed=seed)
-    train_cfg = TrainConfig.from_yaml("demo")
-    train_cfg.model.layout = layout
-    train_cfg.data.distinct_queries = layout == "cached"  # what the cached layout's query copies allow
-    train_cfg.steps = steps or (150 if quick else train_cfg.steps)
-    train_cfg.data.root, train_cfg.out_dir, train_cfg.seed = str(out / "data"), str(out / "run"), seed
-    train_cfg.save_every, train_cfg.log_every = max(train_cfg.steps // 5, 1), 50
-    return collect_cfg, train_cfg
+CONDITIONS = {"online": "online", "own": "offline", "other": "offline_wrong_prompt", "empty": "offline_no_context"}
 
 
 def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | None = None, seed: int = 0,
              layout: str = "paper") -> int:
+    """Collect, train, evaluate and report (``stages.Runner``: a rerun resumes a killed demo); 1 when a
+    threshold is missed (not with ``quick``)."""
     out = Path(out)
-    t_start = time.perf_counter()
-    timings = {}
-    collect_cfg, train_cfg = demo_config(out, quick, steps, seed, layout)
+    episodes = 60 if quick else 200
+    cfg = TrainConfig.from_yaml("demo")
+    cfg.model.layout = layout
+    cfg.data.distinct_queries = layout == "cached"  # what the cached layout's query copies allow
+    cfg.steps = steps or (150 if quick else cfg.steps)
+    cfg.data.root, cfg.out_dir, cfg.seed = str(out / "data"), str(out / "run"), seed
+    cfg.save_every, cfg.log_every = max(cfg.steps // 5, 1), 50
 
-    print(f"[1/3] collecting {', '.join(FAMILIES)} ({collect_cfg.episodes} episodes per history) -> {out / 'data'}")
-    t = time.perf_counter()
-    rows = collect(",".join(f"{f}/*" for f in FAMILIES), out / "data", collect_cfg)
-    timings["collect_s"] = time.perf_counter() - t
-    for fam in FAMILIES:
-        fr = [r for r in rows if r["task"].startswith(fam) and not r["skipped"]]
-        if fr:
-            norm = lambda k: np.mean([(r[k] - r["random_score"]) / (r["demonstrator_score"] - r["random_score"])  # noqa: E731
-                                      for r in fr])
-            print(f"      {fam}: {len(fr)} tasks, normalised return first tenth {norm('first_tenth'):.2f} -> "
-                  f"last tenth {norm('last_tenth'):.2f}")
+    def collect_stage() -> None:
+        rows = [r for r in collect_families(FAMILIES, out / "data", episodes, seed) if not r["skipped"]]
+        for fam in FAMILIES:
+            norm = {k: [(r[k] - r["random_score"]) / (r["demonstrator_score"] - r["random_score"])
+                        for r in rows if r["task"].startswith(fam)] for k in ("first_tenth", "last_tenth")}
+            if norm["first_tenth"]:
+                print(f"      {fam}: {len(norm['first_tenth'])} tasks, normalised return first tenth "
+                      f"{np.mean(norm['first_tenth']):.2f} -> last tenth {np.mean(norm['last_tenth']):.2f}")
 
-    print(f"[2/3] training the tiny model for {train_cfg.steps} steps on the training tasks")
-    t = time.perf_counter()
-    ckpt = train(train_cfg, resume=True)
-    timings["train_s"] = time.perf_counter() - t
+    def evaluate_stage() -> None:
+        tasks = [x.name for f in FAMILIES for x in select_tasks(f"{f}/*", split="test")]
+        # Online gets 4x the seeds: its episodes 8-10 check sat inside its own CI at 5 seeds (0.79 [0.75, 0.84] on
+        # one machine, 0.83 on another, same commit); 20 seeds cost about 100 s more.
+        seeds, online_seeds, online_episodes = (2, 2, 4) if quick else (5, 20, 10)
+        # another task's prompt: another held-out task of the family (the opposite goal, another system)
+        jobs = condition_jobs(tasks, ("online", "own", "other"), prompt_size=cfg.model.context_len, episodes=3,
+                              seeds=seeds, online_episodes=online_episodes, online_seeds=online_seeds,
+                              prompt_source="demonstrator")
+        jobs += condition_jobs(tasks, ("empty",), prompt_size=0, episodes=3, seeds=seeds)
+        records = evaluate(final_checkpoint(cfg), jobs, out / "eval", seed0=seed, progress=False)
+        by = {name: [r for r in records if r["condition"] == c] for c, name in CONDITIONS.items()}
+        _write(out, {"quick": quick, "layout": layout, "records": by})
 
-    print("[3/3] evaluating on held-out tasks")
-    t = time.perf_counter()
-    held = {f: [x.name for x in select_tasks(f"{f}/*", split="test")] for f in FAMILIES}
-    tasks = [name for f in FAMILIES for name in held[f]]
-    # Online gets 4x the seeds: its episodes 8-10 check sat inside its own CI at 5 seeds (0.79 [0.75, 0.84] on one
-    # machine, 0.83 on another, same commit); 20 seeds cost about 100 s more.
-    seeds, online_seeds, episodes = (2, 2, 4) if quick else (5, 20, 10)
-    L = int(read_checkpoint_info(ckpt)[0]["model"]["context_len"])
-    # another task's prompt: another held-out task of the family (the opposite goal, another system)
-    jobs = condition_jobs(tasks, ("online", "own", "other"), prompt_size=L, episodes=3, seeds=seeds,
-                          online_episodes=episodes, online_seeds=online_seeds, prompt_source="demonstrator")
-    jobs += condition_jobs(tasks, ("empty",), prompt_size=0, episodes=3, seeds=seeds)
-    run_jobs(ckpt, jobs, out / "eval", device="cpu", seed0=seed, progress=False)
-    records = load_records(out / "eval", jobs)
-    online, offline, wrong, empty = ([r for r in records if r["condition"] == c]
-                                     for c in ("online", "own", "other", "empty"))
-    timings["eval_s"] = time.perf_counter() - t
-    timings["total_s"] = time.perf_counter() - t_start
+    data = {"families": FAMILIES, "episodes": episodes, "seed": seed}
+    trained = {**data, **flat("train", cfg.to_dict())}
+    Runner(out, [Stage("collect", collect_stage, data, say=f"{', '.join(FAMILIES)} ({episodes} episodes per "
+                       f"history) -> {out / 'data'}"),
+                 Stage("train", lambda: train(cfg, resume=True), trained, [final_checkpoint(cfg)],
+                       say=f"the tiny model, {cfg.steps} steps on the training tasks"),
+                 Stage("evaluate", evaluate_stage, {**trained, "quick": quick}, [out / "results.json"],
+                       say="held-out tasks"),
+                 Stage("report", lambda: report(out))]).run()
+    if quick:
+        print("--quick: a smoke run; thresholds are reported, not enforced")
+        return 0
+    return 0 if all(json.loads((out / "results.json").read_text())["checks"].values()) else 1
 
-    # ---------------------------------------------------------------------------------------- report
+
+def _write(out: Path, res: dict) -> None:
+    atomic_write(out / "results.json", json.dumps(res, indent=1, default=float))
+
+
+def report(out: Path) -> None:
+    """Print the table and the checks, and write results.json and the plots, from results.json's records."""
+    saved = json.loads((out / "results.json").read_text())
+    quick, layout = saved["quick"], saved["layout"]
+    online, offline, wrong, empty = (saved["records"][name] for name in CONDITIONS.values())
+    episodes = max(r["episode"] for r in online)
+    held = {f: select_tasks(f"{f}/*", split="test") for f in FAMILIES}
+    timings = {f"{k}_s": v for k, v in stage_seconds(out).items()}
+    timings["total_s"] = sum(timings.values())
     pg_online = [r for r in online if r["family"] == "point-goal"]
     late = iqm_episode_range(pg_online, max(1, episodes - 2), episodes)
     first = iqm_episode_range(pg_online, 1, 1)
@@ -135,25 +142,19 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | No
     print("timings: " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()))
     for line in family_notes:
         print("  " + line)
-    ok = all(checks.values())
     for k, v in checks.items():
         print(f"  [{'pass' if v else 'FAIL'}] {k}")
 
-    res = {"thresholds": THRESHOLDS, "checks": checks, "table": table, "timings": timings, "quick": quick, "layout": layout,
-           "family_notes": family_notes,
+    res = {"thresholds": THRESHOLDS, "checks": checks, "table": table, "timings": timings, "quick": quick,
+           "layout": layout, "family_notes": family_notes,
            "online": summarize(online, "online"), "offline": summarize(offline, "offline"),
            "offline_wrong_prompt": summarize(wrong, "offline"), "offline_no_context": summarize(empty, "offline"),
            "per_task": {t: {"own": v, "no_context": _task_means(empty, f).get(t)}
                         for f in FAMILIES for t, v in _task_means(offline, f).items()},
-           "records": {"online": online, "offline": offline, "offline_wrong_prompt": wrong,
-                       "offline_no_context": empty}}
-    (out / "results.json").write_text(json.dumps(res, indent=1, default=float))
+           "records": saved["records"]}
+    _write(out, res)
     _plots(out, online, offline, wrong)
     print(f"results: {out / 'results.json'}; plots: {out / 'online.png'}, {out / 'offline.png'}")
-    if quick:
-        print("--quick: a smoke run; thresholds are reported, not enforced")
-        return 0
-    return 0 if ok else 1
 
 
 def _task_means(records, fam) -> dict[str, float]:
@@ -166,7 +167,7 @@ def _per_run(records, fam):
 
 
 def _plots(out: Path, online, offline, wrong) -> None:
-    from .evaluation.plots import plot_offline, plot_online
+    from ..evaluation.plots import plot_offline, plot_online
     plot_online({f: aggregate(rs).curve for f, rs in group_records(online, "family").items()},
                 out / "online.png", title="Held-out tasks, online from an empty context")
     curves = {}

@@ -88,7 +88,8 @@ def test_no_layer_imports_a_higher_or_a_sibling_one():
 
 def test_the_import_reader_resolves_relative_and_lazy_imports():
     """The check can fail: a function-local relative import of a higher layer is read and resolved."""
-    lazy = "import numpy\nfrom . import base\n\ndef f():\n    from ..cli import main\n    import flowdpt.experiments.demo\n"
+    lazy = ("import numpy\nfrom . import base\n\ndef f():\n    from ..cli import main\n"
+            "    import flowdpt.experiments.demo\n")
     assert _imported(lazy, "flowdpt.tasks.point_goal") == [
         (2, "flowdpt.tasks.base"), (5, "flowdpt.cli.main"), (6, "flowdpt.experiments.demo")]
     assert _imported("from .registry import get_task\n", "flowdpt.tasks", is_package=True) == [

@@ -156,6 +156,7 @@ def _head_summary(records: list[dict], seed: int) -> dict[str, Any]:
         out[cond] = {"iqm": iqm_ci(run_matrix(rs), seed=seed).to_dict(), "per_task": task_means(rs)}
     return {"offline": out}
 
+
 def decision_state_stats(actions: np.ndarray, params: dict[str, Any], start: Sequence[float],
                          step_size: float) -> dict[str, float]:
     """Of actions sampled at the start state: the share whose step hits the obstacle, and the shares going

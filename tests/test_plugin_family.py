@@ -66,12 +66,11 @@ def test_a_plugin_family_goes_through_a_shipped_recipe_with_suites(run_cli, tmp_
                                              "(comma-separated, e.g. --suites point-goal)"]
 
 
-def test_the_model_alone_recipe_is_cpu_kinetix_without_the_mix():
+def test_a_family_alone_keeps_cpu_kinetix_settings_less_the_levers_of_its_suites():
     from flowdpt.experiments.recipe import Recipe
-    kin, mine = Recipe.load("cpu-kinetix"), Recipe.load(REPO / "examples" / "plugins" / "model-alone.yaml")
-    mine = mine.only_suites(FAMILY)
-    assert mine.eval.retrieval_lambda == 0 and kin.eval.retrieval_lambda > 0
-    assert list(mine.suites) == [FAMILY]
+    kin = Recipe.load("cpu-kinetix")
+    mine = kin.only_suites(FAMILY)
+    assert mine.eval == kin.eval and list(mine.suites) == [FAMILY]
     # the training block is cpu-kinetix's, less its per-domain levers of the suites left out
     assert (mine.train.model, mine.train.optim, mine.train.steps) == (kin.train.model, kin.train.optim, kin.train.steps)
     keep = ("late_windows", "context_query", "independent_query", "distinct_queries", "weights", "obs_norm")

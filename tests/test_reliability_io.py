@@ -297,6 +297,11 @@ def test_training_twice_into_one_folder_is_refused_and_resume_trims_metrics(data
     train(tiny_train_config(dataset, run, **{**kw, "steps": 2}), fresh=True, progress=False)
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest", "step-0000002"]
     assert [json.loads(x)["step"] for x in (run / "metrics.jsonl").read_text().splitlines()] == [1, 2]
+    # a `latest` that cannot be followed is refused by --resume, never taken as "no checkpoint, start over"
+    (run / "checkpoints" / "latest").write_text("../..")
+    with pytest.raises(FlowDPTError, match=r"latest: names '\.\./\.\.'"):
+        train(tiny_train_config(dataset, run, **kw), resume=True, progress=False)
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest", "step-0000002"]
 
 
 def test_a_symlinked_metrics_file_is_refused_not_appended_to(dataset, tmp_path):

@@ -23,8 +23,8 @@ Run it from the repository root with either form of ``--plugin``::
 (A module name must be importable: the ``flowdpt`` script does not put the working directory on
 ``sys.path``, hence ``PYTHONPATH=.``; a path ending in ``.py`` is imported from where it lies.)
 ``FLOWDPT_PLUGINS=examples/plugins/hidden_rotation.py`` does the same for the CLI and the Python API.
-``cpu-kinetix`` evaluates with the retrieval mix (its ``eval.retrieval_lambda``); for the model alone, the
-paper's agent, use ``--recipe examples/plugins/model-alone.yaml`` (the same recipe with ``retrieval_lambda: 0``).
+The report's headline is the model alone (the paper's agent); ``cpu-kinetix``'s retrieval mix (its
+``eval.retrieval_lambda``) is scored apart, as the ``mix`` column.
 """
 from __future__ import annotations
 

@@ -157,6 +157,9 @@ class Trainer:
         try:
             ck = resolve_checkpoint(self.out)
         except FlowDPTError:
+            ckdir = self.out / "checkpoints"
+            if os.path.lexists(ckdir / "latest") or any(not p.name.endswith(".tmp") for p in ckdir.glob("step-*")):
+                raise  # checkpoints that cannot be resumed (a bad `latest`): never silently start over
             if self.rank == 0:
                 print(f"no checkpoint in {self.out}; starting from scratch")
             return

@@ -19,7 +19,7 @@ from flowdpt.model import FlowDPT, ModelConfig
 from flowdpt.model.flowdpt import TimeFourier
 from flowdpt.training import (TrainConfig, Trainer, configure_optimizer, load_checkpoint, resolve_checkpoint,
                               save_checkpoint, warmup_cosine)
-from flowdpt.training.checkpoint import CONFIG_FILE, META_FILE, MODEL_FILE
+from flowdpt.training.checkpoint import CONFIG_FILE, META_FILE, MODEL_FILE, settings_sha256
 
 from conftest import TINY_MODEL, tiny_train_config
 
@@ -133,7 +133,33 @@ def test_checkpoint_round_trip(tmp_path):
     bad = json.loads((ck / CONFIG_FILE).read_text())
     bad["model"]["groups"] = {"ga": [3, 2]}
     (ck / CONFIG_FILE).write_text(json.dumps(bad))
+    with pytest.raises(FlowDPTError, match="its settings differ from the sha256"):
+        load_checkpoint(ck)  # an edit is caught by the checksum first ...
+    bad["checksums"][CONFIG_FILE] = settings_sha256(bad)  # ... and, re-signed, by the weights check
+    (ck / CONFIG_FILE).write_text(json.dumps(bad))
     with pytest.raises(FlowDPTError, match="do not match"):
+        load_checkpoint(ck)
+
+
+@pytest.mark.parametrize("drop", ["checksums", CONFIG_FILE, META_FILE, MODEL_FILE])
+def test_checkpoint_checksums_cannot_be_switched_off_by_deleting_a_key(tmp_path, drop):
+    """config.json's record covers its own settings, metadata.json and the weights; a deleted record or entry
+    is refused like a changed file, and so is an edited metadata.json."""
+    model = tiny_model()
+    ck = save_checkpoint(tmp_path / "step-0000001", model, _cfg_dict(model), {"t": {"group_name": "ga"}},
+                         latest=False)
+    good = (ck / CONFIG_FILE).read_text()
+    cfg = json.loads(good)
+    if drop == "checksums":
+        del cfg["checksums"]
+    else:
+        del cfg["checksums"][drop]
+    (ck / CONFIG_FILE).write_text(json.dumps(cfg))
+    with pytest.raises(FlowDPTError, match=r"config.json: no checksums? of"):
+        load_checkpoint(ck)
+    (ck / CONFIG_FILE).write_text(good)
+    (ck / META_FILE).write_text(json.dumps({"t": {"group_name": "ga", "obs_mean": [0.0]}}))
+    with pytest.raises(FlowDPTError, match=r"metadata.json: contents differ from the sha256"):
         load_checkpoint(ck)
 
 
@@ -270,8 +296,9 @@ def test_a_training_state_that_would_run_code_is_refused_not_executed(collected,
     with pytest.raises(FlowDPTError, match=r"training_state.pt: contents differ from the sha256"):
         Trainer(tiny_train_config(collected.root, run, steps=4), resume=True, progress=False)
     # an attacker who also rewrites config.json's checksums still gets no code run
+    from flowdpt.data.format import file_sha256
     cfg = json.loads((ck / "config.json").read_text())
-    cfg["checksums"].pop(STATE_FILE)
+    cfg["checksums"][STATE_FILE] = file_sha256(ck / STATE_FILE)
     (ck / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(FlowDPTError, match=r"training_state.*refused rather than unpickled"):
         Trainer(tiny_train_config(collected.root, run, steps=4), resume=True, progress=False)

@@ -2,13 +2,14 @@
 
 Written into a unique temp folder, fsynced and renamed, so a crash or a power loss never leaves a half checkpoint
 under the real name; ``latest`` is a small file naming the newest complete one, a folder directly inside the
-checkpoints folder. config.json records the SHA-256 of the weights and
-the training state, and every reader checks what it loads (checksum, keys, shapes, dtypes, finite values,
+checkpoints folder. config.json records the SHA-256 of the weights, the training state, metadata.json and its
+own settings (all but that record), every reader requires and checks them, and checks what it loads (checksum, keys, shapes, dtypes, finite values,
 metadata fields) so that a damaged checkpoint is one error naming the file, never a traceback or a model that
 silently computes with wrong weights.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -49,10 +50,12 @@ def save_checkpoint(path: str | Path, model: torch.nn.Module, config: dict[str, 
                 save_file({k: v.contiguous() for k, v in tensors.items()}, tmp / name)
             if state is not None:
                 torch.save(state, tmp / STATE_FILE)
-            sums = {f: file_sha256(tmp / f) for f in (MODEL_FILE, STATE_FILE) if (tmp / f).exists()}
-            (tmp / CONFIG_FILE).write_text(json.dumps({**config, "model_type": "FMDPT", "checksums": sums},
-                                                      indent=2))
             (tmp / META_FILE).write_text(json.dumps(metadata, indent=1))
+            sums = {f: file_sha256(tmp / f) for f in (MODEL_FILE, STATE_FILE, META_FILE) if (tmp / f).exists()}
+            settings = {k: v for k, v in config.items() if k != "checksums"}
+            settings["model_type"] = "FMDPT"
+            sums[CONFIG_FILE] = settings_sha256(settings)
+            (tmp / CONFIG_FILE).write_text(json.dumps({**settings, "checksums": sums}, indent=2))
     except (OSError, RuntimeError) as e:  # torch.save reports a failed write as a RuntimeError
         try:
             kept = f"the last complete checkpoint, {resolve_checkpoint(path.parent).name}, is intact"
@@ -117,10 +120,35 @@ def _read_json(path: Path) -> Any:
         raise FlowDPTError(f"{path}: not a readable JSON file ({describe(e)})") from None
 
 
+def settings_sha256(config: dict[str, Any]) -> str:
+    """SHA-256 of a config.json's settings (every key but ``checksums``), key order aside."""
+    return hashlib.sha256(json.dumps({k: v for k, v in config.items() if k != "checksums"}, sort_keys=True)
+                          .encode()).hexdigest()
+
+
+def verify_settings(ck: Path, config: Any) -> None:
+    """config.json must carry the checksums of its settings, metadata.json and the weights: deleting the
+    record, or a key of it, is refused like a changed file, never taken as "nothing to check"."""
+    where = ck / CONFIG_FILE
+    sums = config.get("checksums") if isinstance(config, dict) else None
+    need = (CONFIG_FILE, META_FILE, MODEL_FILE)
+    if not isinstance(sums, dict) or not all(isinstance(sums.get(f), str) for f in need):
+        lacks = [f for f in need if not (isinstance(sums, dict) and isinstance(sums.get(f), str))]
+        raise FlowDPTError(f"{where}: no checksums of {', '.join(lacks)} (expected in its 'checksums'); a "
+                           f"checkpoint flowdpt writes has them, so this one was edited or predates them: save "
+                           f"it again with this flowdpt (e.g. train --resume a step)")
+    if settings_sha256(config) != sums[CONFIG_FILE]:
+        raise FlowDPTError(f"{where}: its settings differ from the sha256 recorded with them (the file was "
+                           f"changed after it was saved)")
+    verify_file(ck, META_FILE, config)
+
+
 def read_checkpoint_info(path: str | Path) -> tuple[dict, dict, Path]:
     """(config, metadata, dir) without loading the weights: enough to plan an evaluation."""
     ck = resolve_checkpoint(path)
-    config, metadata = _read_json(ck / CONFIG_FILE), _read_json(ck / META_FILE)
+    config = _read_json(ck / CONFIG_FILE)
+    verify_settings(ck, config)
+    metadata = _read_json(ck / META_FILE)
     model_cfg(config, ck / CONFIG_FILE)
     if not isinstance(metadata, dict) or not all(isinstance(m, dict) for m in metadata.values()):
         raise FlowDPTError(f"{ck / META_FILE}: expected an object {{task name: {{metadata}}}}")
@@ -147,12 +175,16 @@ def model_cfg(config: Any, where: Path) -> ModelConfig:
 
 
 def verify_file(ck: Path, name: str, config: dict[str, Any]) -> None:
-    """Compare a checkpoint file with the SHA-256 config.json recorded for it (older checkpoints have none)."""
+    """Compare a checkpoint file with the SHA-256 config.json recorded for it (required: one missing is an
+    error like a changed file)."""
     want = (config.get("checksums") or {}).get(name) if isinstance(config.get("checksums"), dict) else None
     p = ck / name
     if not p.is_file():
         raise FlowDPTError(f"{p}: missing or not a regular file")
-    if want is not None and file_sha256(p) != want:
+    if not isinstance(want, str):
+        raise FlowDPTError(f"{ck / CONFIG_FILE}: no checksum of {name} (expected in its 'checksums'); refusing "
+                           f"to load {p} unchecked")
+    if file_sha256(p) != want:
         raise FlowDPTError(f"{p}: contents differ from the sha256 recorded in {CONFIG_FILE} (the file is "
                            f"corrupted or was changed after it was saved)")
 

@@ -153,10 +153,16 @@ def _strip_sha(task_dir: Path, fname: str) -> None:
     meta_p.write_text(json.dumps(meta))
 
 
-def _strip_ck_sums(ck: Path) -> None:
+def _resign_ck(ck: Path) -> None:
+    """Record the checksums of the checkpoint's files as they are now, so that what catches a mutation is the
+    check of that content (a file's checksum has tests of its own)."""
+    from flowdpt.data.format import file_sha256
+    from flowdpt.training.checkpoint import settings_sha256
     p = ck / "config.json"
     c = json.loads(p.read_text())
-    c.pop("checksums", None)
+    sums = {f: file_sha256(ck / f) for f in ("model.safetensors", "training_state.pt", "metadata.json")
+            if (ck / f).is_file()}
+    c["checksums"] = {**sums, "config.json": settings_sha256(c)}
     p.write_text(json.dumps(c))
 
 
@@ -349,6 +355,7 @@ def apply(m: Mutation, root: Path) -> str:
         c = json.loads(p.read_text())
         _set_path(c, keys, v)
         p.write_text(json.dumps(c))
+        _resign_ck(root)
         return f"{'.'.join(keys)}={v!r}"
     elif m.kind == "ck-meta-field":
         k, v = CK_META_FAULTS[m.params["fault"]]
@@ -356,6 +363,7 @@ def apply(m: Mutation, root: Path) -> str:
         task = sorted(meta)[int(m.params.get("seed", 0) * len(meta))] if meta else None
         _set_path(meta[task], (k,), v)
         p.write_text(json.dumps(meta))
+        _resign_ck(root)
         return f"{task}.{k}={v!r}"
     elif m.kind.startswith("st-"):
         import torch
@@ -375,7 +383,7 @@ def apply(m: Mutation, root: Path) -> str:
             t[rng.randrange(t.numel())] = rng.choice([float("nan"), float("inf")])
             sd[key] = t.reshape(sd[key].shape)
         save_file(sd, p, metadata={"format": "flowdpt", "model_type": "FMDPT"})
-        _strip_ck_sums(root)
+        _resign_ck(root)
         return key
     elif m.kind.startswith("state-"):
         import torch
@@ -391,7 +399,7 @@ def apply(m: Mutation, root: Path) -> str:
             k = rng.choice(sorted(states))
             states[k]["exp_avg"] = torch.zeros(3, 3, 3)
         torch.save(st, p)
-        _strip_ck_sums(root)
+        _resign_ck(root)
         return k
     else:
         raise ValueError(m.kind)

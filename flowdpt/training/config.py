@@ -23,8 +23,9 @@ class DataConfig:
     nearest_domains: list[str] | None = None  # ... only for tasks of these domains (None: every domain)
     late_windows: float = 0.0         # share of windows from the last late_fraction of the history (near-demonstrator)
     late_fraction: float = 0.1        # ... the history's last share that counts as late
-    # task augmentation (off until measured): share of samples seen through a random orthogonal map of the
-    # normalised observations and a signed permutation of the actions, so the query alone no longer names the policy
+    # task augmentation: share of samples seen through a random orthogonal map of the normalised observations and
+    # a signed permutation of the actions, so the query alone no longer names the policy; off: at 0.5 for 1,500
+    # steps on ControlGym + CityLearn it raised no held-out context gain and lowered own-prompt scores
     augment: float = 0.0
     augment_domains: list[str] | None = None  # ... only for tasks of these domains (None: every domain)
     distinct_queries: bool = False    # layout cached: each query copy its own query state and target

@@ -3,9 +3,9 @@
 Written into a unique temp folder, fsynced and renamed, so a crash or a power loss never leaves a half checkpoint
 under the real name; ``latest`` is a small file naming the newest complete one, a folder directly inside the
 checkpoints folder. config.json records the SHA-256 of the weights, the training state, metadata.json and its
-own settings (all but that record), every reader requires and checks them, and checks what it loads (checksum, keys, shapes, dtypes, finite values,
-metadata fields) so that a damaged checkpoint is one error naming the file, never a traceback or a model that
-silently computes with wrong weights.
+own settings (all but that record); every reader requires and checks them, and checks what it loads (keys,
+shapes, dtypes, finite values, metadata fields), so that a damaged checkpoint is one error naming the file,
+never a traceback or a model that silently computes with wrong weights.
 """
 from __future__ import annotations
 
@@ -51,11 +51,7 @@ def save_checkpoint(path: str | Path, model: torch.nn.Module, config: dict[str, 
             if state is not None:
                 torch.save(state, tmp / STATE_FILE)
             (tmp / META_FILE).write_text(json.dumps(metadata, indent=1))
-            sums = {f: file_sha256(tmp / f) for f in (MODEL_FILE, STATE_FILE, META_FILE) if (tmp / f).exists()}
-            settings = {k: v for k, v in config.items() if k != "checksums"}
-            settings["model_type"] = "FMDPT"
-            sums[CONFIG_FILE] = settings_sha256(settings)
-            (tmp / CONFIG_FILE).write_text(json.dumps({**settings, "checksums": sums}, indent=2))
+            write_config(tmp, {**config, "model_type": "FMDPT"})
     except (OSError, RuntimeError) as e:  # torch.save reports a failed write as a RuntimeError
         try:
             kept = f"the last complete checkpoint, {resolve_checkpoint(path.parent).name}, is intact"
@@ -126,14 +122,23 @@ def settings_sha256(config: dict[str, Any]) -> str:
                           .encode()).hexdigest()
 
 
+def write_config(ck: Path, config: dict[str, Any]) -> None:
+    """Write ``ck``/config.json: ``config``'s settings and the record of their checksum and of the other files
+    as they are in ``ck`` now (weights, training state where there is one, metadata.json)."""
+    settings = {k: v for k, v in config.items() if k != "checksums"}
+    sums = {f: file_sha256(ck / f) for f in (MODEL_FILE, STATE_FILE, META_FILE) if (ck / f).exists()}
+    sums[CONFIG_FILE] = settings_sha256(settings)
+    (ck / CONFIG_FILE).write_text(json.dumps({**settings, "checksums": sums}, indent=2))
+
+
 def verify_settings(ck: Path, config: Any) -> None:
     """config.json must carry the checksums of its settings, metadata.json and the weights: deleting the
     record, or a key of it, is refused like a changed file, never taken as "nothing to check"."""
     where = ck / CONFIG_FILE
     sums = config.get("checksums") if isinstance(config, dict) else None
     need = (CONFIG_FILE, META_FILE, MODEL_FILE)
-    if not isinstance(sums, dict) or not all(isinstance(sums.get(f), str) for f in need):
-        lacks = [f for f in need if not (isinstance(sums, dict) and isinstance(sums.get(f), str))]
+    lacks = [f for f in need if not (isinstance(sums, dict) and isinstance(sums.get(f), str))]
+    if lacks:
         raise FlowDPTError(f"{where}: no checksums of {', '.join(lacks)} (expected in its 'checksums'); a "
                            f"checkpoint flowdpt writes has them, so this one was edited or predates them: save "
                            f"it again with this flowdpt (e.g. train --resume a step)")

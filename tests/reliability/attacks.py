@@ -32,19 +32,10 @@ from pathlib import Path
 from typing import Callable
 
 REPO = Path(__file__).resolve().parents[2]
-sys.path[:0] = [str(REPO), str(REPO / "tests")]
+sys.path[:0] = [str(REPO), str(REPO / "tests"), str(REPO / "tests" / "reliability")]
+from fuzz_files import TRAIN_YAML  # noqa: E402 (after the path; the same tiny training run)
 
 TASKS = "point-goal/angle-000.0,point-goal/angle-009.0"
-TRAIN_YAML = """\
-model: {n_layers: 1, n_heads: 2, d_model: 32, d_ff: 64, obs_emb: 15, act_emb: 15, rew_emb: 2, context_len: 8}
-data: {weights: task, obs_norm: task}
-batch_size: 4
-steps: STEPS
-save_every: 2
-log_every: 1
-threads: 1
-device: cpu
-"""
 MARKER = "PICKLE-RAN"
 
 

@@ -156,14 +156,8 @@ def _strip_sha(task_dir: Path, fname: str) -> None:
 def _resign_ck(ck: Path) -> None:
     """Record the checksums of the checkpoint's files as they are now, so that what catches a mutation is the
     check of that content (a file's checksum has tests of its own)."""
-    from flowdpt.data.format import file_sha256
-    from flowdpt.training.checkpoint import settings_sha256
-    p = ck / "config.json"
-    c = json.loads(p.read_text())
-    sums = {f: file_sha256(ck / f) for f in ("model.safetensors", "training_state.pt", "metadata.json")
-            if (ck / f).is_file()}
-    c["checksums"] = {**sums, "config.json": settings_sha256(c)}
-    p.write_text(json.dumps(c))
+    from flowdpt.training.checkpoint import write_config
+    write_config(ck, json.loads((ck / "config.json").read_text()))
 
 
 def _h5_edit(path: Path, rng: random.Random, what: str) -> str:

@@ -18,6 +18,10 @@ class DatasetError(FlowDPTError, ValueError):
     pass
 
 
+class ConfigError(FlowDPTError, ValueError):
+    """A setting outside its range: a ValueError to the API, one line to the CLI."""
+
+
 def first_line(e: BaseException, limit: int = 200) -> str:
     """The first line of an exception's message (its type's name when it has none), for one-line errors."""
     text = str(e).strip()

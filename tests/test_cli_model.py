@@ -131,17 +131,6 @@ def test_eval_unknown_task_pattern_fails_clearly(run_cli, tiny_run, tmp_path):
     assert p.returncode != 0 and "matches no task" in p.stderr and "Traceback" not in p.stderr
 
 
-def test_bench_eval_compares_batched_with_one_task_at_a_time(run_cli, tiny_run, tmp_path):
-    out = tmp_path / "bench.json"
-    p = run_cli(["bench", "eval", tiny_run.ckpt, "--tasks", "point-goal/*", "--json", out], timeout=300)
-    assert "actions/s" in p.stdout and "speed-up" in p.stdout
-    r = json.loads(out.read_text())["eval"]
-    assert r["group"] == "point-goal" and r["tasks"] >= 2
-    assert r["batched"]["actions"] == r["one_task_at_a_time"]["actions"] == r["tasks"] * 3 * 20
-    assert r["max_abs_return_diff"] < 1e-4  # the same episodes, up to float rounding
-
-
-
 @pytest.mark.parametrize("argv, needle", [
     (["eval-merge", "{tmp}/none", "--out", "{tmp}/merged"], "no online job results under"),
     (["analyze-report", "{tmp}"], "no analysis results"),
@@ -153,12 +142,6 @@ def test_merge_and_report_are_commands_of_their_own(argv, needle, tmp_path, caps
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("flowdpt: error:") and needle in err[0]
 
-
-def test_bench_needs_a_mode(capsys):
-    from flowdpt.cli import main
-    with pytest.raises(SystemExit) as e:
-        main(["bench"])
-    assert e.value.code == 2 and "throughput,layouts,eval,action" in capsys.readouterr().err
 
 # --------------------------------------------------------------------------------------------------- demo
 def test_demo_quick_end_to_end(run_cli, tmp_path):

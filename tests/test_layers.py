@@ -26,7 +26,7 @@ LAYERS: list[set[str]] = [
     {"training"},
     {"inference"},             # the agent loads a training checkpoint
     {"evaluation", "interop"},
-    {"bench", "experiments"},  # experiments: the demo, the ablations and reproduce, on one stage runner
+    {"experiments"},           # experiments: the demo, the ablations and reproduce, on one stage runner
     {"cli"},
 ]
 RANK = {unit: i for i, layer in enumerate(LAYERS) for unit in layer}

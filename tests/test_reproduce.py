@@ -71,6 +71,9 @@ def test_recipe_errors_name_the_field(tmp_path):
         p.write_text(f"eval: {{{field}: {value}}}\n")
         with pytest.raises(FlowDPTError, match=rf"eval\.{field} must be one of .*'{value}'"):
             Recipe.load(p)
+    p.write_text("name: x\ndescription: probe: a lever\n")  # an unquoted colon: a YAML error, one line
+    with pytest.raises(FlowDPTError, match=r"r\.yaml.*not valid YAML at line 2, column 19"):
+        Recipe.load(p)
 
 
 def test_recipe_base_merges_key_by_key(tmp_path):
@@ -156,6 +159,10 @@ def test_only_suites_keeps_the_recipe_and_gives_new_suites_the_default_budget():
     assert alone.domain_share is None and alone.late_windows == kin.train.data.late_windows
     assert "metaworld" in kin.suites and mine.suites["kinetix"] is not kin.suites["kinetix"]  # a copy
     assert list(kin.only_suites(["mujoco"]).suites) == ["mujoco"]
+    # a domain whose selected tasks are all held out trains nothing: its share goes, as the sampler requires
+    kin.train.data.domain_share = {"controlgym": 0.5, "controlgym-perturbed": 0.5}
+    kin.suites["controlgym"].tasks = "controlgym/*,controlgym-perturbed/*-s100*"
+    assert kin.only_suites("controlgym").train.data.domain_share == {"controlgym": 0.5}
     for empty in ("", " , ", []):
         with pytest.raises(FlowDPTError, match="--suites needs at least one suite name"):
             kin.only_suites(empty)

@@ -7,15 +7,15 @@ import sys
 from typing import Sequence
 
 from ..errors import FlowDPTError
-from . import bench, data, demonstrators, evaluation, experiments, interop, model
+from . import data, demonstrators, evaluation, experiments, interop, model
 
 # the order of `flowdpt --help`: the pipeline first, then the tools
-GROUPS = (data, model, evaluation, experiments, demonstrators, bench, interop)
+GROUPS = (data, model, evaluation, experiments, demonstrators, interop)
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="flowdpt", description="The ``flowdpt`` command line: tasks, collect, data, "
-                                "model, train, eval, analyze, reproduce, ablate, demo, demonstrators, bench, convert.")
+                                "model, train, eval, analyze, reproduce, ablate, demo, demonstrators, convert.")
     p.add_argument("--plugin", action="append", help="import this module first (it may register task families)")
     sub = p.add_subparsers(dest="cmd", required=True)
     for group in GROUPS:

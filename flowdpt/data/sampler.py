@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from ..errors import DatasetError
+from ..errors import ConfigError, DatasetError
 from .catalog import FileIndex, TaskData, group_stats, scan
 from .format import ACT_KEY, OBS_KEY, REW_KEY, read_history, read_layout
 
@@ -197,28 +197,28 @@ class DPTDataset(Dataset):
                  nearest_domains: Sequence[str] | None = None, augment: float = 0.0,
                  augment_domains: Sequence[str] | None = None):
         if context_len < 1:
-            raise ValueError(f"context_len must be >= 1, got {context_len}")
+            raise ConfigError(f"context_len must be >= 1, got {context_len}")
         if not 0.0 <= independent_query <= 1.0:
-            raise ValueError(f"independent_query is a share of samples in [0, 1], got {independent_query}")
+            raise ConfigError(f"independent_query is a share of samples in [0, 1], got {independent_query}")
         if not 0.0 <= context_query <= 1.0 - independent_query:
-            raise ValueError(f"context_query is a share of queries in [0, 1 - independent_query] = "
-                             f"[0, {1.0 - independent_query:g}], got {context_query}")
+            raise ConfigError(f"context_query is a share of queries in [0, 1 - independent_query] = "
+                              f"[0, {1.0 - independent_query:g}], got {context_query}")
         self.independent_query, self.context_query = float(independent_query), float(context_query)
         if not 0.0 <= late_windows <= 1.0:
-            raise ValueError(f"late_windows is a share of windows in [0, 1], got {late_windows}")
+            raise ConfigError(f"late_windows is a share of windows in [0, 1], got {late_windows}")
         if not 0.0 < late_fraction <= 1.0:
-            raise ValueError(f"late_fraction is a share of the history in (0, 1], got {late_fraction}")
+            raise ConfigError(f"late_fraction is a share of the history in (0, 1], got {late_fraction}")
         self.late_windows, self.late_fraction = float(late_windows), float(late_fraction)
         if not 0.0 <= nearest_windows <= 1.0:
-            raise ValueError(f"nearest_windows is a share of samples in [0, 1], got {nearest_windows}")
+            raise ConfigError(f"nearest_windows is a share of samples in [0, 1], got {nearest_windows}")
         if int(nearest_span) < 1:
-            raise ValueError(f"nearest_span is a span in windows of context_len, >= 1, got {nearest_span}")
+            raise ConfigError(f"nearest_span is a span in windows of context_len, >= 1, got {nearest_span}")
         self.nearest_windows, self.nearest_span = float(nearest_windows), int(nearest_span)
         if int(queries) < 1:
-            raise ValueError(f"queries must be >= 1, got {queries}")
+            raise ConfigError(f"queries must be >= 1, got {queries}")
         self.queries = int(queries)
         if obs_norm not in ("task", "group", "none"):
-            raise ValueError(f"obs_norm must be 'task', 'group' or 'none', got {obs_norm!r}")
+            raise ConfigError(f"obs_norm must be 'task', 'group' or 'none', got {obs_norm!r}")
         self.root, self.context_len, self.seed, self.permute = Path(root), int(context_len), int(seed), permute
         self.obs_norm = obs_norm
         self.all_tasks = scan(self.root, use_cache)
@@ -238,23 +238,23 @@ class DPTDataset(Dataset):
             self.norm[t.name] = (np.asarray(mean, np.float32), (np.asarray(std) + 1e-6).astype(np.float32))
         self.weights = self._weights(weights, domain_share)
         if nearest_domains is not None and not nearest_windows:
-            raise ValueError(f"nearest_domains={list(nearest_domains)} needs nearest_windows > 0 (the share of "
-                             f"those domains' samples with a retrieved context), got {nearest_windows}")
+            raise ConfigError(f"nearest_domains={list(nearest_domains)} needs nearest_windows > 0 (the share of "
+                              f"those domains' samples with a retrieved context), got {nearest_windows}")
         doms = sorted({t.domain for t in self.tasks})
         unknown = sorted(set(nearest_domains or ()) - set(doms))
         if unknown:
-            raise ValueError(f"nearest_domains names domains with no {split or 'selected'} task: {unknown}; "
-                             f"the domains are {doms}")
+            raise ConfigError(f"nearest_domains names domains with no {split or 'selected'} task: {unknown}; "
+                              f"the domains are {doms}")
         self.nearest_task = [nearest_domains is None or t.domain in nearest_domains for t in self.tasks]
         if not 0.0 <= augment <= 1.0:
-            raise ValueError(f"augment is a share of samples in [0, 1], got {augment}")
+            raise ConfigError(f"augment is a share of samples in [0, 1], got {augment}")
         if augment_domains is not None and not augment:
-            raise ValueError(f"augment_domains={list(augment_domains)} needs augment > 0 (the share of those "
-                             f"domains' samples that are transformed), got {augment}")
+            raise ConfigError(f"augment_domains={list(augment_domains)} needs augment > 0 (the share of those "
+                              f"domains' samples that are transformed), got {augment}")
         unknown = sorted(set(augment_domains or ()) - set(doms))
         if unknown:
-            raise ValueError(f"augment_domains names domains with no {split or 'selected'} task: {unknown}; "
-                             f"the domains are {doms}")
+            raise ConfigError(f"augment_domains names domains with no {split or 'selected'} task: {unknown}; "
+                              f"the domains are {doms}")
         self.augment = float(augment)
         self.augment_task = [augment_domains is None or t.domain in augment_domains for t in self.tasks]
         total_bytes = sum(f.path.stat().st_size for t in self.tasks for f in t.files)
@@ -269,7 +269,7 @@ class DPTDataset(Dataset):
 
     def _weights(self, weights, domain_share=None) -> np.ndarray:
         if domain_share and weights != "domain":
-            raise ValueError(f"domain_share needs weights='domain', got weights={weights!r}")
+            raise ConfigError(f"domain_share needs weights='domain', got weights={weights!r}")
         if isinstance(weights, Mapping):
             w = np.array([sum(v for k, v in weights.items() if fnmatch.fnmatchcase(t.name, k)) for t in self.tasks])
         elif weights == "volume":
@@ -281,13 +281,13 @@ class DPTDataset(Dataset):
             share = dict(domain_share or {})
             unknown = sorted(set(share) - set(doms))
             if unknown:
-                raise ValueError(f"domain_share names domains with no training task: {unknown}; "
+                raise ConfigError(f"domain_share names domains with no training task: {unknown}; "
                                  f"the domains are {sorted(set(doms))}")
             w = np.array([float(share.get(d, 1.0)) / doms.count(d) for d in doms])
         else:
-            raise ValueError(f"weights must be 'volume', 'task', 'domain' or a mapping, got {weights!r}")
+            raise ConfigError(f"weights must be 'volume', 'task', 'domain' or a mapping, got {weights!r}")
         if w.sum() <= 0:
-            raise ValueError("task weights sum to zero")
+            raise ConfigError("task weights sum to zero")
         return w / w.sum()
 
     # ------------------------------------------------------------------ epoch plan: which task fills each slot

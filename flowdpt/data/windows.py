@@ -16,6 +16,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from ..errors import ConfigError
 from .format import ACT_KEY, OBS_KEY, REW_KEY
 from .sampler import DPTDataset, range_steps, stack_by_group
 
@@ -30,8 +31,8 @@ class ADDataset(DPTDataset):
                  **kw: Any):
         for k in ("independent_query", "context_query", "nearest_windows", "queries", "permute"):
             if k in kw:
-                raise ValueError(f"ADDataset has no {k!r}: an AD window is one chronological stream, with no "
-                                 f"query and no permutation")
+                raise ConfigError(f"ADDataset has no {k!r}: an AD window is one chronological stream, with no "
+                                  f"query and no permutation")
         super().__init__(root, context_len, tasks, permute=False, **kw)
 
     def sample(self, ti: int, rng: np.random.Generator) -> dict[str, Any]:

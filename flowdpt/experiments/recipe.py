@@ -13,10 +13,9 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Iterable
 
-import yaml
 
 from ..errors import FlowDPTError
-from ..training.config import TrainConfig
+from ..training.config import TrainConfig, parse_yaml
 
 
 @dataclass
@@ -135,13 +134,13 @@ class Recipe:
             raise FlowDPTError("--suites needs at least one suite name (comma-separated, e.g. --suites point-goal)")
         out = copy.deepcopy(self)
         out.suites = {n: out.suites.get(n) or SuiteBudget() for n in names}
-        # the training block's per-domain levers keep the domains of the suites that remain
+        # the training block's per-domain levers keep the domains that remain with training tasks (the sampler's)
         from ..errors import UnknownTaskError
         from ..tasks import select_tasks
         kept: set[str] = set()
         for n, b in out.suites.items():
             try:
-                kept |= {t.domain for t in select_tasks(b.patterns(n))}
+                kept |= {t.domain for t in select_tasks(b.patterns(n)) if t.split == "train"}
             except UnknownTaskError:
                 pass  # not registered (yet): the pipeline reports it when it looks for the suite's tasks
         d = out.train.data
@@ -173,7 +172,7 @@ def _read_raw(name_or_path: str | Path, chain: tuple[str, ...] = ()) -> dict[str
     else:
         raise FlowDPTError(f"recipe {str(name_or_path)!r} not found: expected a YAML file or one of the shipped "
                            f"recipes ({', '.join(shipped_recipes())})")
-    d = yaml.safe_load(text) or {}
+    d = parse_yaml(text, f"recipe {str(name_or_path)!r}") or {}
     if not isinstance(d, dict):
         raise FlowDPTError(f"recipe {str(name_or_path)!r} must be a mapping, got {type(d).__name__}")
     if "base" not in d:

@@ -14,7 +14,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 
-from ..errors import FlowDPTError, UnknownTaskError
+from ..errors import ConfigError, FlowDPTError, UnknownTaskError
 from ..model.flowdpt import ContextState
 from ..training.checkpoint import META_FILE, check_metadata, load_checkpoint
 
@@ -79,9 +79,9 @@ class Agent:
                  device: torch.device, seed: int = 0, steps: int | None = None, retrieval_lambda: float = 0.0,
                  prompt_select: str = "auto"):
         if retrieval_lambda < 0:
-            raise ValueError(f"retrieval_lambda must be >= 0 (0: the model alone), got {retrieval_lambda}")
+            raise ConfigError(f"retrieval_lambda must be >= 0 (0: the model alone), got {retrieval_lambda}")
         if prompt_select not in PROMPT_SELECTS:
-            raise ValueError(f"prompt_select must be one of {', '.join(PROMPT_SELECTS)}, got {prompt_select!r}")
+            raise ConfigError(f"prompt_select must be one of {', '.join(PROMPT_SELECTS)}, got {prompt_select!r}")
         self.retrieval_lambda = float(retrieval_lambda)
         self.prompt_select = prompt_select
         self.model, self.config, self.metadata, self.device = model, config, metadata, device
@@ -92,8 +92,8 @@ class Agent:
         self.actions_taken = 0  # rows decoded over the agent's life (for throughput figures)
         self.state = None  # the layout's inference state, made at each reset
         if model is not None and not model.reads_nearest_prompt and prompt_select == "nearest":
-            raise ValueError(f"a {model.layout!r} checkpoint reads its prompt as a chronological stream: "
-                             f"prompt_select must be 'last' or 'auto', got {prompt_select!r}")
+            raise ConfigError(f"a {model.layout!r} checkpoint reads its prompt as a chronological stream: "
+                              f"prompt_select must be 'last' or 'auto', got {prompt_select!r}")
         if model is not None:
             model.eval()
         self.autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if device.type == "cuda" \
@@ -126,7 +126,7 @@ class Agent:
         of the group's shape; the authors' ``add_task``). Its observation statistics, or else the group's,
         pooled over the group's training tasks. The scores are only needed to normalise evaluation."""
         if task_name in self.metadata:
-            raise ValueError(f"task {task_name!r} is already in this checkpoint")
+            raise ConfigError(f"task {task_name!r} is already in this checkpoint")
         members = [m for m in self.metadata.values() if m["group_name"] == group]
         if not members:
             raise _unknown("group", group, sorted({m["group_name"] for m in self.metadata.values()}))
@@ -140,8 +140,8 @@ class Agent:
             obs_std = gs if obs_std is None else obs_std
         for name, v in (("obs_mean", obs_mean), ("obs_std", obs_std)):
             if np.asarray(v).shape != (obs_dim,):
-                raise ValueError(f"{name} for {task_name!r} has shape {np.asarray(v).shape}; group {group!r} "
-                                 f"has {obs_dim}-dimensional observations")
+                raise ConfigError(f"{name} for {task_name!r} has shape {np.asarray(v).shape}; group {group!r} "
+                                  f"has {obs_dim}-dimensional observations")
         self.metadata[task_name] = {
             "group_name": group, "domain": members[0].get("domain"), "observation_shape": {"proprio": [obs_dim]},
             "action_dim": int(members[0]["action_dim"]), "reward_scale": float(reward_scale),
@@ -165,14 +165,14 @@ class Agent:
         statistics and draws its own noise, so a row acts as it would alone."""
         names = [task_name] if isinstance(task_name, str) else list(task_name)
         if not names:
-            raise ValueError("reset needs at least one task")
+            raise ConfigError("reset needs at least one task")
         for name in names:
             if name not in self.metadata:
                 raise _unknown("task", name, self.tasks)
         metas = [self.metadata[n] for n in names]
         groups = sorted({m["group_name"] for m in metas})
         if len(groups) > 1:
-            raise ValueError(f"tasks batched in one reset must share a group; got groups {groups}")
+            raise ConfigError(f"tasks batched in one reset must share a group; got groups {groups}")
         if isinstance(task_name, str):
             prompts = [prompt]
         elif prompt is None:
@@ -180,9 +180,9 @@ class Agent:
         else:
             prompts = list(prompt)
             if len(prompts) != len(names):
-                raise ValueError(f"{len(prompts)} prompts for {len(names)} tasks; give one per task or None")
+                raise ConfigError(f"{len(prompts)} prompts for {len(names)} tasks; give one per task or None")
         if any(p is None for p in prompts) and any(p is not None for p in prompts):
-            raise ValueError("batched tasks must all be online (prompt None) or all offline")
+            raise ConfigError("batched tasks must all be online (prompt None) or all offline")
         per = int(num_envs)
         m = metas[0]
         self.task, self.group, self.row_tasks = names[0], m["group_name"], [n for n in names for _ in range(per)]
@@ -237,7 +237,7 @@ class Agent:
                                   ctx_start[rows, :n])
         seeds = list(seeds) if seeds is not None else [self.seed * 100_003 + i for i in range(E)]
         if len(seeds) != E:
-            raise ValueError(f"seeds has {len(seeds)} entries for {E} env(s)")
+            raise ConfigError(f"seeds has {len(seeds)} entries for {E} env(s)")
         self.generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
         self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
@@ -250,16 +250,16 @@ class Agent:
         p["rewards"] = p["rewards"].reshape(-1)
         n = len(p["rewards"])
         if p["observations"].shape != (n, self.obs_dim) or p["actions"].shape != (n, self.act_dim):
-            raise ValueError(f"prompt for {self.task!r}: expected observations ({n}, {self.obs_dim}) and actions "
-                             f"({n}, {self.act_dim}), got {p['observations'].shape} and {p['actions'].shape}")
+            raise ConfigError(f"prompt for {self.task!r}: expected observations ({n}, {self.obs_dim}) and actions "
+                              f"({n}, {self.act_dim}), got {p['observations'].shape} and {p['actions'].shape}")
         if "step_nums" in prompt:
             p["step_nums"] = np.asarray(prompt["step_nums"], np.float32).reshape(-1)
             if len(p["step_nums"]) != n:
-                raise ValueError(f"prompt for {self.task!r}: step_nums has {len(p['step_nums'])} entries for "
-                                 f"{n} transitions")
+                raise ConfigError(f"prompt for {self.task!r}: step_nums has {len(p['step_nums'])} entries for "
+                                  f"{n} transitions")
         for k, v in p.items():
             if not np.all(np.isfinite(v)):
-                raise ValueError(f"prompt for {self.task!r}: {k} holds NaN or inf")
+                raise ConfigError(f"prompt for {self.task!r}: {k} holds NaN or inf")
         return p
 
     def _norm(self, obs: np.ndarray) -> np.ndarray:
@@ -279,13 +279,13 @@ class Agent:
         single = obs.ndim == 1
         obs = obs.reshape(1, -1) if single else obs
         if obs.shape != (self.num_envs, self.obs_dim):
-            raise ValueError(f"task {self.task!r} expects observations of shape ({self.num_envs}, {self.obs_dim})"
-                             f"{' or (' + str(self.obs_dim) + ',)' if self.num_envs == 1 else ''}, got "
-                             f"{np.asarray(observations).shape}")
+            raise ConfigError(f"task {self.task!r} expects observations of shape ({self.num_envs}, {self.obs_dim})"
+                              f"{' or (' + str(self.obs_dim) + ',)' if self.num_envs == 1 else ''}, got "
+                              f"{np.asarray(observations).shape}")
         if not np.all(np.isfinite(obs)):
             bad = sorted(set(np.argwhere(~np.isfinite(obs))[:, 0].tolist()))
             names = sorted({self.row_tasks[i] for i in bad})
-            raise ValueError(f"observation for env(s) {bad} of task(s) {', '.join(map(repr, names))} holds NaN or inf")
+            raise ConfigError(f"observation for env(s) {bad} of task(s) {', '.join(map(repr, names))} holds NaN or inf")
         act_mask = np.ones(self.num_envs, bool) if active is None else np.asarray(active, bool)
         rows = np.flatnonzero(act_mask)
         qn = self._norm(obs)
@@ -343,10 +343,10 @@ class Agent:
         self._pending = None
         r = np.asarray(rewards, np.float32).reshape(-1)
         if r.shape[0] != self.num_envs:
-            raise ValueError(f"expected {self.num_envs} rewards, got {r.shape[0]}")
+            raise ConfigError(f"expected {self.num_envs} rewards, got {r.shape[0]}")
         d = np.zeros(self.num_envs, bool) if dones is None else np.asarray(dones, bool).reshape(-1)
         if d.shape[0] != self.num_envs:
-            raise ValueError(f"expected {self.num_envs} dones, got {d.shape[0]}")
+            raise ConfigError(f"expected {self.num_envs} dones, got {d.shape[0]}")
         rs = r * self.reward_scale
         grows = not self.offline and self.state.context_grows
         if grows:

@@ -33,6 +33,7 @@ from torch.utils.data import Dataset
 from ..data.windows import ADDataset, collate_windows
 from .config import ModelConfig
 from .flowdpt import Block, ContextState, Encoder, GroupedModel, loss_outputs, module_key, tensor
+from ..errors import ConfigError
 
 
 # ------------------------------------------------------------------------------------------------ ALiBi
@@ -40,7 +41,7 @@ def alibi_slopes(n_heads: int) -> torch.Tensor:
     """Press et al.'s slopes 2^(-8 i / n), i = 1..n, for a power-of-two n; otherwise those of the power of
     two below n, then every other slope of the power above (the reference rule Vintix I passes to flash-attn)."""
     if n_heads < 1:
-        raise ValueError(f"n_heads must be >= 1, got {n_heads}")
+        raise ConfigError(f"n_heads must be >= 1, got {n_heads}")
 
     def geometric(n: int) -> list[float]:
         return [2.0 ** (-8.0 * (i + 1) / n) for i in range(n)]
@@ -150,8 +151,8 @@ class ADModel(GroupedModel):
         for k in ("independent_query", "context_query", "nearest_windows", "nearest_domains", "augment",
                   "augment_domains"):
             if getattr(data, k):
-                raise ValueError(f"data.{k} has no meaning for model.layout: ad (an AD window has no query); "
-                                 f"set it to 0")
+                raise ConfigError(f"data.{k} has no meaning for model.layout: ad (an AD window has no query); "
+                                  f"set it to 0")
         return ADDataset(data.root, cfg.context_len, data.tasks, **common), collate_windows
 
     @classmethod
@@ -236,7 +237,7 @@ class ADModel(GroupedModel):
             rows = torch.arange(cache.written.shape[0], device=cache.written.device)
         n = ks[0].shape[2]
         if n > cache.context_len:
-            raise ValueError(f"commit writes at most context_len={cache.context_len} tokens at once, got {n}")
+            raise ConfigError(f"commit writes at most context_len={cache.context_len} tokens at once, got {n}")
         steps = cache.written[rows, None] + torch.arange(n, device=rows.device)[None]  # (R, n)
         slot = steps % cache.context_len
         for kk, vv, k, v in zip(cache.keys, cache.values, ks, vs):

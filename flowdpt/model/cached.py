@@ -22,6 +22,7 @@ import torch
 from .config import ModelConfig
 from .flowdpt import (Block, ContextState, Encoder, GroupedModel, _norm, loss_outputs, module_key,
                       tensor)
+from ..errors import ConfigError
 
 
 class CachedEncoder(Encoder):
@@ -134,7 +135,7 @@ class CachedFlowDPT(GroupedModel):
         q = torch.cat([self.encoder.query(g.group, g.query_observation.flatten(0, -2)).view(
             *g.query_observation.shape[:-1], -1) for g in batch], dim=0)
         if q.dim() == 3 and q.shape[1] != len(ks):
-            raise ValueError(f"the batch has {q.shape[1]} query states per sequence, the model {len(ks)} copies")
+            raise ConfigError(f"the batch has {q.shape[1]} query states per sequence, the model {len(ks)} copies")
         h = self._run(ctx, q if q.dim() == 3 else q.unsqueeze(1).expand(-1, len(ks), -1), visible)
         losses, start = [], 0
         for g in batch:

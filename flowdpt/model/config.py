@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
+from ..errors import ConfigError
 
 
 @dataclass
@@ -30,18 +31,19 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         if self.obs_emb + self.act_emb + self.rew_emb != self.d_model:
-            raise ValueError(f"obs_emb + act_emb + rew_emb must equal d_model: "
-                             f"{self.obs_emb} + {self.act_emb} + {self.rew_emb} != {self.d_model}")
+            raise ConfigError(f"obs_emb + act_emb + rew_emb must equal d_model: "
+                              f"{self.obs_emb} + {self.act_emb} + {self.rew_emb} != {self.d_model}")
         if self.d_model % self.n_heads:
-            raise ValueError(f"d_model {self.d_model} is not divisible by n_heads {self.n_heads}")
+            raise ConfigError(f"d_model {self.d_model} is not divisible by n_heads {self.n_heads}")
         if self.head not in ("flow", "gaussian"):
-            raise ValueError(f"head must be 'flow' or 'gaussian', got {self.head!r}")
+            raise ConfigError(f"head must be 'flow' or 'gaussian', got {self.head!r}")
         if self.layout not in ("paper", "cached", "ad"):
-            raise ValueError(f"layout must be 'paper', 'cached' or 'ad', got {self.layout!r}")
+            raise ConfigError(f"layout must be 'paper', 'cached' or 'ad', got {self.layout!r}")
         if self.cached_queries < 2:
-            raise ValueError(f"cached_queries must be >= 2 (the empty and the full context), got {self.cached_queries}")
+            raise ConfigError(f"cached_queries must be >= 2 (the empty and the full context), "
+                              f"got {self.cached_queries}")
         if self.d_model % 2:
-            raise ValueError("d_model must be even (the Fourier time embedding has d_model/2 frequencies)")
+            raise ConfigError("d_model must be even (the Fourier time embedding has d_model/2 frequencies)")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -51,7 +53,7 @@ class ModelConfig:
         names = {f.name for f in fields(cls)}
         unknown = set(d) - names
         if unknown:
-            raise ValueError(f"unknown model config field(s): {sorted(unknown)}")
+            raise ConfigError(f"unknown model config field(s): {sorted(unknown)}")
         return cls(**d)
 
 
@@ -70,5 +72,5 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 def preset(name: str, **overrides: Any) -> ModelConfig:
     if name not in PRESETS:
-        raise ValueError(f"unknown model preset {name!r}; expected one of {', '.join(PRESETS)}")
+        raise ConfigError(f"unknown model preset {name!r}; expected one of {', '.join(PRESETS)}")
     return ModelConfig(**{**PRESETS[name], **overrides})

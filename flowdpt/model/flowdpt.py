@@ -19,6 +19,7 @@ from ..data.sampler import DPTDataset, collate_groups
 from . import cpu_decode
 from .config import ModelConfig
 from .ode import grid, heun
+from ..errors import ConfigError
 
 
 def module_key(group: str) -> str:
@@ -369,8 +370,8 @@ class GroupedModel(nn.Module):
     def check_data(cls, data: Any) -> None:
         """Refuse the data options this layout cannot train with (one line naming the field)."""
         if data.distinct_queries:
-            raise ValueError(f"data.distinct_queries needs model.layout: cached (the {cls.layout!r} layout "
-                             f"has one query slot per sequence)")
+            raise ConfigError(f"data.distinct_queries needs model.layout: cached (the {cls.layout!r} layout "
+                              f"has one query slot per sequence)")
 
     @classmethod
     def training_data(cls, cfg: ModelConfig, data: Any, **common: Any) -> tuple[Dataset, Callable]:

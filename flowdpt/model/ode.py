@@ -5,6 +5,8 @@ from typing import Callable
 
 import torch
 
+from ..errors import ConfigError
+
 Field = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # v(x, t) with t of shape (N, 1)
 
 
@@ -20,7 +22,7 @@ def heun(field: Field, x0: torch.Tensor, steps: int = 32, t0: float = 0.0, t1: f
     ``grid_index``: call field(x, k) with the index k of the time ``grid(steps, t0, t1)[k]`` instead, for
     fields that precompute what depends on t alone."""
     if steps < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}")
+        raise ConfigError(f"steps must be >= 1, got {steps}")
     x = x0
     dt = (t1 - t0) / steps
     times = grid(steps, t0, t1)

@@ -7,6 +7,7 @@ from typing import Any
 
 import yaml
 
+from ..errors import ConfigError, FlowDPTError
 from ..model.config import ModelConfig
 
 
@@ -81,7 +82,17 @@ class TrainConfig:
             raise FileNotFoundError(f"config {str(path)!r} not found (shipped configs: {', '.join(shipped_configs())})")
         else:
             text = p.read_text()
-        return cls.from_dict(yaml.safe_load(text) or {})
+        return cls.from_dict(parse_yaml(text, str(path)) or {})
+
+
+def parse_yaml(text: str, where: str) -> Any:
+    """YAML text, or one error line that says where it stops being YAML."""
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise FlowDPTError(f"{where}: not valid YAML{at} ({getattr(e, 'problem', None) or e})") from None
 
 
 def shipped_configs() -> list[str]:
@@ -94,7 +105,7 @@ def _build(cls, d: dict[str, Any]):
     known = {f.name: f for f in fields(cls)}
     bad = set(d) - set(known)
     if bad:
-        raise ValueError(f"unknown {cls.__name__} field(s): {sorted(bad)}; expected some of {sorted(known)}")
+        raise ConfigError(f"unknown {cls.__name__} field(s): {sorted(bad)}; expected some of {sorted(known)}")
     kw = {}
     for k, v in d.items():
         default = known[k].default_factory() if callable(known[k].default_factory) else None

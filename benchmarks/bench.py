@@ -1,4 +1,6 @@
-"""``flowdpt bench``: training throughput and MFU, and inference actions/s against a reference-style decode.
+"""Training throughput and MFU, the layouts' per-action cost, evaluation speed and one checkpoint's action.
+
+Usage (from a checkout): ``python benchmarks/bench.py throughput | layouts | eval CKPT | action CKPT``.
 
 MFU = achieved model FLOP/s over this machine's measured dense matmul FLOP/s (float32 on CPU, bf16 on CUDA),
 not a datasheet peak. Training FLOPs per token = 6 x parameters used per token + 6 x n_layers x T x d for
@@ -6,7 +8,9 @@ causal attention (half of the T x T score and value products, forward and backwa
 """
 from __future__ import annotations
 
+import argparse
 import json
+import sys
 import time
 from contextlib import nullcontext
 from typing import Any
@@ -14,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .model import FlowDPT, build_model, preset
+from flowdpt.model import FlowDPT, build_model, preset
 
 
 def matmul_flops(device: torch.device, dtype: torch.dtype, n: int = 2048, reps: int = 10) -> float:
@@ -148,10 +152,10 @@ def eval_throughput(checkpoint: str, tasks: str = "all", max_tasks: int = 16, se
                     device: str = "cpu") -> dict[str, Any]:
     """Evaluation actions/s on up to ``max_tasks`` tasks of the checkpoint's largest selected group: one task
     at a time (``run_episodes``) against all of them through one forward per step (``run_batch``)."""
-    from .evaluation.evaluate import select_checkpoint_tasks
-    from .evaluation.rollout import run_batch, run_episodes
-    from .inference import Agent
-    from .tasks import get_task
+    from flowdpt.evaluation.evaluate import select_checkpoint_tasks
+    from flowdpt.evaluation.rollout import run_batch, run_episodes
+    from flowdpt.inference import Agent
+    from flowdpt.tasks import get_task
     agent = Agent.load(checkpoint, device=device)
     by: dict[str, list[str]] = {}
     for n in select_checkpoint_tasks(agent.metadata, tasks):
@@ -180,7 +184,7 @@ def checkpoint_action(checkpoint: str, device: torch.device, context: int | None
     context of ``context`` transitions (default: the model's): peak resident memory of the load against the
     weights' fp32 size, and seconds per act + observe."""
     import resource
-    from .inference import Agent
+    from flowdpt.inference import Agent
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     t = time.perf_counter()
     agent = Agent.load(checkpoint, device=str(device))
@@ -291,3 +295,38 @@ def _bench_layouts(dev: torch.device, quick: bool, json_path: str | None) -> int
           f"cached layout {f['cached'] / 1e9:.2f} GFLOP ({f['paper'] / f['cached']:.0f}x fewer)")
     _write_json(json_path, out)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--device", default="auto")
+    common.add_argument("--json", help="also write the numbers to this file")
+    p = argparse.ArgumentParser(prog="benchmarks/bench.py", description=__doc__.splitlines()[0])
+    modes = p.add_subparsers(dest="mode", required=True)
+    for name, what in (("throughput", "training throughput and MFU, inference actions/s against a "
+                                      "reference-style decode"),
+                       ("layouts", "per-action latency and FLOPs of the paper and the cached-context layouts")):
+        modes.add_parser(name, parents=[common], help=what).add_argument("--quick", action="store_true")
+    ev = modes.add_parser("eval", parents=[common], help="evaluation actions/s in real environments with this "
+                                                         "checkpoint, one task at a time against batched across tasks")
+    ev.add_argument("checkpoint", help="a checkpoint or run directory")
+    ev.add_argument("--tasks", default="all", help="task globs, or train / test / all")
+    ac = modes.add_parser("action", parents=[common], help="load this checkpoint (peak RSS against its weights) "
+                                                           "and time one online action with a full context")
+    ac.add_argument("checkpoint", help="a checkpoint or run directory")
+    ac.add_argument("--context", type=int, help="the context length (default: the checkpoint's)")
+    a = p.parse_args(argv)
+    if a.mode in ("throughput", "layouts"):
+        return run_bench(quick=a.quick, device=a.device, json_path=a.json, layouts=a.mode == "layouts")
+    if a.mode == "eval":
+        return run_bench(device=a.device, json_path=a.json, eval_checkpoint=a.checkpoint, eval_tasks=a.tasks)
+    return run_bench(device=a.device, json_path=a.json, action_checkpoint=a.checkpoint, context=a.context)
+
+
+if __name__ == "__main__":
+    from flowdpt.errors import FlowDPTError
+    try:
+        sys.exit(main())
+    except FlowDPTError as e:
+        print(f"bench: error: {e}", file=sys.stderr)
+        sys.exit(2)

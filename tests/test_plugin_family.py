@@ -56,7 +56,7 @@ def test_a_plugin_family_goes_through_a_shipped_recipe_with_suites(run_cli, tmp_
     assert "skipping suite" not in p.stdout
     assert f"collect {FAMILY} train: 16 tasks" in p.stdout and f"collect {FAMILY} test: 8 tasks" in p.stdout
     recipe = json.loads((out / "recipe.json").read_text())
-    assert list(recipe["suites"]) == [FAMILY] and recipe["suites"][FAMILY]["train_episodes"] == 20
+    assert list(recipe["suites"]) == [FAMILY] and recipe["suites"][FAMILY]["train_episodes"] == 44
     cfg = json.loads((out / "train" / "train_config.json").read_text())
     assert cfg["data"]["tasks"] == f"{FAMILY}/*" and cfg["model"]["groups"] == {FAMILY: [4, 2]}
     assert cfg["steps"] == 30 and cfg["model"]["d_model"] == 64  # the smoke recipe's training, unchanged

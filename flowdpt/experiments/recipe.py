@@ -25,7 +25,9 @@ class SuiteBudget:
     demonstrator prompt of offline evaluation come from that history."""
 
     tasks: str = ""                    # comma-separated globs; "" means "<suite>/*"
-    train_episodes: int = 20           # CND episodes per training task's history
+    # CND episodes per training task's history; 44, not 20, for a suite no recipe names: on a plugin family
+    # (30-step episodes) it left 4 instead of 14 of 48 online training runs stuck on a wrong task (40: 9)
+    train_episodes: int = 44
     test_episodes: int = 2             # episodes per held-out task (the last one is the demonstrator's)
     score_episodes: int = 5            # rollouts for each of the random and demonstrator anchors
     eval_seeds: int = 3                # environments (seeds) per evaluated task

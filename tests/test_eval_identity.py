@@ -88,3 +88,18 @@ def test_dataset_prompts_rerun_once_their_task_is_collected_again(tiny_run, tmp_
     run_jobs(tiny_run.ckpt, jobs, tmp_path / "fresh", **common)
     reused, fresh = load_records(tmp_path / "reused", jobs), load_records(tmp_path / "fresh", jobs)
     assert _raw(reused) == _raw(fresh) and _raw(reused) != _raw(first)
+
+
+def test_a_resumed_evaluation_removes_its_half_written_result_files(tiny_run, tmp_path):
+    """A kill between a result's temp file and its rename leaves ``.<key>.json.<random>.partial``; the rerun
+    removes its own jobs' temps (they are never results) and leaves another shard's jobs' alone."""
+    jobs = _jobs()
+    out = tmp_path / "eval"
+    (out / "jobs").mkdir(parents=True)
+    temps = {j.key: out / "jobs" / f".{job_path(out, j).name}.k1ll3d.partial" for j in jobs}
+    for p in temps.values():
+        p.write_text('{"half')
+    run_jobs(tiny_run.ckpt, jobs, out, device="cpu", progress=False, shard="1/2", batch_tasks=1)
+    ran = {j.key for j in jobs if job_path(out, j).exists()}
+    assert 0 < len(ran) < len(jobs)  # shard 1 of 2: some jobs, not all
+    assert {k for k, p in temps.items() if not p.exists()} == ran

@@ -120,6 +120,15 @@ def job_path(out_dir: str | Path, job: EvalJob) -> Path:
     return Path(out_dir) / "jobs" / f"{job.key}.json"
 
 
+def _remove_half_written(out_dir: Path, batches: Sequence[Sequence[EvalJob]]) -> None:
+    """A killed run's temp files of these jobs' results (``atomic_path``'s ``.<file>.<random>.partial``): never
+    results, and under this shard's lock no live writer has them (a shard side by side writes other jobs)."""
+    own = {job_path(out_dir, j).name for b in batches for j in b}
+    for p in (Path(out_dir) / "jobs").glob(".*.partial"):
+        if p.name[1:].rsplit(".", 2)[0] in own:
+            p.unlink(missing_ok=True)
+
+
 def _batch_key(job: EvalJob) -> tuple:
     from ..tasks import get_task
     t = get_task(job.task)
@@ -254,6 +263,7 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
             raise FlowDPTError("evaluation jobs must be distinct; got duplicates: "
                                f"{sorted({k for k in keys if keys.count(k) > 1})[:3]}")
         mine = take_shard(batch_jobs(jobs, batch_tasks), shard, key=lambda b: b[0].key)
+        _remove_half_written(out_dir, mine)
         data = str(data) if data else None
         identity = run_identity(checkpoint, seed0=seed0, steps=steps, policy=policy, retrieval_lambda=retrieval_lambda,
                                 prompt_select=prompt_select, device=device, batch_tasks=batch_tasks,

@@ -88,6 +88,14 @@ def atomic_path(path: str | Path, suffix: str = ".partial") -> Iterator[Path]:
         raise
 
 
+def remove_temps(folder: str | Path, names: set[str], suffix: str = ".partial") -> None:
+    """Remove ``atomic_path``'s temp files of the files ``names`` in ``folder``: what a killed writer left.
+    Only for a writer that no live process shares the files with (it holds their folder's lock)."""
+    for p in Path(folder).glob(f".*{suffix}"):
+        if p.name[1:-len(suffix)].rsplit(".", 1)[0] in names:
+            p.unlink(missing_ok=True)
+
+
 def atomic_write(path: str | Path, data: bytes | str) -> None:
     """Write ``data`` (str as UTF-8) to ``path`` atomically and durably."""
     raw = data.encode() if isinstance(data, str) else data

@@ -103,3 +103,16 @@ def test_a_resumed_evaluation_removes_its_half_written_result_files(tiny_run, tm
     ran = {j.key for j in jobs if job_path(out, j).exists()}
     assert 0 < len(ran) < len(jobs)  # shard 1 of 2: some jobs, not all
     assert {k for k, p in temps.items() if not p.exists()} == ran
+
+
+def test_results_json_replaces_a_killed_writes_temp_file(tmp_path):
+    """A kill inside results.json's atomic write leaves ``.results.json.<random>.partial``; the next write of
+    the results removes it, and nothing else in the folder."""
+    from flowdpt.evaluation.evaluate import write_results
+    temp, other = tmp_path / ".results.json.k1ll3d.partial", tmp_path / ".online.json.k1ll3d.partial"
+    for p in (temp, other):
+        p.write_text('{"half')
+    rec = {"task": TASKS[0], "family": "point-goal", "split": "test", "seed": 0, "episode": 1, "raw": 1.0,
+           "normalized": 0.5, "mode": "online"}
+    write_results(tmp_path, [rec], "online", {})
+    assert (tmp_path / "results.json").exists() and not temp.exists() and other.exists()

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from ..atomic import remove_temps
 from ..data.format import write_json_atomic
 from ..errors import FlowDPTError
 from .scores import aggregate, group_records
@@ -59,6 +60,7 @@ def write_results(out_dir: str | Path, records: list[dict], mode: str, config: d
     from .scores import aggregate as agg
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    remove_temps(out, {"results.json"})  # a killed write's temp file; shards never write results.json
     summary = summarize(records, mode)
     res = {"config": config, "mode": mode, "summary": summary, "records": records, "time": time.time()}
     write_json_atomic(out / "results.json", res, indent=1)

@@ -25,7 +25,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..atomic import real_dirs
+from ..atomic import real_dirs, remove_temps
 from ..data.format import file_sha256, write_json_atomic
 from ..errors import FlowDPTError
 from ..locks import exclusive
@@ -120,13 +120,6 @@ def job_path(out_dir: str | Path, job: EvalJob) -> Path:
     return Path(out_dir) / "jobs" / f"{job.key}.json"
 
 
-def _remove_half_written(out_dir: Path, batches: Sequence[Sequence[EvalJob]]) -> None:
-    """A killed run's temp files of these jobs' results (``atomic_path``'s ``.<file>.<random>.partial``): never
-    results, and under this shard's lock no live writer has them (a shard side by side writes other jobs)."""
-    own = {job_path(out_dir, j).name for b in batches for j in b}
-    for p in (Path(out_dir) / "jobs").glob(".*.partial"):
-        if p.name[1:].rsplit(".", 2)[0] in own:
-            p.unlink(missing_ok=True)
 
 
 def _batch_key(job: EvalJob) -> tuple:
@@ -263,7 +256,8 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
             raise FlowDPTError("evaluation jobs must be distinct; got duplicates: "
                                f"{sorted({k for k in keys if keys.count(k) > 1})[:3]}")
         mine = take_shard(batch_jobs(jobs, batch_tasks), shard, key=lambda b: b[0].key)
-        _remove_half_written(out_dir, mine)
+        # a killed run's half-written results of these jobs: under this shard's lock no live writer has them
+        remove_temps(out_dir / "jobs", {job_path(out_dir, j).name for b in mine for j in b})
         data = str(data) if data else None
         identity = run_identity(checkpoint, seed0=seed0, steps=steps, policy=policy, retrieval_lambda=retrieval_lambda,
                                 prompt_select=prompt_select, device=device, batch_tasks=batch_tasks,

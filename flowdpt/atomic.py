@@ -88,11 +88,12 @@ def atomic_path(path: str | Path, suffix: str = ".partial") -> Iterator[Path]:
         raise
 
 
-def remove_temps(folder: str | Path, names: set[str], suffix: str = ".partial") -> None:
-    """Remove ``atomic_path``'s temp files of the files ``names`` in ``folder``: what a killed writer left.
-    Only for a writer that no live process shares the files with (it holds their folder's lock)."""
-    for p in Path(folder).glob(f".*{suffix}"):
-        if p.name[1:-len(suffix)].rsplit(".", 1)[0] in names:
+def remove_temps(folder: str | Path, names: set[str]) -> None:
+    """Remove ``atomic_path``'s temp files (``.<name>.<random>.partial``) of the files ``names`` in ``folder``:
+    what a killed writer left. Only for a writer that no live process shares the files with (it holds their
+    folder's lock)."""
+    for p in Path(folder).glob(".*.partial"):
+        if p.name[1:-len(".partial")].rsplit(".", 1)[0] in names:
             p.unlink(missing_ok=True)
 
 

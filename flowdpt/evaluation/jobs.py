@@ -120,8 +120,6 @@ def job_path(out_dir: str | Path, job: EvalJob) -> Path:
     return Path(out_dir) / "jobs" / f"{job.key}.json"
 
 
-
-
 def _batch_key(job: EvalJob) -> tuple:
     from ..tasks import get_task
     t = get_task(job.task)

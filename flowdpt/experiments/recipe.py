@@ -13,7 +13,6 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Iterable
 
-
 from ..errors import FlowDPTError
 from ..training.config import TrainConfig, parse_yaml
 

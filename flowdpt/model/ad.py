@@ -31,9 +31,9 @@ import torch.nn as nn
 from torch.utils.data import Dataset
 
 from ..data.windows import ADDataset, collate_windows
+from ..errors import ConfigError
 from .config import ModelConfig
 from .flowdpt import Block, ContextState, Encoder, GroupedModel, loss_outputs, module_key, tensor
-from ..errors import ConfigError
 
 
 # ------------------------------------------------------------------------------------------------ ALiBi

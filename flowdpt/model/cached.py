@@ -19,10 +19,10 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from ..errors import ConfigError
 from .config import ModelConfig
 from .flowdpt import (Block, ContextState, Encoder, GroupedModel, _norm, loss_outputs, module_key,
                       tensor)
-from ..errors import ConfigError
 
 
 class CachedEncoder(Encoder):

@@ -16,10 +16,10 @@ import torch.nn.functional as F
 from torch.utils.data import Dataset
 
 from ..data.sampler import DPTDataset, collate_groups
+from ..errors import ConfigError
 from . import cpu_decode
 from .config import ModelConfig
 from .ode import grid, heun
-from ..errors import ConfigError
 
 
 def module_key(group: str) -> str:

@@ -28,7 +28,7 @@ from ..data.catalog import metadata_for_checkpoint
 from ..data.sampler import DPTBatchSampler
 from ..locks import exclusive
 from ..model import build_model, layout_class
-from ..errors import ConfigError, DatasetError, FlowDPTError, describe
+from ..errors import DatasetError, FlowDPTError, describe
 from .checkpoint import (STATE_FILE, claim_run_dir, load_training_state, load_weights, prune_checkpoints,
                          read_checkpoint_info, resolve_checkpoint, save_checkpoint, trim_metrics, verify_file)
 from .config import TrainConfig
@@ -177,8 +177,8 @@ class Trainer:
                 for prm in group["params"]:
                     for k, v in self.optimizer.state.get(prm, {}).items():
                         if k != "step" and torch.is_tensor(v) and v.shape != prm.shape:
-                            raise ConfigError(f"optimizer {k} of shape {tuple(v.shape)} for a parameter of "
-                                              f"shape {tuple(prm.shape)}")
+                            raise ValueError(f"optimizer {k} of shape {tuple(v.shape)} for a parameter of "
+                                             f"shape {tuple(prm.shape)}")
         except (KeyError, TypeError, ValueError, IndexError, AttributeError, RuntimeError) as e:
             raise FlowDPTError(f"{ck / STATE_FILE}: the training state does not fit this run "
                                f"({describe(e, 160)})") from None

@@ -13,7 +13,7 @@ import os
 import secrets
 import shutil
 import tempfile
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import IO, Iterator
 
@@ -44,16 +44,12 @@ def real_dirs(root: str | Path, path: str | Path) -> Path:
 
 def fsync_dir(directory: str | Path) -> None:
     """Make a rename or a new entry in ``directory`` durable (a no-op where folders cannot be opened)."""
-    try:
+    with suppress(OSError):
         fd = os.open(directory, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 def fsync_file(path: str | Path) -> None:
@@ -136,8 +132,7 @@ def open_append(path: str | Path) -> IO[str]:
     try:
         fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW, 0o666)
     except OSError as e:
-        if os.path.islink(path):
-            refuse_symlink(path)
+        refuse_symlink(path)  # replaced by a link since the check
         raise FlowDPTError(f"{path}: cannot open for appending ({e.strerror})") from None
     return os.fdopen(fd, "a")
 
@@ -168,17 +163,16 @@ def file_signature(path: str | Path) -> str:
     if len(key) != 32:
         raise FlowDPTError(f"{key_path}: a signing key is 32 bytes, found {len(key)}; remove it (files signed "
                            f"with it will have to be written again)")
-    mac = hmac.new(key, digestmod=hashlib.sha256)
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            mac.update(chunk)
-    return "hmac-sha256:" + mac.hexdigest()
+    return "hmac-sha256:" + _hexdigest(hmac.new(key, digestmod=hashlib.sha256), path)
 
 
 def file_sha256(path: str | Path) -> str:
     """Hex SHA-256 of a file's bytes: collect records it per history, readers compare it (a flipped bit in
     an array is valid HDF5 holding a wrong number; only a checksum tells)."""
-    h = hashlib.sha256()
+    return _hexdigest(hashlib.sha256(), path)
+
+
+def _hexdigest(h, path: str | Path) -> str:
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)

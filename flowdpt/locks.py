@@ -2,8 +2,7 @@
 
 The kernel drops a flock when its holder exits, however it exits, so a crashed or killed run never leaves a
 directory locked and nothing needs cleaning up. The lock file names its holder for the error message and is
-removed on release (a killed holder leaves it behind, unlocked, and the next run takes it). It is opened with
-O_NOFOLLOW: a lock file that is a symbolic link is refused, never truncated. Locks are
+removed on release (a killed holder leaves it behind, unlocked, and the next run takes it). Locks are
 re-entrant within a process (``flowdpt reproduce`` collects and trains in one). flock is not reliable on
 every network file system; sharded cluster runs write disjoint task directories and do not rely on it.
 """

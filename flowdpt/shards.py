@@ -26,7 +26,4 @@ def take_shard(items: Sequence[T], spec: str | tuple[int, int] | None, key=str) 
     and neighbouring (similar, similarly slow) tasks land on different shards."""
     kn = parse_shard(spec) if isinstance(spec, (str, type(None))) else spec
     ordered = sorted(items, key=key)
-    if kn is None:
-        return ordered
-    k, n = kn
-    return ordered[k - 1::n]
+    return ordered if kn is None else ordered[kn[0] - 1::kn[1]]

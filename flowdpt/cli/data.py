@@ -80,11 +80,10 @@ def cmd_collect(a: argparse.Namespace) -> int:
         else:
             warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     done = [r for r in rows if not r["skipped"]]
-    skipped = len(rows) - len(done)
     if done:
         print_table(done, ["task", "transitions", "episodes", "random_score", "first_tenth", "last_tenth",
                            "demonstrator_score", "steps_per_second"])
-    print(f"collected {len(done)} task(s), skipped {skipped} complete task(s) -> {a.out}")
+    print(f"collected {len(done)} task(s), skipped {len(rows) - len(done)} complete task(s) -> {a.out}")
     return 0
 
 

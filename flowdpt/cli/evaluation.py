@@ -82,7 +82,6 @@ def add(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_eval(a: argparse.Namespace) -> int:
-    from pathlib import Path
     from ..evaluation.conditions import condition_jobs
     from ..evaluation.evaluate import select_checkpoint_tasks, write_results
     from ..evaluation.jobs import load_records, run_jobs
@@ -140,7 +139,6 @@ def cmd_eval(a: argparse.Namespace) -> int:
 
 
 def cmd_eval_merge(a: argparse.Namespace) -> int:
-    from pathlib import Path
     from ..evaluation.evaluate import write_results
     from ..evaluation.jobs import load_records
     records = [r for r in load_records(a.dirs) if r.get("mode") == a.mode]
@@ -164,7 +162,6 @@ def _print_eval(res: dict, mode: str, out) -> None:
 
 def cmd_analyze(a: argparse.Namespace) -> int:
     import time
-    from pathlib import Path
     from ..evaluation import analyses
     from ..evaluation.evaluate import select_checkpoint_tasks
     from ..training.checkpoint import read_checkpoint_info
@@ -196,7 +193,6 @@ def cmd_analyze(a: argparse.Namespace) -> int:
 
 
 def cmd_analyze_report(a: argparse.Namespace) -> int:
-    from pathlib import Path
     from ..evaluation import analyses
     print(f"report: {analyses.write_report(Path(a.dir))}")
     return 0

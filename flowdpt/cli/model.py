@@ -38,15 +38,12 @@ def cmd_model_summary(a: argparse.Namespace) -> int:
     if a.checkpoint:
         from ..training import load_checkpoint
         model = load_checkpoint(a.checkpoint)[0]
-        groups = len(model.cfg.groups)
     else:
-        groups = {f"group{i}": [a.obs_dim, a.act_dim] for i in range(a.groups)}
         with torch.device("meta"):
-            model = FlowDPT(preset(a.preset, groups=groups))
-        groups = a.groups
+            model = FlowDPT(preset(a.preset, groups={f"group{i}": [a.obs_dim, a.act_dim] for i in range(a.groups)}))
+    cfg, groups = model.cfg, len(model.cfg.groups)
     total, core = model.num_params(), model.num_params(exclude_groups=True)
     per_group = (total - core) / max(groups, 1)
-    cfg = model.cfg
     print(f"layers {cfg.n_layers}  heads {cfg.n_heads}  d_model {cfg.d_model}  d_ff {cfg.d_ff}  "
           f"context {cfg.context_len}  emb obs/act/rew {cfg.obs_emb}/{cfg.act_emb}/{cfg.rew_emb}")
     print(f"transformer + BOS: {core:,}")
@@ -62,19 +59,14 @@ def cmd_train(a: argparse.Namespace) -> int:
     from ..training import TrainConfig, train
     cfg = TrainConfig.from_yaml(a.config) if a.config else TrainConfig()
     if a.preset:
-        groups = cfg.model.groups
-        cfg.model = preset(a.preset, groups=groups)
+        cfg.model = preset(a.preset, groups=cfg.model.groups)
     if a.context_len:
         cfg.model.context_len = a.context_len
-    for k, v in (("root", a.data), ("obs_norm", a.obs_norm)):
+    for section, k, v in ((cfg.data, "root", a.data), (cfg.data, "obs_norm", a.obs_norm), (cfg, "out_dir", a.out),
+                          (cfg, "steps", a.steps), (cfg, "batch_size", a.batch_size), (cfg, "device", a.device),
+                          (cfg, "seed", a.seed), (cfg.optim, "lr", a.lr)):
         if v is not None:
-            setattr(cfg.data, k, v)
-    for k, v in (("out_dir", a.out), ("steps", a.steps), ("batch_size", a.batch_size), ("device", a.device),
-                 ("seed", a.seed)):
-        if v is not None:
-            setattr(cfg, k, v)
-    if a.lr is not None:
-        cfg.optim.lr = a.lr
+            setattr(section, k, v)
     path = train(cfg, resume=a.resume, progress=not a.no_progress, fresh=a.fresh)
     if path:
         print(f"checkpoint: {path}")

@@ -45,7 +45,7 @@ class CollectConfig:
         if self.episodes < 1 or self.histories < 1:
             raise FlowDPTError(f"need at least one episode and one history per task, got episodes={self.episodes}, "
                                f"histories={self.histories}")
-        if self.schedule_kwargs is None:  # a fixed {"p": 1.0} default broke schedule="linear"/"exponential"
+        if self.schedule_kwargs is None:  # only power takes p; the other schedules have other parameters
             self.schedule_kwargs = {"p": 1.0} if self.schedule == "power" else {}
 
 
@@ -71,9 +71,8 @@ def score_rollouts(task: Task, policy: str, episodes: int,
     env.action_space.seed(int(seed.generate_state(2)[1]))
     act = demo if demo is not None else (lambda _obs: env.action_space.sample())
     runs = policy_episodes(env, act, episodes, int(seed.generate_state(1)[0]))
-    returns, successes = [e.ret for e in runs], [_episode_success(e.info) for e in runs]
     env.close()
-    return returns, successes
+    return [e.ret for e in runs], [_episode_success(e.info) for e in runs]
 
 
 def collect_history(task: Task, cfg: CollectConfig, index: int = 0) -> dict[str, Any]:
@@ -143,11 +142,10 @@ def refuse_other_settings(task: Task, tdir: Path, cfg: CollectConfig, others: in
                            f"overwrite to collect it again")
 
 
-def is_complete(tdir: Path, cfg: CollectConfig | None = None, name: str | None = None) -> bool:
+def is_complete(tdir: Path, cfg: CollectConfig | None = None) -> bool:
     """A task directory is complete iff its histories are (``data.format.task_complete``) and, given ``cfg``,
-    it was collected with ``cfg``'s history settings. ``name``: the task folder's name where ``tdir`` is a temp
-    folder (the JSON is ``<name>.json``)."""
-    if not task_complete(tdir, name):
+    it was collected with ``cfg``'s history settings."""
+    if not task_complete(tdir):
         return False
     try:
         return cfg is None or not setting_changes(tdir, cfg)
@@ -220,11 +218,10 @@ def _collect_task(task, tdir: Path, cfg: CollectConfig, overwrite: bool = False)
         "complete": True,
     })
     write_json_atomic(metadata_path(tdir), meta)
-    returns = np.concatenate([np.asarray(r) for r in all_returns])
     tenth = max(1, len(all_returns[0]) // 10)
     first = float(np.mean([np.mean(r[:tenth]) for r in all_returns]))
     last = float(np.mean([np.mean(r[-tenth:]) for r in all_returns]))
-    return {"task": task.name, "skipped": False, "transitions": steps, "episodes": len(returns),
+    return {"task": task.name, "skipped": False, "transitions": steps, "episodes": sum(map(len, all_returns)),
             "first_tenth": first, "last_tenth": last, "random_score": meta["random_score"],
             "demonstrator_score": meta["demonstrator_score"], "steps_per_second": steps / max(elapsed, 1e-9)}
 

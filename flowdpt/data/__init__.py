@@ -4,5 +4,5 @@ from .format import read_history, write_history
 from .sampler import DPTBatchSampler, DPTDataset, GroupBatch, collate_groups, iterate_batches
 from .windows import ADDataset, WindowBatch, collate_windows
 
-__all__ = ["ADDataset", "WindowBatch", "collate_windows", "DPTDataset", "DPTBatchSampler", "GroupBatch", "collate_groups", "iterate_batches", "scan", "summary",
-           "TaskData", "read_history", "write_history"]
+__all__ = ["ADDataset", "WindowBatch", "collate_windows", "DPTDataset", "DPTBatchSampler", "GroupBatch",
+           "collate_groups", "iterate_batches", "scan", "summary", "TaskData", "read_history", "write_history"]

@@ -95,7 +95,8 @@ def index_file(path: Path, use_cache: bool = True, sha256: str | None = None,
     return idx, lay.obs_dim, lay.action_dim
 
 
-def _catalog_task(name: str):
+def catalog_task(name: str):
+    """The catalog's task of that name, or None."""
     from ..tasks import get_task
     try:
         return get_task(name)
@@ -109,7 +110,7 @@ def load_task_dir(tdir: Path, use_cache: bool = True, root_stats: dict[str, Any]
     whose own metadata has no statistics. ``values``: check every value of its files (see index_file)."""
     meta = read_metadata(tdir)
     name = meta["task_name"]
-    cat = _catalog_task(name)
+    cat = catalog_task(name)
     files = history_files(tdir)
     if not files:
         raise DatasetError(f"{tdir}: task {name!r} has metadata but no .h5 history files")
@@ -131,11 +132,10 @@ def load_task_dir(tdir: Path, use_cache: bool = True, root_stats: dict[str, Any]
         raise DatasetError(f"{tdir}: metadata says action_dim {meta['action_dim']}, files hold {act_dim}")
 
     def pick(key, cat_attr, default=None):
-        if meta.get(key) is not None:
-            return meta[key]
-        if cat is not None and getattr(cat, cat_attr) is not None:
-            return getattr(cat, cat_attr)
-        return default
+        v = meta.get(key)
+        if v is None and cat is not None:
+            v = getattr(cat, cat_attr)
+        return default if v is None else v
 
     group = pick("group_name", "group")
     if group is None:
@@ -148,8 +148,7 @@ def load_task_dir(tdir: Path, use_cache: bool = True, root_stats: dict[str, Any]
                   episode_sparsity=float(pick("episode_sparsity", "episode_sparsity", 1.0)),
                   files=[i for i, _, _ in indexed])
     if meta.get("obs_mean") is not None and meta.get("obs_std") is not None:
-        td.obs_mean = np.asarray(meta["obs_mean"], np.float64)
-        td.obs_std = np.asarray(meta["obs_std"], np.float64)
+        td.obs_mean, td.obs_std = (np.asarray(meta[k], np.float64) for k in ("obs_mean", "obs_std"))
         for k, v in (("obs_mean", td.obs_mean), ("obs_std", td.obs_std)):
             if v.shape != (obs_dim,):
                 raise DatasetError(f"{metadata_path(tdir)}: {k} has {v.size} entries, the files hold "
@@ -248,7 +247,7 @@ def metadata_for_checkpoint(tasks: list[TaskData], obs_norm: str) -> dict[str, d
     out = {}
     for t in tasks:
         m = {k: v for k, v in t.meta.items() if k not in ("task_name", "files", "collection")}
-        mean, std = gstats.get(t.group, (t.obs_mean, t.obs_std)) if obs_norm == "group" else (t.obs_mean, t.obs_std)
+        mean, std = gstats.get(t.group, (t.obs_mean, t.obs_std))  # gstats is empty unless obs_norm == "group"
         if obs_norm == "none":
             mean, std = np.zeros(t.obs_dim), np.ones(t.obs_dim)
         m.update({"group_name": t.group, "split": t.split, "domain": t.domain,

@@ -2,26 +2,30 @@
 from __future__ import annotations
 
 import errno
+import json
 import os
+import shutil
+import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..atomic import fsync_dir, fsync_file
 from ..errors import DatasetError
+from ..locks import exclusive
 from .authors import read_stats_json
-from .catalog import check_group_dims, load_task_dir
-from .format import find_task_dirs, history_files, metadata_path, open_h5, read_history, read_layout, read_metadata
+from .catalog import check_group_dims, load_task_dir, summary
+from .format import (find_task_dirs, history_files, metadata_path, open_h5, read_history, read_layout, read_metadata,
+                     task_complete)
 
 
 def check_dataset(root: str | Path, deep: bool = True) -> dict[str, Any]:
-    """Check every task directory and file under ``root``. Returns a report with ``ok`` and ``errors``.
-
-    ``deep`` reads every array (NaN/inf checks, episode starts); otherwise only layouts are checked.
-    """
+    """Check every task directory and file under ``root``: a report with ``ok`` and ``errors``. ``deep`` reads
+    every array (NaN/inf checks, episode starts); otherwise only layouts are checked."""
     root = Path(root)
     errors: list[str] = []
-    tasks, groups, files, episodes, transitions, loaded = [], set(), 0, 0, 0, []
+    loaded = []
     if not root.is_dir():
         return {"ok": False, "errors": [f"{root}: dataset directory does not exist"], "tasks": 0}
     dirs = list(find_task_dirs(root))
@@ -66,19 +70,13 @@ def check_dataset(root: str | Path, deep: bool = True) -> dict[str, Any]:
         if not np.all(np.isfinite(td.obs_std)) or np.any(np.asarray(td.obs_std) < 0):
             errors.append(f"{d}: obs_std in the metadata is not finite and non-negative")
         loaded.append(td)
-        tasks.append({"task": td.name, "group": td.group, "split": td.split, "obs_dim": td.obs_dim,
-                      "action_dim": td.action_dim, "files": len(td.files), "episodes": td.episodes,
-                      "transitions": td.transitions})
-        groups.add(td.group)
-        files += len(td.files)
-        episodes += td.episodes
-        transitions += td.transitions
     try:
         check_group_dims(loaded)
     except DatasetError as e:
         errors.append(str(e))
-    return {"ok": not errors, "root": str(root), "tasks": len(tasks), "groups": len(groups), "files": files,
-            "episodes": episodes, "transitions": transitions, "errors": errors, "per_task": tasks}
+    counts = summary(loaded)
+    per_task = counts.pop("per_task")
+    return {"ok": not errors, "root": str(root), **counts, "errors": errors, "per_task": per_task}
 
 
 MERGING = ".merging"   # a task being copied into the merged folder (a unique name per try)
@@ -93,7 +91,6 @@ def merge_datasets(out: str | Path, sources: list[str | Path], move: bool = Fals
     was or complete in ``out``. ``move`` renames a task into place (one atomic step on one file system; across
     file systems it is copied, made durable and renamed, and only then removed from its source). A copy that
     a kill left half-way is removed, a complete one put in place, on the next run."""
-    from ..locks import exclusive
     out = Path(out)
     with exclusive(out, f"flowdpt data merge{' --move' if move else ''}"):
         _recover(out, list(map(Path, sources)))
@@ -114,9 +111,6 @@ def _recover(out: Path, sources: list[Path]) -> None:
     """Finish or undo what a killed merge left: a complete copy in ``out`` is renamed onto its task (unless
     the task is there already), a partial one removed; a moved source's leftover is removed (its task is in
     ``out``, put there before the source was renamed)."""
-    import shutil
-    from ..atomic import fsync_dir
-    from .format import task_complete
     for tmp in sorted(p for p in out.rglob(f"*{MERGING}") if _is_temp(p)):
         stem = tmp.name[: -len(MERGING)]
         dest = tmp.with_name(stem[1:].rsplit(".", 1)[0] if stem.startswith(".") else stem)  # .NAME.TOKEN or NAME
@@ -132,10 +126,6 @@ def _recover(out: Path, sources: list[Path]) -> None:
 
 
 def _merge_task(d: Path, dest: Path, move: bool) -> int:
-    import json
-    import shutil
-    import tempfile
-    from ..atomic import fsync_dir, fsync_file
     mp = metadata_path(d)
     meta = json.loads(mp.read_text()) if mp.exists() else {}
     if not meta.get("complete"):
@@ -173,9 +163,6 @@ def _merge_task(d: Path, dest: Path, move: bool) -> int:
 
 def _remove_source(d: Path) -> None:
     """Rename first, so that a kill during the removal leaves a ``.merged`` folder, not a torn task."""
-    import shutil
-    import tempfile
-    from ..atomic import fsync_dir
     left = Path(tempfile.mkdtemp(prefix=f".{d.name}.", suffix=MERGED, dir=d.parent))
     os.replace(d, left)
     fsync_dir(d.parent)

@@ -44,8 +44,7 @@ def write_history(path: str | Path, observations: np.ndarray, actions: np.ndarra
             g = f.create_group(f"{start}-{end - 1}")
             for k, v in arrays.items():
                 g.create_dataset(k, data=v[start:end])
-        for k, v in (attrs or {}).items():
-            f.attrs[k] = v
+        f.attrs.update(attrs or {})
 
 
 @dataclass
@@ -155,19 +154,21 @@ def read_layout(f: h5py.File, name: str = "") -> HistoryLayout:
                          obs_dim=int(dims[0][0]), action_dim=int(dims[1][0]))
 
 
-def read_history(path: str | Path, check: bool = True) -> dict[str, np.ndarray]:
-    """Read a whole history into memory as ``observation, action, reward, step_num, demonstrator_action``."""
+def read_history(path: str | Path) -> dict[str, np.ndarray]:
+    """Read and check a whole history: ``observation, action, reward, step_num, demonstrator_action``."""
     with open_h5(path) as f:
         lay = read_layout(f, str(path))
         cat = lambda k: np.concatenate([f[g][k][()] for g in lay.groups])  # noqa: E731
         steps = cat(STEP_KEY).reshape(-1)
-        if check:
-            check_values(str(path), "step_num", steps)  # before the cast to integers hides NaN or -1.5
+        check_values(str(path), "step_num", steps)  # before the cast to integers hides NaN or -1.5
         out = {"observation": cat(OBS_KEY).astype(np.float32), "action": cat(ACT_KEY).astype(np.float32),
                "reward": cat(REW_KEY).astype(np.float32).reshape(-1), "step_num": steps.astype(np.int64),
                "demonstrator_action": cat(lay.demo_key).astype(np.float32)}
-    if check:
-        check_history(out, str(path))
+    if len(out["step_num"]) and out["step_num"][0] != 0:
+        raise DatasetError(f"{path}: the history must start at an episode start (step_num[0] == 0), "
+                           f"got {out['step_num'][0]}")
+    for k in ("observation", "action", "reward", "demonstrator_action", "step_num"):
+        check_values(str(path), k, out[k])
     return out
 
 
@@ -190,14 +191,6 @@ def check_values(name: str, key: str, v: np.ndarray, offset: int = 0) -> None:
             row = int(np.argwhere(bad)[0][0])
             raise DatasetError(f"{name}: step_num must hold whole numbers >= 0 (the step within its episode), "
                                f"got {v[row]} at step {offset + row}")
-
-
-def check_history(h: dict[str, np.ndarray], name: str) -> None:
-    if len(h["step_num"]) and h["step_num"][0] != 0:
-        raise DatasetError(f"{name}: the history must start at an episode start (step_num[0] == 0), "
-                           f"got {h['step_num'][0]}")
-    for k in ("observation", "action", "reward", "demonstrator_action", "step_num"):
-        check_values(name, k, h[k])
 
 
 def check_file_values(f: h5py.File, lay: HistoryLayout, name: str) -> None:
@@ -248,11 +241,8 @@ def read_metadata(task_dir: str | Path) -> dict[str, Any]:
     return meta
 
 
-_NUM = (int, float)
-
-
 def _finite_number(v: Any) -> bool:
-    return isinstance(v, _NUM) and not isinstance(v, bool) and bool(np.isfinite(v))
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v))
 
 
 def _finite_list(v: Any) -> bool:
@@ -269,22 +259,20 @@ def _string(v: Any) -> bool:
 
 _SHA_RE = re.compile(r"^[0-9a-f]{64}$")
 _META_TYPES: dict[str, tuple[str, Any]] = {  # field: (what it must be, test); absent or null fields are fine
-    "task_name": ("a non-empty string", _string),
-    "group_name": ("a non-empty string", _string),
+    **dict.fromkeys(("task_name", "group_name"), ("a non-empty string", _string)),
     "split": ("'train' or 'test'", lambda v: v in ("train", "test")),
-    "type": ("a string", lambda v: isinstance(v, str)), "domain": ("a string", lambda v: isinstance(v, str)),
-    "action_type": ("a string", lambda v: isinstance(v, str)),
+    **dict.fromkeys(("type", "domain", "action_type"), ("a string", lambda v: isinstance(v, str))),
     "episode_length": ("a positive integer", lambda v: _count(v) and v > 0),
-    "reward_scale": ("a finite number > 0", lambda v: _finite_number(v) and v > 0),
-    "episode_sparsity": ("a finite number > 0", lambda v: _finite_number(v) and v > 0),
+    **dict.fromkeys(("reward_scale", "episode_sparsity"), ("a finite number > 0",
+                                                          lambda v: _finite_number(v) and v > 0)),
     "action_dim": ("a positive integer", lambda v: _count(v) and v > 0),
     "observation_shape": ("an object like {\"proprio\": [dim]}",
                           lambda v: isinstance(v, dict) and (v.get("proprio") is None or (
                               isinstance(v["proprio"], list) and len(v["proprio"]) == 1
                               and _count(v["proprio"][0]) and v["proprio"][0] > 0))),
     "obs_mean": ("a list of finite numbers", _finite_list), "acs_mean": ("a list of finite numbers", _finite_list),
-    "obs_std": ("a list of finite numbers >= 0", lambda v: _finite_list(v) and min(v, default=0) >= 0),
-    "acs_std": ("a list of finite numbers >= 0", lambda v: _finite_list(v) and min(v, default=0) >= 0),
+    **dict.fromkeys(("obs_std", "acs_std"), ("a list of finite numbers >= 0",
+                                             lambda v: _finite_list(v) and min(v, default=0) >= 0)),
     **{k: ("a finite number", _finite_number) for k in (
         "random_score", "demonstrator_score", "expert_score", "reference_random_score", "reference_expert_score")},
     **{k: ("a finite number >= 0", lambda v: _finite_number(v) and v >= 0)
@@ -368,9 +356,8 @@ def check_listed_files(task_dir: str | Path, meta: dict[str, Any], files: Iterab
 def find_task_dirs(root: str | Path) -> Iterator[Path]:
     """Every directory under ``root`` that holds ``.h5`` files or its own ``<dirname>.json``."""
     root = Path(root)
-    for d in sorted({p.parent for p in root.rglob("*.h5")} | {p.parent for p in root.rglob("*.json")
-                                                             if p.stem == p.parent.name}):
-        yield d
+    yield from sorted({p.parent for p in root.rglob("*.h5")} | {p.parent for p in root.rglob("*.json")
+                                                               if p.stem == p.parent.name})
 
 
 def history_files(task_dir: str | Path) -> list[Path]:

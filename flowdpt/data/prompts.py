@@ -11,9 +11,8 @@ from .catalog import scan
 from .format import read_history
 
 
-def prompt_from_dataset(root: str | Path, task: str, count: int, where: str = "end") -> dict[str, np.ndarray]:
-    """``count`` consecutive transitions of ``task``'s first history: its end (the demonstrator-like part of a
-    CND history) by default, or its start (``where="start"``, the noisy part)."""
+def prompt_from_dataset(root: str | Path, task: str, count: int) -> dict[str, np.ndarray]:
+    """The last ``count`` transitions of ``task``'s first history (the demonstrator-like end of a CND history)."""
     hits = [t for t in scan(root) if t.name == task]
     if not hits:
         raise DatasetError(f"{root}: no data for task {task!r} to build a prompt from")
@@ -21,7 +20,7 @@ def prompt_from_dataset(root: str | Path, task: str, count: int, where: str = "e
     n = len(h["reward"])
     if count > n:
         raise DatasetError(f"{task}: a prompt of {count} transitions asked, the history has {n}")
-    sl = slice(n - count, n) if where == "end" else slice(0, count)
+    sl = slice(n - count, n)
     return {"observations": h["observation"][sl], "actions": h["action"][sl], "rewards": h["reward"][sl],
             "step_nums": h["step_num"][sl]}
 

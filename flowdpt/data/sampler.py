@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import fnmatch
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Sequence
 
@@ -29,18 +29,12 @@ PRELOAD_LIMIT_BYTES = 2 << 30  # keep whole datasets in RAM up to this size; rea
 def select(tasks: list[TaskData], patterns: str | Sequence[str] | None, split: str | None) -> list[TaskData]:
     if isinstance(patterns, str):
         patterns = [p.strip() for p in patterns.split(",") if p.strip()]
-    out = []
-    for t in tasks:
-        if split not in (None, "all") and t.split != split:
-            continue
-        if patterns and not any(fnmatch.fnmatchcase(t.name, p) for p in patterns):
-            continue
-        out.append(t)
-    if patterns:
-        for p in patterns:
-            if not any(fnmatch.fnmatchcase(t.name, p) for t in tasks):
-                raise DatasetError(f"task pattern {p!r} matches no task in the dataset "
-                                   f"(it has {', '.join(t.name for t in tasks[:5])}{', ...' if len(tasks) > 5 else ''})")
+    out = [t for t in tasks if (split in (None, "all") or t.split == split)
+           and (not patterns or any(fnmatch.fnmatchcase(t.name, p) for p in patterns))]
+    for p in patterns or ():
+        if not any(fnmatch.fnmatchcase(t.name, p) for t in tasks):
+            raise DatasetError(f"task pattern {p!r} matches no task in the dataset "
+                               f"(it has {', '.join(t.name for t in tasks[:5])}{', ...' if len(tasks) > 5 else ''})")
     if not out:
         raise DatasetError(f"no task left after selecting patterns={patterns} split={split}")
     return out
@@ -65,9 +59,7 @@ class _FileReader:
                            "demo": h["demonstrator_action"]}
 
     def __getstate__(self):
-        d = dict(self.__dict__)
-        d["_pid"], d["_file"], d["_layout"] = None, None, None
-        return d
+        return {**self.__dict__, "_pid": None, "_file": None, "_layout": None}
 
     def _open(self):
         if self._pid != os.getpid():
@@ -86,10 +78,8 @@ class _FileReader:
         for a, b in ranges:
             g0 = int(np.searchsorted(lay.stops, a, side="right"))
             while a < b:
-                g = lay.groups[g0]
-                s, e = int(lay.starts[g0]), int(lay.stops[g0])
-                hi = min(b, e)
-                parts.append(f[g][dkey][a - s:hi - s])
+                s, hi = int(lay.starts[g0]), min(b, int(lay.stops[g0]))
+                parts.append(f[lay.groups[g0]][dkey][a - s:hi - s])
                 a, g0 = hi, g0 + 1
         return np.concatenate(parts)
 
@@ -131,13 +121,9 @@ def gather_window(fi: FileIndex, t0: int, need: int, sparsity: float, rng: np.ra
     last = int(np.searchsorted(total, need))
     r = r[:last + 1]
     r[-1, 1] -= int(total[last] - need)
-    # merge touching ranges
-    keep = np.ones(len(r), bool)
-    for i in range(1, len(r)):
-        if r[i, 0] == r[i - 1, 1]:
-            r[i, 0] = r[i - 1, 0]
-            keep[i - 1] = False
-    return r[keep]
+    # merge touching ranges: each run of them becomes one, from its first start to its last stop
+    head = np.r_[True, r[1:, 0] != r[:-1, 1]]
+    return np.stack([r[head, 0], r[np.r_[head[1:], True], 1]], axis=1)
 
 
 class DPTDataset(Dataset):
@@ -147,36 +133,28 @@ class DPTDataset(Dataset):
     ``weights``: ``"volume"`` (by transitions, the authors' implicit mixing), ``"task"`` (uniform),
     ``"domain"`` (uniform over domains, then tasks), or a mapping of task-name globs to weights.
     ``obs_norm``: ``"task"`` z-scores with each task's own statistics (the authors' choice); ``"group"`` with
-    statistics pooled over the group's training tasks, which works for tasks never seen in training and does
-    not leak task identity through the normalisation; ``"none"``.
+    statistics pooled over the group's training tasks (it works for unseen tasks and does not leak task
+    identity); ``"none"``.
     ``domain_share``: with ``weights="domain"``, each domain's share relative to the others (default 1), to
     spend the steps where the domains are hard.
-    ``independent_query``: the share of samples whose query is a random transition of the same history rather
-    than the window's last one (DPT's independent query state, Lee et al. 2023). The window's end is what online
-    inference sees; a query far from its context is what a fixed offline prompt sees, and the model cannot
-    answer it by copying a neighbouring step, only by reading what task the context shows.
-    ``late_windows``: the share of windows that start in the last ``late_fraction`` of their history, where the
-    CND noise is near 0. Their contexts look like the demonstrator prompt of offline evaluation, and copying an
-    action from a context state near the query is right there; uniform windows are mostly noisy early history.
-    ``context_query``: the share of query states drawn from the window's own context transitions, labelled with
-    the demonstrator's action there. The answer is then in the context (the taken action, exact in a late
-    window), so training rewards finding the context state that matches the query and copying its action:
-    the retrieval a demonstrator prompt on a held-out task asks for (REGENT, Sridhar et al. 2024, acts by
-    retrieving the nearest prompt states). ``independent_query + context_query`` is at most 1; the rest of
-    the queries are the window's end.
-    ``nearest_windows``: the share of samples with a retrieved context (REGENT's training, Sridhar et al.
-    2024): the query is a random transition of a span of ``nearest_span`` windows, and the context is the
-    ``context_len`` transitions of the span nearest it (normalised observations), those of other episodes
-    first, nearest first and unshuffled. It is what ``Agent(prompt_select="nearest")`` shows the model: the
-    prompt transitions nearest the current observation, from other episodes of the task. Every query copy of
-    such a sample is that query, so copy k learns from its k nearest transitions.
-    ``nearest_domains``: the domains whose samples may have a retrieved context (None: every domain). A task of
-    another domain samples exactly as with ``nearest_windows=0``: retrieval can name a task by where its states
-    lie (Meta-World's goals) but not by how it moves (MuJoCo's physics), and a retrieved sample supervises one
-    query state where a distinct-query window supervises ``queries``.
-    ``queries``: query states per sample (the cached layout's query copies). With more than one, the query and
-    the target are (queries, dim): copy 0 is drawn as above, each further copy anew by the same rule, so one
-    window supervises that many states instead of one. The paper layout has a single query slot.
+    ``independent_query``: the share of samples whose query is a random transition of the history, not the
+    window's last one (DPT's independent query state, Lee et al. 2023). Like a fixed offline prompt's query, it
+    cannot be answered by copying a neighbouring step, only by reading what task the context shows.
+    ``late_windows``: the share of windows that start in the last ``late_fraction`` of their history (CND noise
+    near 0): their contexts look like offline evaluation's demonstrator prompt; uniform ones are mostly noise.
+    ``context_query``: the share of queries drawn from the window's own context, labelled with the demonstrator's
+    action there: training then rewards finding the matching context state and copying its action, the
+    retrieval a demonstrator prompt on a held-out task asks for (REGENT, Sridhar et al. 2024).
+    ``independent_query + context_query`` is at most 1; the other queries are the window's end.
+    ``nearest_windows``: the share of samples with a retrieved context (REGENT's training): the query is a random
+    transition of a span of ``nearest_span`` windows, the context the span's ``context_len`` transitions nearest
+    it (normalised), other episodes' first, nearest first, unshuffled: what ``Agent(prompt_select="nearest")``
+    shows the model. Every query copy is that query, so copy k learns from its k nearest transitions.
+    ``nearest_domains``: the domains whose samples may have a retrieved context (None: all); the others sample as
+    with ``nearest_windows=0``. Retrieval can name a task by where its states lie (Meta-World's goals), not by
+    how it moves (MuJoCo's physics), and it supervises one query state where a window supervises ``queries``.
+    ``queries``: query states per sample (the cached layout's query copies; the paper layout has one). With more,
+    the query and the target are (queries, dim), each copy drawn anew by the same rule.
     ``augment``: the share of samples seen through a random invertible transform (task augmentation, GPICL,
     Kirsch et al. 2022): a Haar-random orthogonal map of the normalised observations and a random signed
     permutation of the action dimensions, the same for the context, the query and the target of the sample.
@@ -231,11 +209,10 @@ class DPTDataset(Dataset):
                 raise DatasetError(f"task {t.name!r}: no history file has the {need} transitions a window of "
                                    f"context_len={self.context_len} needs; lower context_len or collect more")
         self.groups = sorted({t.group for t in self.tasks})
-        self.norm = {}
-        for t in self.tasks:
-            mean, std = {"task": (t.obs_mean, t.obs_std), "group": gstats[t.group],
-                         "none": (np.zeros(t.obs_dim), np.ones(t.obs_dim))}[obs_norm]
-            self.norm[t.name] = (np.asarray(mean, np.float32), (np.asarray(std) + 1e-6).astype(np.float32))
+        stats = {t.name: {"task": (t.obs_mean, t.obs_std), "group": gstats[t.group],
+                          "none": (np.zeros(t.obs_dim), np.ones(t.obs_dim))}[obs_norm] for t in self.tasks}
+        self.norm = {n: (np.asarray(m, np.float32), (np.asarray(sd) + 1e-6).astype(np.float32))
+                     for n, (m, sd) in stats.items()}
         self.weights = self._weights(weights, domain_share)
         if nearest_domains is not None and not nearest_windows:
             raise ConfigError(f"nearest_domains={list(nearest_domains)} needs nearest_windows > 0 (the share of "
@@ -264,8 +241,7 @@ class DPTDataset(Dataset):
                        for t in self.tasks]
         vol = sum(t.transitions for t in self.tasks)
         self.samples_per_epoch = int(samples_per_epoch or max(1, vol // self.context_len))
-        self.epoch = 0
-        self._plan: np.ndarray | None = None
+        self.set_epoch(0)
 
     def _weights(self, weights, domain_share=None) -> np.ndarray:
         if domain_share and weights != "domain":
@@ -308,9 +284,7 @@ class DPTDataset(Dataset):
         return self.samples_per_epoch
 
     def __getitem__(self, i: int) -> dict[str, Any]:
-        ti = int(self.plan[i])
-        rng = np.random.default_rng([self.seed, self.epoch, int(i), 0x5A])
-        return self.sample(ti, rng)
+        return self.sample(int(self.plan[i]), np.random.default_rng([self.seed, self.epoch, int(i), 0x5A]))
 
     def window(self, ti: int, rng: np.random.Generator, need: int | None = None
                ) -> tuple[TaskData, FileIndex, _FileReader, np.ndarray]:
@@ -330,7 +304,7 @@ class DPTDataset(Dataset):
 
     def sample(self, ti: int, rng: np.random.Generator) -> dict[str, Any]:
         """One sample of task index ``ti``."""
-        # no draw at 0 or outside nearest_domains: draw for draw as before
+        # no draw at 0 or outside nearest_domains, so the default draws stay the same
         if self.nearest_windows and self.nearest_task[ti] and rng.random() < self.nearest_windows:
             out = self._nearest_sample(ti, rng)
         else:
@@ -366,15 +340,13 @@ class DPTDataset(Dataset):
             rows = np.stack([qs, qs + 1], axis=1)
             query, target = reader.read(OBS_KEY, rows), reader.read("demo", rows)
         mean, std = self.norm[t.name]
-        obs = (obs - mean) / std
-        query = (query - mean) / std
+        obs, query = (obs - mean) / std, (query - mean) / std
         perm = rng.permutation(self.context_len) if self.permute else np.arange(self.context_len)
         return {"task": t.name, "group": t.group,
                 "query_observation": query.astype(np.float32), "target_action": target.astype(np.float32),
                 "context_observations": obs[:-1][perm].astype(np.float32),
                 "context_actions": act[:-1][perm].astype(np.float32),
                 "context_rewards": (rew[:-1][perm] * t.reward_scale).astype(np.float32)}
-
 
     def _nearest_sample(self, ti: int, rng: np.random.Generator) -> dict[str, Any]:
         """A sample with a retrieved context (see ``nearest_windows``)."""
@@ -440,8 +412,19 @@ def augmented(sample: dict[str, Any], rng: np.random.Generator) -> dict[str, Any
 
 
 # ---------------------------------------------------------------------------------------------- batching
+class GroupRows:
+    """A batch dataclass of one task group: ``group``, ``tasks``, then one tensor per field."""
+
+    def to(self, device, non_blocking: bool = False):
+        return replace(self, **{f.name: getattr(self, f.name).to(device, non_blocking=non_blocking)
+                                for f in fields(self)[2:]})
+
+    def __len__(self) -> int:
+        return len(self.tasks)
+
+
 @dataclass
-class GroupBatch:
+class GroupBatch(GroupRows):
     """All rows of one task group in a batch, stacked so the group's encoders and head run once."""
 
     group: str
@@ -451,14 +434,6 @@ class GroupBatch:
     context_actions: torch.Tensor       # (B, L, act_dim)
     context_rewards: torch.Tensor       # (B, L)
     target_action: torch.Tensor         # (B, act_dim), or (B, queries, act_dim)
-
-    def to(self, device, non_blocking: bool = False) -> "GroupBatch":
-        mv = lambda x: x.to(device, non_blocking=non_blocking)  # noqa: E731
-        return GroupBatch(self.group, self.tasks, mv(self.query_observation), mv(self.context_observations),
-                          mv(self.context_actions), mv(self.context_rewards), mv(self.target_action))
-
-    def __len__(self) -> int:
-        return len(self.tasks)
 
 
 def stack_by_group(items: list[dict[str, Any]], keys: Sequence[str]) -> list[tuple[str, list[str], list[torch.Tensor]]]:

@@ -9,7 +9,7 @@ Observations, rewards and the task mix are normalised and weighted as for DPT (`
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -18,7 +18,7 @@ import torch
 
 from ..errors import ConfigError
 from .format import ACT_KEY, OBS_KEY, REW_KEY
-from .sampler import DPTDataset, range_steps, stack_by_group
+from .sampler import DPTDataset, GroupRows, range_steps, stack_by_group
 
 WINDOW_KEYS = ("observations", "prev_actions", "prev_rewards", "episode_start", "target_actions")
 
@@ -51,7 +51,7 @@ class ADDataset(DPTDataset):
 
 
 @dataclass
-class WindowBatch:
+class WindowBatch(GroupRows):
     """All windows of one task group in a batch, stacked so that the group's encoders and head run once."""
 
     group: str
@@ -61,13 +61,6 @@ class WindowBatch:
     prev_rewards: torch.Tensor    # (B, T): the reward of the step before, scaled
     episode_start: torch.Tensor   # (B, T) bool: the token's step is an episode's first (step_num == 0)
     target_actions: torch.Tensor  # (B, T, act_dim): the action the history took at the token's step
-
-    def to(self, device, non_blocking: bool = False) -> "WindowBatch":
-        return replace(self, **{f.name: getattr(self, f.name).to(device, non_blocking=non_blocking)
-                                for f in fields(self) if f.name in WINDOW_KEYS})
-
-    def __len__(self) -> int:
-        return len(self.tasks)
 
 
 def collate_windows(items: list[dict[str, Any]]) -> list[WindowBatch]:

@@ -16,15 +16,17 @@ evaluations in a row. Needs the ``kinetix`` extra (JAX, flax, optax).
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import asdict, dataclass
+from itertools import takewhile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..atomic import atomic_write
 from ..errors import FlowDPTError
+from .train import save_npz_atomic
 
 
 @dataclass
@@ -51,12 +53,6 @@ class PPOConfig:
     @property
     def batch(self) -> int:
         return self.num_envs * self.num_steps
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 def export_actor(params: Any, obs_mean: np.ndarray, obs_var: np.ndarray, clip_obs: float) -> dict[str, np.ndarray]:
@@ -157,11 +153,7 @@ def train_kinetix_demonstrator(task_name: str, out: str | Path, *, cfg: PPOConfi
         log["config"] = asdict(cfg)  # a resumed run may have a larger budget
         log.pop("stopped", None)
     best = max(((e["return"], e["stochastic_success"]) for e in log["evals"]), default=(-np.inf, -np.inf))
-    streak = 0
-    for e in reversed(log["evals"]):
-        if e["return"] <= 0:
-            break
-        streak += 1
+    streak = len(list(takewhile(lambda e: e["return"] > 0, reversed(log["evals"]))))  # the last evals that solved it
 
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None, None))
     v_obs = jax.vmap(env.get_obs)
@@ -279,16 +271,14 @@ def train_kinetix_demonstrator(task_name: str, out: str | Path, *, cfg: PPOConfi
             arrays = export_actor(jax.device_get(state.params), mean, var, clip_obs)
             arrays.update(env_id=np.array(task.name), algo=np.array("ppo-jax"), seed=np.array(cfg.seed),
                           trained_steps=np.array(log["env_steps"]), eval_return=np.array(ret))
-            tmp = best_path.with_name(best_path.stem + ".tmp.npz")
-            np.savez(tmp, **arrays)
-            os.replace(tmp, best_path)
+            save_npz_atomic(best_path, arrays)
             log["best"] = {"env_steps": log["env_steps"], "return": ret, "stochastic_success": success}
-        _atomic_write(state_path, serialization.to_bytes({"train": state, "stats": stats, "key": key}))
-        _atomic_write(log_path, json.dumps(log, indent=1).encode())
+        atomic_write(state_path, serialization.to_bytes({"train": state, "stats": stats, "key": key}))
+        atomic_write(log_path, json.dumps(log, indent=1))
         bar.set_postfix(ret=f"{ret:+.2f}", succ=f"{success:.2f}", best=f"{best[0]:+.2f}")
     bar.close()
     log["stopped"] = "solved" if streak >= cfg.patience else "budget"
-    _atomic_write(log_path, json.dumps(log, indent=1).encode())
+    atomic_write(log_path, json.dumps(log, indent=1))
     if not best_path.exists():
         raise FlowDPTError(f"{task.name}: no evaluation ran (steps {cfg.steps} < one update of {cfg.batch})")
     return best_path

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from ..atomic import atomic_path, atomic_write
+from ..atomic import atomic_path, atomic_write, file_signature
 from ..errors import FlowDPTError, MissingExtraError
 from ..tasks.actor import NumpyActor
 from ..tasks.base import policy_episodes
@@ -47,11 +47,6 @@ RECIPES: dict[str, Recipe] = {
     "HumanoidStandup": Recipe("sac", 1_000_000, {"learning_starts": 10_000}),  # PPO stalled near 91k
     "Pusher": Recipe("sac", 300_000, {"learning_starts": 10_000}),
 }
-
-
-def kwargs_gamma(recipe: Recipe) -> float:
-    """The discount VecNormalize's return normaliser must share with the algorithm."""
-    return float(recipe.kwargs.get("gamma", 0.99))
 
 
 def recipe_for(env_id: str) -> Recipe:
@@ -85,13 +80,12 @@ def export_actor(model, action_space, obs_rms=None, clip_obs: float = 10.0) -> d
     return arrays
 
 
-def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
+def save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
     with atomic_path(path, suffix=".partial.npz") as tmp:  # numpy adds .npz to a name without it
         np.savez(tmp, **arrays)
 
 
 CHECKSUMS = "checksums.json"  # signatures (atomic.file_signature) of the pickles this program wrote there
-PICKLES = ("sb3_model.zip", "vec_normalize.pkl")
 
 
 def _read_checksums(out: Path) -> dict[str, list[str]]:
@@ -104,7 +98,6 @@ def _read_checksums(out: Path) -> dict[str, list[str]]:
 
 
 def _allow(path: Path, sums: list[str]) -> None:
-    from ..atomic import atomic_write
     rec = _read_checksums(path.parent)
     rec[path.name] = sums
     atomic_write(path.parent / CHECKSUMS, json.dumps(rec, indent=1))
@@ -114,7 +107,6 @@ def save_pickle(path: Path, write, suffix: str = ".partial") -> None:
     """Write a pickle with ``write(temp_path)`` and record its signature, so that ``--resume`` loads only what
     this user's flowdpt wrote. The new signature is allowed before the rename and the old one dropped after it:
     a kill at any point leaves the file on disk with a recorded signature."""
-    from ..atomic import file_signature
     with atomic_path(path, suffix=suffix) as tmp:
         write(tmp)
         new = file_signature(tmp)
@@ -125,7 +117,6 @@ def save_pickle(path: Path, write, suffix: str = ".partial") -> None:
 def verify_pickle(path: Path) -> None:
     """Refuse to unpickle ``path`` unless its signature is one this user's flowdpt recorded when it wrote it (a
     downloaded or edited folder could hold a pickle that runs code, and a checksum file of its own)."""
-    from ..atomic import file_signature
     want = _read_checksums(path.parent).get(path.name)
     if not want:
         raise FlowDPTError(f"{path}: no checksum recorded for it in {path.parent / CHECKSUMS}; a pickle flowdpt "
@@ -173,7 +164,8 @@ def _train_demonstrator(env_id: str, out: Path, *, steps: int | None, seed: int,
             verify_pickle(norm_path)
             env = VecNormalize.load(str(norm_path), venv)
         else:
-            env = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=kwargs_gamma(recipe))
+            # the return normaliser must share the algorithm's discount
+            env = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=float(recipe.kwargs.get("gamma", 0.99)))
     cls = {"sac": sb3.SAC, "td3": sb3.TD3, "ppo": sb3.PPO}[algo]
     kwargs = dict(recipe.kwargs) if algo == recipe.algo else {}
     if resume and zip_path.exists():
@@ -203,7 +195,7 @@ def _train_demonstrator(env_id: str, out: Path, *, steps: int | None, seed: int,
                 best = mean
                 arrays.update(env_id=np.array(env_id), algo=np.array(algo), seed=np.array(seed),
                               trained_steps=np.array(self.num_timesteps), eval_return=np.array(mean))
-                _save_npz_atomic(best_path, arrays)
+                save_npz_atomic(best_path, arrays)
                 log["best"] = {"steps": int(self.num_timesteps), "mean_return": mean}
             save_pickle(zip_path, self.model.save, ".partial.zip")  # SB3 adds .zip to a name without it
             if vec is not None:

@@ -5,11 +5,8 @@ The plot functions are loaded on first use, so `import flowdpt.evaluation` does 
 from .scores import (Aggregate, IQMResult, ScoreError, TaskSummary, aggregate, group_records, iqm,
                      iqm_ci, iqm_episode_range, normalize)
 
-__all__ = [
-    "Aggregate", "IQMResult", "ScoreError", "TaskSummary",
-    "aggregate", "group_records", "iqm", "iqm_ci", "iqm_episode_range", "normalize",
-    "plot_online", "plot_offline",
-]
+__all__ = ["Aggregate", "IQMResult", "ScoreError", "TaskSummary", "aggregate", "group_records", "iqm", "iqm_ci",
+           "iqm_episode_range", "normalize", "plot_online", "plot_offline"]
 
 
 def __getattr__(name):

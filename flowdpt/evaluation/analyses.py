@@ -37,14 +37,12 @@ def sweep_sizes(context_len: int) -> list[int]:
     return sizes if sizes[-1] == context_len else sizes + [context_len]
 
 
-# ------------------------------------------------------------------------------------------ estimators
 def kde_entropy(samples: np.ndarray) -> float:
     """Differential entropy (nats) of the distribution behind ``samples`` (n, d): the leave-one-out
     resubstitution estimate -mean(log p_-i(x_i)) with scipy's Gaussian KDE (Scott's bandwidth). Leaving the
     sample's own kernel out removes the estimator's main bias at small n."""
     from scipy.stats import gaussian_kde
-    x = np.asarray(samples, np.float64)
-    x = x.reshape(len(x), -1)
+    x = np.asarray(samples, np.float64).reshape(len(samples), -1)
     n, d = x.shape
     if n < 3:
         raise ValueError(f"kde_entropy needs at least 3 samples, got {n}")
@@ -55,7 +53,6 @@ def kde_entropy(samples: np.ndarray) -> float:
     return float(-np.mean(np.log(np.maximum(p_loo, 1e-300))))
 
 
-# ------------------------------------------------------------------------------------------ analyses
 def _iqm_dict(records: list[dict], x: str) -> dict[str, dict]:
     return {str(k): v.to_dict() for k, v in aggregate(records, x=x).curve.items()}
 
@@ -68,9 +65,8 @@ def prompt_sweep(checkpoint: str | Path, tasks: Sequence[str], out: Path, *, con
     with exclusive(out, "flowdpt analyze prompt-sweep"):
         run_jobs(checkpoint, jobs, out / "jobs", workers=workers, data=data, seed0=seed0, plugins=plugins)
     runs = _offline_runs(load_records(out / "jobs", jobs))
-    fams = {}
-    for fam, rs in sorted(group_records(runs, "family").items()):
-        fams[fam] = {"tasks": len({r["task"] for r in rs}), "curve": _iqm_dict(rs, "prompt_size")}
+    fams = {fam: {"tasks": len({r["task"] for r in rs}), "curve": _iqm_dict(rs, "prompt_size")}
+            for fam, rs in sorted(group_records(runs, "family").items())}
     return {"analysis": "prompt-sweep", "sizes": sizes, "source": source, "episodes": episodes, "seeds": seeds,
             "families": fams, "records": runs}
 
@@ -89,7 +85,7 @@ def online_curves(checkpoint: str | Path, train: Sequence[str], test: Sequence[s
     online = [r for r in recs if r["mode"] == "online"]
     offline = _offline_runs([r for r in recs if r["mode"] == "offline"])
     curves, versus = {}, {}
-    for (fam, split), rs in sorted({(r["family"], r["split"]): None for r in online}.items()):
+    for fam, split in sorted({(r["family"], r["split"]) for r in online}):
         sel = [r for r in online if r["family"] == fam and r["split"] == split]
         curves[f"{fam} / {split}"] = _iqm_dict(sel, "episode")
         off = [r for r in offline if r["family"] == fam]
@@ -129,16 +125,15 @@ def belief(agent, tasks: Sequence[str], *, sizes: Sequence[int] = BELIEF_SIZES, 
         picks = np.linspace(0, len(seen) - 1, queries).round().astype(int)
         prompt = make_prompt(source, name, max(sizes), data, seed) if max(sizes) else None
         g = torch.Generator().manual_seed(seed)
+        empty = {"observations": np.zeros((0, task.obs_dim)), "actions": np.zeros((0, task.action_dim)),
+                 "rewards": np.zeros(0)}
         per_query = []
         for qi in picks:
             noise = torch.randn(samples, task.action_dim, generator=g).numpy()
             row = {"step": int(qi), "observation": seen[qi].tolist(), "by_size": {}}
             for k in sizes:
-                p = None if k == 0 else {key: v[:k] for key, v in prompt.items()}
-                empty = {"observations": np.zeros((0, task.obs_dim)), "actions": np.zeros((0, task.action_dim)),
-                         "rewards": np.zeros(0)}
-                agent.reset(name, prompt=p if p is not None else empty, num_envs=samples,
-                            seeds=list(range(samples)))
+                p = empty if k == 0 else {key: v[:k] for key, v in prompt.items()}
+                agent.reset(name, prompt=p, num_envs=samples, seeds=list(range(samples)))
                 acts = agent.act(np.repeat(seen[qi][None], samples, 0), noise=noise)
                 row["by_size"][str(k)] = {"actions": acts.tolist(), "entropy": kde_entropy(acts)}
             per_query.append(row)
@@ -147,7 +142,6 @@ def belief(agent, tasks: Sequence[str], *, sizes: Sequence[int] = BELIEF_SIZES, 
     return out
 
 
-# ---------------------------------------------------------------------------------------------- report
 def save(out: Path, result: dict[str, Any]) -> Path:
     path = out / f"{result['analysis']}.json"
     with exclusive(out, "flowdpt analyze"):
@@ -161,13 +155,13 @@ def _cell(d: dict | None) -> str:
 
 def write_report(out: str | Path) -> Path:
     """report.md and the PNGs from whatever ``<analysis>.json`` files are in ``out``."""
-    from .plots import plot_offline, plot_online
     out = Path(out)
     with exclusive(out, "flowdpt analyze-report"):
-        return _write_report(out, plot_offline, plot_online)
+        return _write_report(out)
 
 
-def _write_report(out: Path, plot_offline, plot_online) -> Path:
+def _write_report(out: Path) -> Path:
+    from .plots import plot_offline, plot_online
     found = {a: json.loads((out / f"{a}.json").read_text()) for a in ANALYSES if (out / f"{a}.json").exists()}
     if not found:
         raise FlowDPTError(f"{out}: no analysis results ({', '.join(a + '.json' for a in ANALYSES)}) to report")
@@ -191,8 +185,7 @@ def _write_report(out: Path, plot_offline, plot_online) -> Path:
         plot_online(curves, out / "online_curves.png", title="Online from an empty context")
         lines += ["## Online curves", "", f"{r['episodes']} episodes x {r['seeds']} seeds per task, the context "
                   f"kept across episodes; IQM per episode [95 % CI]. Wall time {r.get('wall_s', 0):.0f} s.", "",
-                  "| family / split | episode 1 | last |",
-                  "|---|---|---|"]
+                  "| family / split | episode 1 | last |", "|---|---|---|"]
         for k, c in r["curves"].items():
             eps = sorted(c, key=int)
             lines.append(f"| {k} | {_cell(c[eps[0]])} | {_cell(c[eps[-1]])} (ep. {eps[-1]}) |")
@@ -239,8 +232,7 @@ def _belief_plots(r: dict[str, Any], out: Path) -> None:
     fig.tight_layout()
     fig.savefig(out / "belief_entropy.png", dpi=120)
     plt.close(fig)
-    first = next(iter(r["tasks"].values()))
-    qs = first["queries"]
+    qs = next(iter(r["tasks"].values()))["queries"]
     fig, axes = plt.subplots(len(qs), len(sizes), figsize=(2.2 * len(sizes), 2.0 * len(qs)), squeeze=False)
     for i, q in enumerate(qs):
         acts = {k: np.asarray(q["by_size"][str(k)]["actions"]) for k in sizes}

@@ -56,12 +56,9 @@ def condition_jobs(tasks: Sequence[str | Task], conditions: Sequence[str], *, pr
         for c in conditions:
             if c == "online":
                 jobs.append(EvalJob(t.name, "online", on_ep, on_s, label="online", retrieval_lambda=retrieval_lambda))
-            elif c == "mix":
-                jobs.append(EvalJob(t.name, "offline", episodes, seeds, prompt_size, prompt_source, label="mix",
-                                    retrieval_lambda=float(mix_lambda)))
-            elif c == "own":
-                jobs.append(EvalJob(t.name, "offline", episodes, seeds, prompt_size, prompt_source, label="own",
-                                    retrieval_lambda=retrieval_lambda))
+            elif c in ("own", "mix"):
+                jobs.append(EvalJob(t.name, "offline", episodes, seeds, prompt_size, prompt_source, label=c,
+                                    retrieval_lambda=float(mix_lambda) if c == "mix" else retrieval_lambda))
             elif c == "other":
                 o = other_task(t, pool_ts)
                 if o is not None:

@@ -1,9 +1,5 @@
 """``flowdpt eval``'s results: the checkpoint's tasks a pattern selects, and results.json with its summary and
-plot. The jobs themselves run through ``jobs.run_jobs``, the one evaluation path.
-
-Online: the context starts empty and grows FIFO across ``episodes`` episodes. Offline: a fixed prompt of
-``K`` transitions (from the dataset's history of that task, or demonstrator rollouts) for each prompt size.
-Anchors are the random and demonstrator scores measured at collection, stored in the checkpoint.
+plot. The jobs themselves run through ``jobs.run_jobs``, the one evaluation path (rollouts: ``rollout.py``).
 """
 from __future__ import annotations
 
@@ -22,12 +18,9 @@ from .scores import aggregate, group_records
 
 def select_checkpoint_tasks(metadata: dict[str, dict], patterns: str) -> list[str]:
     pats = [p.strip() for p in patterns.split(",") if p.strip()]
-    out = []
-    for name, m in sorted(metadata.items()):
-        for p in pats:
-            if p in ("train", "test") and m.get("split") == p or p == "all" or fnmatch.fnmatchcase(name, p):
-                out.append(name)
-                break
+    out = [name for name, m in sorted(metadata.items())
+           if any(p in ("train", "test") and m.get("split") == p or p == "all" or fnmatch.fnmatchcase(name, p)
+                  for p in pats)]
     if not out:
         raise FlowDPTError(f"--tasks {patterns!r} matches no task in the checkpoint "
                            f"(it has {', '.join(sorted(metadata)[:4])}, ...)")
@@ -46,18 +39,15 @@ def _offline_runs(records: list[dict]) -> list[dict]:
 def summarize(records: list[dict], mode: str, seed: int = 0) -> dict[str, Any]:
     x = "episode" if mode == "online" else "prompt_size"
     recs = records if mode == "online" else _offline_runs(records)
-    out: dict[str, Any] = {"overall": aggregate(recs, x=x, seed=seed).to_dict(), "by_family": {}, "by_split": {}}
-    for fam, rs in group_records(recs, "family").items():
-        out["by_family"][fam] = aggregate(rs, x=x, seed=seed).to_dict()
-    for sp, rs in group_records(recs, "split").items():
-        out["by_split"][sp] = aggregate(rs, x=x, seed=seed).to_dict()
+    out: dict[str, Any] = {"overall": aggregate(recs, x=x, seed=seed).to_dict()}
+    for by in ("family", "split"):
+        out[f"by_{by}"] = {k: aggregate(rs, x=x, seed=seed).to_dict() for k, rs in group_records(recs, by).items()}
     return out
 
 
 def write_results(out_dir: str | Path, records: list[dict], mode: str, config: dict[str, Any]) -> dict[str, Any]:
     """results.json and the PNG plot (IQM vs episode online, vs prompt size offline), per family."""
     from .plots import plot_offline, plot_online
-    from .scores import aggregate as agg
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     remove_temps(out, {"results.json"})  # a killed write's temp file; shards never write results.json
@@ -66,7 +56,7 @@ def write_results(out_dir: str | Path, records: list[dict], mode: str, config: d
     write_json_atomic(out / "results.json", res, indent=1)
     x = "episode" if mode == "online" else "prompt_size"
     recs = records if mode == "online" else _offline_runs(records)
-    curves = {fam: agg(rs, x=x).curve for fam, rs in group_records(recs, "family").items()}
+    curves = {fam: aggregate(rs, x=x).curve for fam, rs in group_records(recs, "family").items()}
     plot = plot_online if mode == "online" else plot_offline
     plot(curves, out / f"{mode}.png")
     return res

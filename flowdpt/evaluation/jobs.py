@@ -14,6 +14,7 @@ second checkpoint (or seed, or action mix) into the same folder reports its own 
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import multiprocessing as mp
 import re
@@ -29,7 +30,7 @@ from ..atomic import real_dirs, remove_temps
 from ..data.format import file_sha256, write_json_atomic
 from ..errors import FlowDPTError
 from ..locks import exclusive
-from ..shards import parse_shard
+from ..shards import parse_shard, take_shard
 
 
 @dataclass(frozen=True)
@@ -67,7 +68,7 @@ class EvalJob:
             parts += ["p0"]
         elif self.mode == "offline":
             parts += [f"p{self.prompt_size}", self.prompt_source, self.prompt_task or "self"]
-        if self.retrieval_lambda is not None:  # a job of the run's own mix keeps the key it always had
+        if self.retrieval_lambda is not None:  # None adds nothing: a job of the run's mix keeps its key
             parts += [f"l{self.retrieval_lambda:g}"]
         parts += [f"e{self.episodes}", f"s{self.seeds}"]
         return re.sub(r"[^A-Za-z0-9._=-]+", "_", "__".join(parts))
@@ -81,8 +82,6 @@ def data_identity(data: str | Path | None, jobs: Sequence[EvalJob]) -> str | Non
             if j.mode == "offline" and j.prompt_size and j.prompt_source == "dataset"}
     if not data or not need:
         return None
-    import hashlib
-
     from ..data.catalog import scan
     from ..data.format import metadata_path
     h = hashlib.sha256()
@@ -96,8 +95,6 @@ def run_identity(checkpoint: str | Path, *, seed0: int, steps: int | None, polic
     """What, besides a job's own fields, decides its records: the checkpoint's weights, config and metadata (one
     SHA-256 over the three files) and the run's settings. ``device`` "auto" counts as the device it picks;
     ``data`` is the dataset prompts' ``data_identity``."""
-    import hashlib
-
     import torch
     from ..training.checkpoint import CONFIG_FILE, META_FILE, MODEL_FILE, resolve_checkpoint
     ck = resolve_checkpoint(checkpoint)
@@ -108,8 +105,7 @@ def run_identity(checkpoint: str | Path, *, seed0: int, steps: int | None, polic
         device = "cuda" if torch.cuda.is_available() else "cpu"
     return {"checkpoint": h.hexdigest(), "seed": int(seed0), "steps": steps, "policy": policy,
             "retrieval_lambda": float(retrieval_lambda), "prompt_select": prompt_select,
-            "device": torch.device(device).type, "batch_tasks": int(batch_tasks),
-            "data": data}
+            "device": torch.device(device).type, "batch_tasks": int(batch_tasks), "data": data}
 
 
 def _differs(a: Mapping[str, Any], b: Mapping[str, Any]) -> list[str]:
@@ -161,21 +157,20 @@ def run_batch_jobs(agent, jobs: Sequence[EvalJob], data: str | None, seed0: int 
             prompts.append(make_prompt(job.prompt_source, src, job.prompt_size, data, seed0))
             extra.update(prompt_size=job.prompt_size, prompt_task=src)
         extras.append(extra)
-    own = agent.retrieval_lambda if j0.retrieval_lambda is not None else None
-    if own is not None:
+    own = agent.retrieval_lambda
+    if j0.retrieval_lambda is not None:
         agent.retrieval_lambda = float(j0.retrieval_lambda)
     try:
         returns = run_batch(agent, tasks, j0.episodes, j0.seeds, prompts if j0.mode == "offline" else None,
                             seed0=seed0, plugins=plugins)
     finally:
-        if own is not None:
-            agent.retrieval_lambda = own
+        agent.retrieval_lambda = own
     return [records_from_returns(task, ret, *anchors(agent.metadata[task.name], task.name), **extra)
             for task, ret, extra in zip(tasks, returns, extras)]
 
 
 def run_job(agent, job: EvalJob, data: str | None, seed0: int = 0, plugins: tuple[str, ...] = ()) -> list[dict]:
-    """The per-episode records of one job alone (see ``evaluate.records_from_returns``)."""
+    """The per-episode records of one job alone (see ``rollout.records_from_returns``)."""
     return run_batch_jobs(agent, [job], data, seed0, plugins)[0]
 
 
@@ -196,8 +191,8 @@ def _init_worker(checkpoint: str, device: str, seed: int, plugins: tuple[str, ..
     if threads:
         torch.set_num_threads(threads)
     load_plugins(plugins)
-    _AGENT = (RetrievalAgent if policy == "retrieval" else Agent).load(checkpoint, device=device, seed=seed, steps=steps,
-                                                                      **(acting or {}))
+    cls = RetrievalAgent if policy == "retrieval" else Agent
+    _AGENT = cls.load(checkpoint, device=device, seed=seed, steps=steps, **(acting or {}))
 
 
 def _work(batch: list[EvalJob], out_dir: str, data: str | None, seed0: int, plugins: tuple[str, ...],
@@ -242,7 +237,6 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
         if bad:
             raise FlowDPTError(f"the retrieval policy acts from a prompt: {len(bad)} job(s) are online or have an "
                                f"empty context (e.g. {bad[0]}); run it offline with a prompt size > 0")
-    from ..shards import take_shard
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     real_dirs(out_dir, out_dir / "jobs")
@@ -282,9 +276,9 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
                                need=need, policy=policy, acting=acting, identity=identity)
             if failed:
                 bar.close()
-                lines = "; ".join(f"{k}: {e}" for k, e in sorted(failed.items())[:3])
-                raise FlowDPTError(f"{len(failed)} of {n_todo} evaluation job(s) failed ({lines}{'; ...' if len(failed) > 3 else ''}); "
-                                   f"the other jobs' results are kept, rerun the same command to retry the failed ones")
+                shown = [f"{k}: {e}" for k, e in sorted(failed.items())[:3]] + (["..."] if len(failed) > 3 else [])
+                raise FlowDPTError(f"{len(failed)} of {n_todo} evaluation job(s) failed ({'; '.join(shown)}); the "
+                                   f"other jobs' results are kept, rerun the same command to retry the failed ones")
         bar.close()
         return {"done": n_todo, "skipped": sum(len(b) for b in mine) - n_todo, "batches": len(todo),
                 "identity": identity}
@@ -329,10 +323,8 @@ def _run_pool(todo: list[list[EvalJob]], checkpoint: str, out_dir: str, data: st
             break
         print(f"eval: a worker died (attempt {attempt + 1}); restarting the pool for the jobs without a result",
               flush=True)
-    for b in todo:
-        for j in b:
-            if j.key not in failed and not _valid(job_path(out_dir, j), identity):
-                failed[j.key] = "its worker process died (see the log above)"
+    failed.update({j.key: "its worker process died (see the log above)" for b in todo for j in b
+                   if j.key not in failed and not _valid(job_path(out_dir, j), identity)})
     return failed
 
 

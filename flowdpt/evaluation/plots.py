@@ -47,9 +47,7 @@ def _points(label: str, curve: Curve) -> tuple[np.ndarray, np.ndarray, np.ndarra
         except (TypeError, ValueError) as exc:
             raise ScoreError(f"curve {label!r}: x value {x!r} is not a number") from exc
         rows.append((xf, r.iqm, r.low, r.high))
-    rows.sort()
-    a = np.array(rows, dtype=float)
-    return a[:, 0], a[:, 1], a[:, 2], a[:, 3]
+    return tuple(np.array(sorted(rows), dtype=float).T)
 
 
 def _draw(curves: Mapping[str, Curve], path: str | Path, *, title: str | None, xlabel: str, ylabel: str | None,

@@ -95,34 +95,30 @@ def summarize_reproduction(res: Mapping[str, Any], seed: int = 0) -> dict[str, A
     rows = []
     for (suite, split), rs in sorted(cells.items()):
         online = [r for r in rs if r["mode"] == "online"]
-        own = [r for r in rs if r.get("condition") == "own"]
-        other = [r for r in rs if r.get("condition") == "other"]
-        empty = [r for r in rs if r.get("condition") == "empty"]
-        mix = [r for r in rs if r.get("condition") == "mix"]
-        gains = context_gain_table(own, rs)
+        by = {c: [r for r in rs if r.get("condition") == c] for c in ("own", "other", "empty", "mix")}
+        gains = context_gain_table(by["own"], rs)
         row: dict[str, Any] = {"suite": suite, "split": split, "tasks": len({r["task"] for r in rs})}
         if online:
             last = max(r["episode"] for r in online)
             row["online_episodes"] = last
             row["online_first"] = _iqm([r for r in online if r["episode"] == 1], seed)
             row["online_last"] = _iqm([r for r in online if r["episode"] == last], seed)
-        row["offline"] = _iqm(own, seed)
-        for key, control in (("other", other), ("empty", empty)):
-            if control:
-                row[f"offline_{key}"] = _iqm(control, seed)
+        row["offline"] = _iqm(by["own"], seed)
+        for key in ("other", "empty"):
+            if by[key]:
+                row[f"offline_{key}"] = _iqm(by[key], seed)
             per = {t: g[f"gain_{key}"] for t, g in gains.items() if f"gain_{key}" in g}
             if per:
                 row[f"gain_{key}"] = float(np.mean(list(per.values())))
                 row[f"gain_{key}_per_task"] = per
-        if mix:
-            row["offline_mix"], row["mix_lambda"] = _iqm(mix, seed), mixes.get(suite)
+        if by["mix"]:
+            row["offline_mix"], row["mix_lambda"] = _iqm(by["mix"], seed), mixes.get(suite)
         paper = PAPER_TEST.get(suite) if split.startswith("test") else PAPER_TRAIN.get(suite)
         if split == "test (ML1 goals)":
             paper = (PAPER_ML1_ONLINE, None)
         row["paper_online"], row["paper_offline"] = paper if paper else (None, None)
         rows.append(row)
-    return {"rows": rows, "legacy": legacy, "per_task": {t: v for t, v in task_means(
-        [r for r in recs if r.get("condition") == "own"]).items()}}
+    return {"rows": rows, "legacy": legacy, "per_task": task_means([r for r in recs if r.get("condition") == "own"])}
 
 
 def _cell(x: IQMResult | None) -> str:
@@ -160,9 +156,8 @@ def _plots(records: Sequence[Mapping[str, Any]], rows: list[dict[str, Any]], out
     made = []
     for split in ("train", "test"):
         online = [r for r in records if r["mode"] == "online" and r["split"] == split]
-        curves = {}
-        for suite in sorted({r["suite"] for r in online}):
-            curves[suite] = aggregate([r for r in online if r["suite"] == suite], x="episode").curve
+        curves = {suite: aggregate([r for r in online if r["suite"] == suite], x="episode").curve
+                  for suite in sorted({r["suite"] for r in online})}
         if curves:
             name = f"online_{split}.png"
             plot_online(curves, out / name, title=f"{'Training' if split == 'train' else 'Held-out'} tasks, "
@@ -204,8 +199,7 @@ def _curve_plot(curves: Mapping[str, Mapping[str, float]], path: Path) -> None:
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for suite, c in curves.items():
-        x = [int(k.split("-")[0]) for k in c]
-        ax.plot([max(v, 0.5) for v in x], list(c.values()), marker="o", ms=3, label=suite)
+        ax.plot([max(int(k.split("-")[0]), 0.5) for k in c], list(c.values()), marker="o", ms=3, label=suite)
     ax.set_xscale("log", base=2)
     ax.axhline(1.0, color="k", lw=0.6, ls="--")
     ax.set_xlabel("context transitions seen (position; 0 plotted at 0.5)")
@@ -266,8 +260,8 @@ def write_report(res: Mapping[str, Any], out: str | Path, timings: Mapping[str, 
              + {"nearest": " Of a prompt longer than the context, the model sees at every step the transitions "
                            "nearest the observation (`eval.prompt_select: nearest`).",
                 "auto": " Of a prompt longer than the context, the model sees at every step the transitions nearest "
-                        "the observation for the groups trained on retrieved contexts (`data.nearest_domains`), "
-                        "its last transitions elsewhere (`eval.prompt_select: auto`)."}.get(res.get("prompt_select"), "")
+                        "the observation for the groups trained on retrieved contexts (`data.nearest_domains`), its "
+                        "last transitions elsewhere (`eval.prompt_select: auto`)."}.get(res.get("prompt_select"), "")
              + (_mix_sentence(res.get("retrieval_lambda") or 0.0, suite_overrides(b, "retrieval_lambda"),
                               summ["legacy"]) if any("offline_mix" in r for r in rows) else ""),
              "", _table(rows), ""]

@@ -6,7 +6,8 @@ context stops growing), so contexts in a batch can differ in length.
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Sequence
+from functools import partial
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -28,14 +29,12 @@ class _ProcessEnvs:
 
     def __init__(self, pairs: Sequence[tuple[Task, int]], plugins: tuple[str, ...]):
         import gymnasium as gym
-        from functools import partial
-        seeds = [s for _, s in pairs]
         fns = [partial(_make_task_env, t.name, s, plugins) for t, s in pairs]
         self.vec = gym.vector.AsyncVectorEnv(fns, context="spawn", shared_memory=False,
                                              autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
         space = self.vec.single_action_space
         self.idle = ((np.asarray(space.low) + np.asarray(space.high)) / 2).astype(np.float32)
-        self.seeds = seeds
+        self.seeds = [s for _, s in pairs]
 
     def reset(self) -> np.ndarray:
         return np.asarray(self.vec.reset(seed=self.seeds)[0], np.float32)
@@ -76,17 +75,15 @@ class _LocalEnvs:
 
 
 def run_episodes(agent, task: Task, episodes: int, seeds: int, prompt=None, seed0: int = 0,
-                 on_step: Callable[[], None] | None = None, processes: bool | None = None,
-                 plugins: tuple[str, ...] = ()) -> np.ndarray:
+                 processes: bool | None = None, plugins: tuple[str, ...] = ()) -> np.ndarray:
     """Returns raw returns of shape (seeds, episodes). Env i is seeded with seed0 + i. ``processes``: run each
     env in a worker process (None: where the task's suite allows one simulator per process only)."""
-    return run_batch(agent, [task], episodes, seeds, None if prompt is None else [prompt], seed0, on_step,
-                     processes, plugins)[0]
+    return run_batch(agent, [task], episodes, seeds, None if prompt is None else [prompt], seed0, processes,
+                     plugins)[0]
 
 
 def run_batch(agent, tasks: Sequence[Task], episodes: int, seeds: int, prompts: Sequence | None = None,
-              seed0: int = 0, on_step: Callable[[], None] | None = None, processes: bool | None = None,
-              plugins: tuple[str, ...] = ()) -> list[np.ndarray]:
+              seed0: int = 0, processes: bool | None = None, plugins: tuple[str, ...] = ()) -> list[np.ndarray]:
     """``run_episodes`` for several tasks of one group at once: all their envs step together and the agent
     runs one forward per step for all of them. Each task's envs, noise and returns are those it gets alone
     (up to float rounding in the batched forward). Returns one (seeds, episodes) array per task."""
@@ -110,8 +107,6 @@ def run_batch(agent, tasks: Sequence[Task], episodes: int, seeds: int, prompts: 
             obs[active] = new_obs[active]
             agent.observe(np.where(active, rews, 0.0), dones)
             ep += dones
-            if on_step:
-                on_step()
     finally:
         envs.close()
     return [returns[k * seeds:(k + 1) * seeds] for k in range(len(tasks))]

@@ -24,19 +24,8 @@ from scipy import stats
 
 from ..errors import FlowDPTError
 
-__all__ = [
-    "ScoreError",
-    "IQMResult",
-    "TaskSummary",
-    "Aggregate",
-    "normalize",
-    "iqm",
-    "iqm_ci",
-    "run_matrix",
-    "aggregate",
-    "iqm_episode_range",
-    "group_records",
-]
+__all__ = ["ScoreError", "IQMResult", "TaskSummary", "Aggregate", "normalize", "iqm", "iqm_ci", "run_matrix",
+           "aggregate", "iqm_episode_range", "group_records"]
 
 # Fraction cut from each end for the IQM: 25 % low + 25 % high leaves the interquartile half.
 _IQM_CUT = 0.25
@@ -50,9 +39,6 @@ _MAX_BLOCK_ENTRIES = 1 << 22
 
 class ScoreError(FlowDPTError, ValueError):
     """Bad input to scoring: the message names the offending value; still a ValueError for callers."""
-
-
-# --------------------------------------------------------------------------------------------------- results
 
 
 @dataclass(frozen=True)
@@ -85,9 +71,6 @@ def _json_float(v: float) -> float | None:
     """NaN (no data) becomes None: strict JSON has no NaN."""
     v = float(v)
     return None if math.isnan(v) else v
-
-
-# ------------------------------------------------------------------------------------------------ normalize
 
 
 def _check_anchor(name: str, value: Any) -> np.ndarray:
@@ -123,12 +106,7 @@ def normalize(raw: float | np.ndarray | Sequence[float],
     except (TypeError, ValueError) as exc:
         raise ScoreError(f"raw score {raw!r} is not a number") from exc
     out = (x - r) / span
-    if np.ndim(out) == 0:
-        return float(out)
-    return out
-
-
-# ------------------------------------------------------------------------------------------------------ iqm
+    return float(out) if np.ndim(out) == 0 else out
 
 
 def iqm(x: float | np.ndarray | Sequence[float]) -> float:
@@ -211,9 +189,6 @@ def iqm_ci(scores: np.ndarray | Sequence[Sequence[float]], *, n_boot: int = 2000
     return IQMResult(iqm=point, low=float(low), high=float(high), n_runs=n_runs, n_tasks=n_tasks)
 
 
-# ------------------------------------------------------------------------------------------------ records
-
-
 def _record_value(rec: Mapping[str, Any], name: str, index: int) -> Any:
     try:
         return rec[name]
@@ -249,9 +224,7 @@ def _tabulate(records: Iterable[Mapping[str, Any]], key: str, x: str, run: str) 
     runs: dict[Any, None] = {}
     tasks: dict[str, None] = {}
     meta: dict[str, dict[str, Any]] = {}
-    n = 0
     for i, rec in enumerate(records):
-        n += 1
         task = _record_value(rec, "task", i)
         r = _record_value(rec, run, i)
         xv = _record_value(rec, x, i)
@@ -269,7 +242,7 @@ def _tabulate(records: Iterable[Mapping[str, Any]], key: str, x: str, run: str) 
             if seen.get(k, val) != val:
                 raise ScoreError(f"record {i}: task {task!r} has {k}={val!r} here but {seen[k]!r} elsewhere")
             seen.setdefault(k, val)
-    if n == 0:
+    if not cells:
         raise ScoreError("no records to aggregate")
     try:
         run_list = sorted(runs)
@@ -349,7 +322,6 @@ def aggregate(records: Iterable[Mapping[str, Any]], key: str = "normalized", *, 
     Every x value uses the same ``seed``, so adding an episode does not change the other episodes' CIs.
     Filter or group records first (:func:`group_records`) to aggregate a split or a family alone.
     """
-    records = list(records)
     table = _tabulate(records, key, x, run)
     try:
         xs = sorted(table.cells)
@@ -406,8 +378,7 @@ def iqm_episode_range(records: Iterable[Mapping[str, Any]], first: int, last: in
         raise ScoreError(f"task {table.tasks[j]!r} {run}={table.runs[i]!r} has {int(seen[i, j])} of the "
                          f"{len(wanted)} {x}s in {first}..{last} ({sorted(wanted)}); its mean would not be "
                          f"comparable")
-    with np.errstate(invalid="ignore", divide="ignore"):
-        means = np.where(seen > 0, sums / np.maximum(seen, 1), np.nan)
+    means = np.where(seen > 0, sums / np.maximum(seen, 1), np.nan)
     return iqm_ci(means, n_boot=n_boot, ci=ci, seed=seed)
 
 

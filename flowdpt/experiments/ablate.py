@@ -30,6 +30,13 @@ import numpy as np
 
 from ..data.format import write_json_atomic
 from ..errors import FlowDPTError
+from ..evaluation.conditions import condition_jobs
+from ..evaluation.scores import aggregate, iqm_ci, iqm_episode_range, run_matrix, task_means
+from ..inference import Agent
+from ..tasks import get_task, select_tasks
+from ..tasks.detour import segment_hits_disk
+from ..training import TrainConfig, train
+from ..training.checkpoint import read_checkpoint_info, resolve_checkpoint
 from .stages import Runner, Stage, collect_families, evaluate, final_checkpoint, flat, stage_seconds
 
 # The model when no --config is given: the tiny preset's optimiser, a 3-layer d=96 model.
@@ -54,7 +61,6 @@ class _Ablation:
 
     def __init__(self, out: Path, name: str, family: str, seed: int, progress: bool,
                  derive: Callable[[dict], None] | None = None):
-        from ..tasks import select_tasks
         self.out, self.path, self.seed, self.progress, self.derive = out, out / name, seed, progress, derive
         self.res: dict[str, Any] = json.loads(self.path.read_text()) if self.path.exists() else {}
         self.held = [t.name for t in select_tasks(f"{family}/*", split="test")]
@@ -79,7 +85,6 @@ class _Ablation:
 
     def train(self, arm: str, cfg, data: dict[str, Any], entry: dict, what: str) -> Stage:
         """One arm's training, into ``cfg.out_dir``; its final checkpoint goes into ``entry``."""
-        from ..training import train
         ck = final_checkpoint(cfg)
 
         def run() -> None:
@@ -113,7 +118,6 @@ class _Ablation:
 def _arm_config(out: Path, arm: str, defaults: dict[str, Any], *, config: str | None, steps: int, seed: int):
     """An arm's training config into ``out / arm``: ``config`` (a YAML path or a shipped name), or the demo's with
     the ablation's model and batch size. The caller sets the field that tells the arms apart."""
-    from ..training import TrainConfig
     cfg = TrainConfig.from_yaml(config or "demo")
     if config is None:
         for k, v in defaults["model"].items():
@@ -149,7 +153,6 @@ def head_config(head: str, out: Path, *, config: str | None, steps: int, seed: i
 
 
 def _head_summary(records: list[dict], seed: int) -> dict[str, Any]:
-    from ..evaluation.scores import iqm_ci, run_matrix, task_means
     out = {}
     for cond in ("own", "empty"):
         rs = [r for r in records if r.get("condition") == cond]
@@ -161,7 +164,6 @@ def decision_state_stats(actions: np.ndarray, params: dict[str, Any], start: Seq
                          step_size: float) -> dict[str, float]:
     """Of actions sampled at the start state: the share whose step hits the obstacle, and the shares going
     round its left and its right (the lateral sign relative to the start-obstacle direction)."""
-    from ..tasks.detour import segment_hits_disk
     a = np.clip(np.asarray(actions, np.float64).reshape(-1, 2), -1.0, 1.0)
     a = a / np.maximum(1.0, np.linalg.norm(a, axis=1, keepdims=True))
     p, c = np.asarray(start, np.float64), np.asarray(params["obstacle"], np.float64)
@@ -175,8 +177,6 @@ def decision_state_stats(actions: np.ndarray, params: dict[str, Any], start: Seq
 def _belief(checkpoint: str, tasks: Sequence[str], context_len: int, samples: int, seed: int) -> dict[str, Any]:
     """Samples at each task's start state (``analyses.belief``'s first query is the reset observation)."""
     from ..evaluation.analyses import belief
-    from ..inference import Agent
-    from ..tasks import get_task
     res = belief(Agent.load(checkpoint, device="cpu", seed=seed), tasks, sizes=(0, context_len), samples=samples,
                  queries=1, seed=seed)
     for name, t in res["tasks"].items():
@@ -204,7 +204,6 @@ def run_head_ablation(family: str, out: str | Path, *, steps: int | None = None,
     """Run the stages (all by default) and return ``ablation.json``'s content; see the module docstring.
     ``budget`` overrides entries of ``HEAD_DEFAULTS`` other than the model (collection episodes, evaluation
     episodes and seeds, belief samples): the tests' micro runs."""
-    from ..evaluation.conditions import condition_jobs
     out = Path(out)
     if stages is not None and list(stages) == ["report"]:  # from the JSON alone, whatever the other flags say
         write_head_report(out)
@@ -280,10 +279,8 @@ def write_head_report(out: str | Path) -> Path:
             for k in ("0", L):
                 rows = [t["queries"][0]["by_size"][k] for t in heads[h]["belief"]["tasks"].values()]
                 if rows and "hit_share" in rows[0]:
-                    m = {key: float(np.mean([r[key] for r in rows]))
-                         for key in ("hit_share", "left_share", "right_share", "entropy")}
-                    lines.append(f"| {h} | {k} | {m['hit_share']:.2f} | {m['left_share']:.2f} | "
-                                 f"{m['right_share']:.2f} | {m['entropy']:.2f} |")
+                    m = [np.mean([r[x] for r in rows]) for x in ("hit_share", "left_share", "right_share", "entropy")]
+                    lines.append(f"| {h} | {k} | " + " | ".join(f"{v:.2f}" for v in m) + " |")
         lines += ["", "![belief at the decision state](ablation_belief.png)", ""]
     lines += _wall_time(out)
     md = out / "ablation.md"
@@ -293,7 +290,6 @@ def write_head_report(out: str | Path) -> Path:
               f"{a['difference']:+.3f} (margin {a['margin']:+.2f}: {'passed' if a['passed'] else 'not met'})")
     print(f"report: {md}")
     return md
-
 
 
 def _belief_plot(res: dict[str, Any], path: Path) -> None:
@@ -323,11 +319,7 @@ def _belief_plot(res: dict[str, Any], path: Path) -> None:
                 o = (np.asarray(params["obstacle"]) - np.asarray(q["observation"])) / params["step_size"]
                 ax.add_patch(Circle(tuple(o), params["obstacle_radius"] / params["step_size"], fill=False,
                                     color="r", lw=1.0))
-            ax.set_xlim(-1.5, 1.5)
-            ax.set_ylim(-1.5, 1.5)
-            ax.set_aspect("equal")
-            ax.set_xticks([])
-            ax.set_yticks([])
+            ax.set(xlim=(-1.5, 1.5), ylim=(-1.5, 1.5), aspect="equal", xticks=[], yticks=[])
             s = q["by_size"][k]
             hit = f", hit {s['hit_share']:.0%}" if "hit_share" in s else ""
             ax.set_title(f"{h} head, k = {k}{hit}", fontsize=8)
@@ -345,7 +337,6 @@ def ad_arm_config(arm: str, out: Path, *, family: str, data: Path, config: str |
         cfg = _arm_config(out, arm, AD_DEFAULTS, config=config, steps=steps or AD_DEFAULTS["steps"], seed=seed)
         cfg.data.tasks, cfg.data.root = f"{family}/*", str(data)
     else:
-        from ..training import TrainConfig
         cfg = TrainConfig.from_dict({k: v for k, v in base.items() if k not in ("model_type", "checksums")})
         cfg.model.groups = {}
         cfg.data.distinct_queries, cfg.data.independent_query = False, 0.0  # DPT query options
@@ -357,7 +348,6 @@ def ad_arm_config(arm: str, out: Path, *, family: str, data: Path, config: str |
 
 def _ad_summary(records: list[dict], seed: int) -> dict[str, Any]:
     """Online: the IQM curve per episode, the first and the last LATE episodes; offline: the prompted IQM."""
-    from ..evaluation.scores import aggregate, iqm_ci, iqm_episode_range, run_matrix, task_means
     online = [r for r in records if r["condition"] == "online"]
     offline = [r for r in records if r["condition"] == "own"]
     last = max(r["episode"] for r in online)
@@ -377,8 +367,6 @@ def run_ad_ablation(out: str | Path, *, family: str = "point-goal", dpt: str | N
     """Run the stages (all by default) and return ``ad.json``'s content; see the module docstring. ``budget``
     overrides entries of ``AD_DEFAULTS`` other than the model (collection and evaluation sizes): the tests'
     micro runs."""
-    from ..evaluation.conditions import condition_jobs
-    from ..training.checkpoint import read_checkpoint_info, resolve_checkpoint
     out = Path(out)
     if stages is not None and list(stages) == ["report"]:  # from the JSON alone, whatever the other flags say
         write_ad_report(out)

@@ -57,8 +57,7 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | No
 
     def evaluate_stage() -> None:
         tasks = [x.name for f in FAMILIES for x in select_tasks(f"{f}/*", split="test")]
-        # Online gets 4x the seeds: its episodes 8-10 check sat inside its own CI at 5 seeds (0.79 [0.75, 0.84] on
-        # one machine, 0.83 on another, same commit); 20 seeds cost about 100 s more.
+        # online gets 4x the seeds: at 5 its episodes 8-10 check sat inside its CI (0.79 [0.75, 0.84]); 20 cost 100 s
         seeds, online_seeds, online_episodes = (2, 2, 4) if quick else (5, 20, 10)
         # another task's prompt: another held-out task of the family (the opposite goal, another system)
         jobs = condition_jobs(tasks, ("online", "own", "other"), prompt_size=cfg.model.context_len, episodes=3,
@@ -100,12 +99,11 @@ def report(out: Path) -> None:
     pg_online = [r for r in online if r["family"] == "point-goal"]
     late = iqm_episode_range(pg_online, max(1, episodes - 2), episodes)
     first = iqm_episode_range(pg_online, 1, 1)
-    table, checks, family_notes = [], {}, []
+    table, checks, family_notes, curves = [], {}, [], {}
     for fam in FAMILIES:
         on = [r for r in online if r["family"] == fam]
-        curve = aggregate(on).curve
-        off = _per_run(offline, fam)
-        wr = _per_run(wrong, fam)
+        curve = curves[fam] = aggregate(on).curve
+        off, wr = _per_run(offline, fam), _per_run(wrong, fam)
         own_t, free_t = _task_means(offline, fam), _task_means(empty, fam)
         fails = [t for t in free_t if free_t[t] <= 0.0]  # the query alone does no better than random
         gain = float(np.mean([own_t[t] - free_t[t] for t in fails])) if fails else float("nan")
@@ -118,8 +116,7 @@ def report(out: Path) -> None:
         checks[f"{fam}: wrong-task prompt drops the score by >= {THRESHOLDS['wrong_prompt_drop']}"] = \
             off.iqm - wr.iqm >= THRESHOLDS["wrong_prompt_drop"]
         if fam == NEEDS_CONTEXT:
-            # reported, not enforced: a property of the family more than of the model (measured: 3 of 8 at or
-            # below random in one run and 2 of 8 in another, the others just above; query-alone IQM 0.01-0.02)
+            # reported, not enforced: a property of the family more than of the model (measured: 2-3 of 8 tasks)
             family_notes.append(f"{fam}: the query alone scores at or below random on {len(fails)} of "
                                 f"{len(free_t)} held-out tasks (IQM {table[-1]['offline_no_context']:.2f})")
             key = "context_gain_where_context_free_fails"
@@ -131,11 +128,9 @@ def report(out: Path) -> None:
         late.iqm >= first.iqm + THRESHOLDS["online_gain"]
 
     print()
-    cols = list(table[0])
-    print_table(table, cols)
+    print_table(table, list(table[0]))
     print("\nnormalised IQM per online episode (held-out tasks, 95% stratified-bootstrap CI):")
-    for fam in FAMILIES:
-        curve = aggregate([r for r in online if r["family"] == fam]).curve
+    for fam, curve in curves.items():
         print(f"  {fam:10s} " + " ".join(f"{e}:{c.iqm:.2f}" for e, c in curve.items()))
     print(f"\npoint-goal online: episode 1 IQM {first.iqm:.3f} [{first.low:.3f}, {first.high:.3f}], episodes "
           f"{episodes - 2}-{episodes} IQM {late.iqm:.3f} [{late.low:.3f}, {late.high:.3f}]")
@@ -170,8 +165,7 @@ def _plots(out: Path, online, offline, wrong) -> None:
     from ..evaluation.plots import plot_offline, plot_online
     plot_online({f: aggregate(rs).curve for f, rs in group_records(online, "family").items()},
                 out / "online.png", title="Held-out tasks, online from an empty context")
-    curves = {}
-    for label, recs in (("own prompt", offline), ("other task's prompt", wrong)):
-        for f, rs in group_records(recs, "family").items():
-            curves[f"{f}, {label}"] = {rs[0]["prompt_size"]: _per_run(rs, f)}
+    curves = {f"{f}, {label}": {rs[0]["prompt_size"]: _per_run(rs, f)}
+              for label, recs in (("own prompt", offline), ("other task's prompt", wrong))
+              for f, rs in group_records(recs, "family").items()}
     plot_offline(curves, out / "offline.png", title="Held-out tasks, offline with a demonstrator prompt")

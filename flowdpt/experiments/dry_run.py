@@ -1,6 +1,7 @@
 """``--dry-run``: what a recipe will do and how long it should take, without running any of it."""
 from __future__ import annotations
 
+from collections import Counter, defaultdict
 from typing import Any
 
 from .reproduce import eval_jobs, missing_package, suite_tasks
@@ -10,8 +11,7 @@ from .recipe import Recipe
 def model_params(recipe: Recipe, groups: dict[str, list[int]]) -> int:
     import torch
     from ..model import FlowDPT
-    cfg = recipe.train.model
-    cfg = type(cfg).from_dict({**cfg.to_dict(), "groups": groups})
+    cfg = type(recipe.train.model).from_dict({**recipe.train.model.to_dict(), "groups": groups})
     with torch.device("meta"):
         return FlowDPT(cfg).num_params()
 
@@ -20,7 +20,7 @@ def plan(recipe: Recipe) -> dict[str, Any]:
     """Tasks, episodes, transitions (an upper bound: episodes may end early), model size, steps and the
     expected wall time of each stage from the recipe's measured costs."""
     rows, groups, suites = [], {}, []
-    collect_s = eval_s = 0.0
+    collect_s = 0.0
     for s, b in recipe.suites.items():
         why = missing_package(s, b)
         tr, te = suite_tasks(s, b, "train"), suite_tasks(s, b, "test")
@@ -40,13 +40,11 @@ def plan(recipe: Recipe) -> dict[str, Any]:
     jobs = eval_jobs(recipe, suites, prompt)
     from ..tasks import get_task
     suite_of = {t.name: s for s in suites for sp in ("train", "test") for t in suite_tasks(s, recipe.suites[s], sp)}
-    by_suite: dict[str, float] = {}
-    n_jobs: dict[str, int] = {}
+    by_suite: dict[str, float] = defaultdict(float)
     for j in jobs:
-        suite = suite_of[j.task]
-        by_suite[suite] = by_suite.get(suite, 0.0) + \
-            j.episodes * (get_task(j.task).episode_length or 1000) / recipe.suites[suite].eval_steps_per_s
-        n_jobs[suite] = n_jobs.get(suite, 0) + 1
+        s = suite_of[j.task]
+        by_suite[s] += j.episodes * (get_task(j.task).episode_length or 1000) / recipe.suites[s].eval_steps_per_s
+    n_jobs = Counter(suite_of[j.task] for j in jobs)
     for r in rows:
         r["eval_jobs"] = n_jobs.get(r["suite"], 0)
         r["eval_min"] = by_suite.get(r["suite"], 0.0) / 60 / max(recipe.eval.workers, 1)

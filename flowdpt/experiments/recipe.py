@@ -2,8 +2,7 @@
 
 A recipe is a typed dataclass loaded from YAML (``flowdpt/configs/recipes/<name>.yaml`` or a path). Every
 field has a default that works, so a user's recipe only names what it changes, and ``base: <recipe>`` starts
-it from another recipe (shipped name or path), merged key by key. ``plan()`` turns a recipe
-into the numbers ``--dry-run`` prints: tasks, episodes, transitions, model size, steps and expected time.
+it from another recipe (shipped name or path), merged key by key (``dry_run.plan`` says what one would do).
 """
 from __future__ import annotations
 
@@ -13,7 +12,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Iterable
 
-from ..errors import FlowDPTError
+from ..errors import FlowDPTError, UnknownTaskError
 from ..training.config import TrainConfig, parse_yaml
 
 
@@ -136,7 +135,6 @@ class Recipe:
         out = copy.deepcopy(self)
         out.suites = {n: out.suites.get(n) or SuiteBudget() for n in names}
         # the training block's per-domain levers keep the domains that remain with training tasks (the sampler's)
-        from ..errors import UnknownTaskError
         from ..tasks import select_tasks
         kept: set[str] = set()
         for n, b in out.suites.items():

@@ -1,9 +1,6 @@
-"""``flowdpt reproduce``: collect -> train -> evaluate -> report for one recipe, resumable stage by stage.
-
-The stages run under ``experiments.stages.Runner``: a done stage is skipped, and an unfinished one skips what it
-has done (collection complete tasks, training resumes from its last checkpoint, evaluation skips jobs whose
-result file exists); the report is rebuilt from results.json alone. A suite whose package is not installed is
-skipped with one line.
+"""``flowdpt reproduce``: collect -> train -> evaluate -> report for one recipe, resumable stage by stage
+(``experiments.stages.Runner``); the report is rebuilt from results.json alone. A suite whose package is not
+installed is skipped with one line.
 
 A rerun into the same folder with another recipe compares each stage's inputs with those its outputs were
 made with (``stages.json``): changed collection settings are refused (collecting again would discard
@@ -27,10 +24,11 @@ from ..collection import CollectConfig, collect
 from ..data.format import write_json_atomic
 from ..errors import FlowDPTError, UnknownTaskError
 from ..evaluation.conditions import condition_jobs
-from ..evaluation.jobs import EvalJob
+from ..evaluation.jobs import EvalJob, load_records, run_jobs
 from ..locks import exclusive
 from ..shards import parse_shard
 from ..tasks import Task, select_tasks
+from ..training.checkpoint import claim_run_dir, resolve_checkpoint
 from .recipe import Recipe, SuiteBudget
 from .stages import RECORD, Runner, Stage, differences, flat
 
@@ -55,14 +53,13 @@ def missing_package(suite: str, budget: SuiteBudget) -> str | None:
     pkg = SUITE_PACKAGES.get(suite, suite)
     if suite not in SUITE_PACKAGES:
         try:
-            registered = any(t.runnable for t in select_tasks(budget.patterns(suite)))
+            if any(t.runnable for t in select_tasks(budget.patterns(suite))):
+                pkg = None
         except UnknownTaskError:  # no task of that name: the suite's package has not registered it
-            registered = False
-        pkg = None if registered else pkg
+            pass
     if pkg and importlib.util.find_spec(pkg) is None:
         return pkg
-    tasks = suite_tasks(suite, budget, "train") + suite_tasks(suite, budget, "test")
-    if not tasks:
+    if not suite_tasks(suite, budget, "train") + suite_tasks(suite, budget, "test"):
         return f"(no task matches {budget.patterns(suite)!r})"
     return None
 
@@ -203,8 +200,7 @@ class Reproduction:
                       flush=True)
 
     def runner(self, workers: int | None = None, shard: str | None = None) -> Runner:
-        """The four stages under their change rules: changed collection settings are refused (before anything
-        runs), a changed training starts afresh and a changed evaluation drops results.json."""
+        """The four stages under their change rules (the module docstring); a refusal comes before anything runs."""
         inputs, results = stage_inputs(self.recipe, self.suites), self.out / "results.json"
         final = self.run_dir / "checkpoints" / f"step-{self.recipe.train.steps:07d}"
         say = f"recipe {self.recipe.name!r} -> {self.out}"
@@ -219,7 +215,6 @@ class Reproduction:
 
     def drop_run(self) -> None:
         """A resumed old run would mix two recipes' steps: replace it, as train's --fresh does."""
-        from ..training.checkpoint import claim_run_dir
         with exclusive(self.run_dir, "flowdpt reproduce train"):
             claim_run_dir(self.run_dir, resume=False, fresh=True)
 
@@ -234,8 +229,6 @@ class Reproduction:
         return eval_jobs(self.recipe, self.suites, self.prompt_size)
 
     def evaluate(self, workers: int | None = None, shard: str | None = None) -> dict[str, Any] | None:
-        from ..evaluation.jobs import load_records, run_jobs
-        from ..training.checkpoint import resolve_checkpoint
         ck = resolve_checkpoint(self.run_dir)
         jobs = self.jobs()
         e = self.recipe.eval
@@ -254,11 +247,8 @@ class Reproduction:
         return None
 
     def write_results(self, records: list[dict]) -> dict[str, Any]:
-        suite_of = {}
-        for s in self.suites:
-            b = self.recipe.suites[s]
-            for t in suite_tasks(s, b, "train") + suite_tasks(s, b, "test"):
-                suite_of[t.name] = s
+        suite_of = {t.name: s for s in self.suites for sp in ("train", "test")
+                    for t in suite_tasks(s, self.recipe.suites[s], sp)}
         for r in records:
             r["suite"] = suite_of.get(r["task"], r["family"])
         res = {"recipe": self.recipe.name, "suites": self.suites, "prompt_size": self.prompt_size,
@@ -285,10 +275,7 @@ class Reproduction:
             return {}
         rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
         rows = [r["context_curve"] for r in rows if r.get("context_curve")][-last_rows:]
-        suite_of_group = {}
-        for s in self.suites:
-            for t in suite_tasks(s, self.recipe.suites[s], "train"):
-                suite_of_group[t.group] = s
+        suite_of_group = {t.group: s for s in self.suites for t in suite_tasks(s, self.recipe.suites[s], "train")}
         acc: dict[str, dict[str, list[float]]] = {}
         for row in rows:
             for g, curve in row.items():

@@ -80,9 +80,8 @@ def plan_reruns(out: Path, recorded: dict[str, Any] | None, current: dict[str, d
     stale = {s: differences(recorded[s], current[s]) for s in order
              if s in recorded and s in current and recorded[s] != current[s]}
     for s in requested:
-        before = [u for u in order[:order.index(s)] if u in stale and u not in requested]
-        if before:
-            u = before[0]
+        u = next((u for u in order[:order.index(s)] if u in stale and u not in requested), None)
+        if u is not None:
             raise FlowDPTError(f"{out}: the {noun}'s {u} inputs changed since that stage ran "
                                f"({'; '.join(stale[u][:4])}); run the {u.split()[0]} stage before {s.split()[0]} "
                                "(or every stage)")

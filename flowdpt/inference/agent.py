@@ -148,7 +148,6 @@ class Agent:
             "obs_mean": np.asarray(obs_mean, np.float64).tolist(), "obs_std": np.asarray(obs_std, np.float64).tolist(),
             "split": "new", "random_score": random_score, "demonstrator_score": demonstrator_score}
 
-    # ------------------------------------------------------------------------------------------ reset
     def reset(self, task_name: str | Sequence[str], prompt: Mapping[str, np.ndarray] | tuple | Sequence | None = None,
               num_envs: int = 1, seeds: Sequence[int] | None = None) -> None:
         """Start ``num_envs`` fresh contexts for ``task_name``. ``prompt``: None (online), a mapping with
@@ -265,7 +264,6 @@ class Agent:
     def _norm(self, obs: np.ndarray) -> np.ndarray:
         return ((obs - self.obs_mean) / self.obs_std).astype(np.float32)
 
-    # -------------------------------------------------------------------------------------------- act
     def act(self, observations: np.ndarray, active: np.ndarray | None = None,
             noise: np.ndarray | None = None) -> np.ndarray:
         """Actions for the current observations, shape (num_envs, act_dim), or (act_dim,) for one 1-D
@@ -354,9 +352,8 @@ class Agent:
             for i in np.flatnonzero(mask):
                 n = int(self.ctx_len[i])
                 if n == L:  # FIFO: drop the oldest transition
-                    self.ctx_obs[i, :-1] = self.ctx_obs[i, 1:]
-                    self.ctx_act[i, :-1] = self.ctx_act[i, 1:]
-                    self.ctx_rew[i, :-1] = self.ctx_rew[i, 1:]
+                    for buf in (self.ctx_obs, self.ctx_act, self.ctx_rew):
+                        buf[i, :-1] = buf[i, 1:]
                     n -= 1
                 self.ctx_obs[i, n], self.ctx_act[i, n], self.ctx_rew[i, n] = qn[i], a[i], rs[i]
                 self.ctx_len[i] = n + 1

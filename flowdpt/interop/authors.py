@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from ..atomic import atomic_path, atomic_write, refuse_symlink
-from ..errors import FlowDPTError, UnknownTaskError, describe
+from ..errors import FlowDPTError, describe
 from ..model import ModelConfig
 from ..model.flowdpt import FlowDPT, module_key
 
@@ -38,6 +38,7 @@ _GROUPED = re.compile(r"^(encoder\.obs_encoders|encoder\.acs_encoders|encoder\.r
 _CONFIG_FIELDS = {"transformer_depth": "n_layers", "transformer_heads": "n_heads", "hidden_dim": "d_model",
                   "intermediate_size": "d_ff", "observation_emb_dim": "obs_emb", "action_emb_dim": "act_emb",
                   "reward_emb_dim": "rew_emb", "normalize_qk": "qk_norm", "bias": "bias"}
+_THEIRS = {o: t for t, o in _CONFIG_FIELDS.items()}
 # settings our model has no option for: (field, the only value it supports)
 _FIXED = (("add_bos", True), ("norm_obs", True), ("norm_acs", False), ("parallel_residual", False),
           ("shared_attention_norm", False), ("norm_class", "LayerNorm"), ("mlp_class", "GptNeoxMLP"),
@@ -110,10 +111,7 @@ def _flat_config(cfg: Any, where: Path) -> dict[str, Any]:
     looked up at the top level first, then one level down."""
     if not isinstance(cfg, dict):
         raise FlowDPTError(f"{where}: expected a JSON object")
-    flat = {}
-    for v in cfg.values():
-        if isinstance(v, dict):
-            flat.update(v)
+    flat = {k: x for v in cfg.values() if isinstance(v, dict) for k, x in v.items()}
     flat.update({k: v for k, v in cfg.items() if not isinstance(v, dict)})
     return flat
 
@@ -127,8 +125,7 @@ def _model_config(flat: dict[str, Any], where: Path) -> dict[str, Any]:
         out[ours] = flat[theirs]
     for k in ("n_layers", "n_heads", "d_model", "d_ff", "obs_emb", "act_emb", "rew_emb"):
         if not isinstance(out[k], int) or isinstance(out[k], bool) or out[k] < 1:
-            raise FlowDPTError(f"{where}: {next(t for t, o in _CONFIG_FIELDS.items() if o == k)} must be a "
-                               f"positive integer, got {out[k]!r}")
+            raise FlowDPTError(f"{where}: {_THEIRS[k]} must be a positive integer, got {out[k]!r}")
     for k, want in _FIXED:
         if k in flat and flat[k] != want:
             raise FlowDPTError(f"{where}: {k} = {flat[k]!r}; flowdpt's model implements only {k} = {want!r} "
@@ -144,8 +141,7 @@ def _check_config_against_weights(mc: dict[str, Any], sd: dict[str, torch.Tensor
     """A config.json that describes another model than model.pth holds: one error naming the field and the
     tensor that contradicts it (before any key-by-key comparison, which would only list symptoms)."""
     def bad(field_: str, key: str, shape: Any) -> FlowDPTError:
-        theirs = next(t for t, o in _CONFIG_FIELDS.items() if o == field_)
-        return FlowDPTError(f"{where}: {theirs} = {mc[field_]} does not match the weights: {pth.name} has "
+        return FlowDPTError(f"{where}: {_THEIRS[field_]} = {mc[field_]} does not match the weights: {pth.name} has "
                             f"{key!r} of shape {tuple(shape)}")
     if "encoder.bos" in sd and sd["encoder.bos"].shape[-1] != mc["d_model"]:
         raise bad("d_model", "encoder.bos", sd["encoder.bos"].shape)
@@ -202,23 +198,17 @@ def _catalog_names(meta: dict, dims: dict[str, tuple[str, int, int]], notes: lis
     """Their task names onto catalog names (their bare and v2 Meta-World names are catalog aliases), and
     their groups onto the catalog's where every task of the group maps onto one catalog group, of the same
     widths, that no other of their groups claims; everything else keeps the authors' name."""
-    from ..tasks import get_task
+    from ..data.catalog import catalog_task
     cat, claims = {}, {}
     for t, (g, o, a) in dims.items():
-        try:
-            c = get_task(t)
-        except UnknownTaskError:
-            c = None
+        c = catalog_task(t)
         if c is not None and (c.obs_dim, c.action_dim) != (o, a) and c.obs_dim is not None:
             notes.append(f"task {t!r}: the catalog's {c.name} is ({c.obs_dim}, {c.action_dim})-dimensional, the "
                          f"checkpoint's ({o}, {a}); kept under the authors' name")
             c = None
         cat[t] = c
         claims.setdefault(g, set()).add(c.group if c is not None else None)
-    groups = {}
-    for g, cs in claims.items():
-        target = next(iter(cs)) if len(cs) == 1 and None not in cs else g
-        groups[g] = target
+    groups = {g: next(iter(cs)) if len(cs) == 1 and None not in cs else g for g, cs in claims.items()}
     # injective after module_key: a clash keeps the authors' names for the groups involved
     keys: dict[str, list[str]] = {}
     for g, ours in groups.items():
@@ -235,13 +225,12 @@ def _catalog_names(meta: dict, dims: dict[str, tuple[str, int, int]], notes: lis
         if seen.setdefault(module_key(ours), g) != g:
             raise FlowDPTError(f"groups {seen[module_key(ours)]!r} and {g!r} map onto the same module name "
                                f"{module_key(ours)!r} ('.' becomes '_'); rename one in {AUTHORS_META}")
-    tasks, used = {}, set()
+    tasks: dict[str, str] = {}
     for t, (g, _, _) in dims.items():
         c = cat[t]
-        name = c.name if c is not None and groups[g] == c.group and c.name not in used else t
-        if name in used:
+        name = c.name if c is not None and groups[g] == c.group and c.name not in tasks.values() else t
+        if name in tasks.values():
             raise FlowDPTError(f"tasks map onto the same name {name!r}; rename one in {AUTHORS_META}")
-        used.add(name)
         tasks[t] = name
     return tasks, groups, cat
 
@@ -297,7 +286,8 @@ def _from_authors(src: Path, out: Path) -> ConversionReport:
     except ValueError as e:
         raise FlowDPTError(f"{cpath}: {e}") from None
     with torch.device("meta"):  # shapes only: the tensors come from model.pth
-        want = FlowDPT(cfg).state_dict()
+        model = FlowDPT(cfg)
+    want = model.state_dict()
 
     # their key -> ours
     present = {m.group(2) for k in sd if (m := _GROUPED.match(k))}
@@ -327,18 +317,13 @@ def _from_authors(src: Path, out: Path) -> ConversionReport:
         if v.dtype != torch.float32:
             notes.append(f"{k}: {v.dtype} converted to float32")
         mapped[ours] = v.to(torch.float32)
-    back = {}
-    for k in want:
-        if k not in mapped:
-            m = _GROUPED.match(k)
-            if m:
-                g = next(g for g in gdims if module_key(group_map[g]) == m.group(2))
-                back[k] = f"{m.group(1)}.{_segment_of(g, present)}.{m.group(3)}"
-            else:
-                back[k] = k
+    segments = {group_map[g]: _segment_of(g, present) for g in gdims}
+    key2seg = {module_key(ours): seg for ours, seg in segments.items()}  # one-to-one: _catalog_names checks it
+    back = sorted(f"{m.group(1)}.{key2seg[m.group(2)]}.{m.group(3)}" if (m := _GROUPED.match(k)) else k
+                  for k in want if k not in mapped)
     if back:
-        first = sorted(back.values())[0]
-        raise FlowDPTError(f"{pth}: missing key {first!r}" + (f" (and {len(back) - 1} more)" if len(back) > 1 else ""))
+        more = f" (and {len(back) - 1} more)" if len(back) > 1 else ""
+        raise FlowDPTError(f"{pth}: missing key {back[0]!r}{more}")
     notes += [f"{k}: not in {AUTHORS_MODEL} (nothing to keep)" for k in UNUSED_KEYS if k not in sd]
 
     # metadata: their fields, our names, their statistics and scale; scores from theirs or the catalog's copy
@@ -379,13 +364,11 @@ def _from_authors(src: Path, out: Path) -> ConversionReport:
             notes.append(f"task {t!r}: no reward_scale in {AUTHORS_META} or the catalog; using 1")
         metadata[task_map[t]] = mm
 
-    with torch.device("meta"):
-        model = FlowDPT(cfg)
     model.load_state_dict(mapped, assign=True)  # the loaded tensors themselves: no second copy
     config = {"model": cfg.to_dict(), "converted_from": {
         "format": "authors", "source": str(src), "config": raw_cfg,
         "groups": {group_map[g]: g for g in gdims}, "tasks": {task_map[t]: t for t in meta},
-        "segments": {group_map[g]: _segment_of(g, present) for g in gdims}}}
+        "segments": segments}}
     # the extra tensors go into the same folder before its rename: a kill never leaves a checkpoint without them
     save_checkpoint(out, model, config, metadata, extra={UNUSED_FILE: unused} if unused else None, latest=False)
     return ConversionReport(out=out, tasks=task_map, groups=group_map, unused=sorted(unused), notes=notes)
@@ -400,9 +383,7 @@ def _authors_config(cfg: ModelConfig, base: dict[str, Any] | None) -> dict[str, 
     if base is not None:
         out = json.loads(json.dumps(base))
         for sec in [out] + [v for v in out.values() if isinstance(v, dict)]:
-            for k in list(sec):
-                if k in sizes:
-                    sec[k] = sizes[k]
+            sec.update({k: sizes[k] for k in sec if k in sizes})
         return out
     return {**sizes, "attn_dropout": 0.0, "residual_dropout": 0.0, "parallel_residual": False,
             "shared_attention_norm": False, "norm_class": "LayerNorm", "mlp_class": "GptNeoxMLP",
@@ -425,28 +406,22 @@ def to_authors(ckpt: str | Path, out: str | Path) -> ConversionReport:
     if len(set(seg.values())) != len(seg):
         raise FlowDPTError(f"{ck}: two groups would share one name in the authors' layout: {seg}")
     by_key = {module_key(g): g for g in cfg.groups}
-    sd = {}
-    for k, v in model.state_dict().items():
-        m = _GROUPED.match(k)
-        sd[f"{m.group(1)}.{seg[by_key[m.group(2)]]}.{m.group(3)}" if m else k] = v.detach().clone().contiguous()
+    sd = {f"{m.group(1)}.{seg[by_key[m.group(2)]]}.{m.group(3)}" if (m := _GROUPED.match(k)) else k:
+          v.detach().clone().contiguous() for k, v in model.state_dict().items()}
     report = ConversionReport(out=Path(out))
     extra = ck / UNUSED_FILE
     kept = load_file(extra) if extra.is_file() else {}
     for k, shape in zip(UNUSED_KEYS, ((1, cfg.act_emb), (1, cfg.rew_emb))):
-        if k in kept:
-            sd[k] = kept[k]
-        else:
-            sd[k] = torch.zeros(shape)
+        sd[k] = kept[k] if k in kept else torch.zeros(shape)
+        if k not in kept:
             report.notes.append(f"{k}: not in the checkpoint, written as zeros (the authors' DPT never reads it)")
     tnames = conv.get("tasks") or {}
     meta = {}
     for t, m in metadata.items():
         name = m.get("authors_task_name") or tnames.get(t) or t
         keep = m.get("authors_fields")
-        mm = {k: v for k, v in m.items() if keep is None or k in keep}
-        if keep is None:
-            for k in ("authors_fields", "authors_task_name", "authors_group_name"):
-                mm.pop(k, None)
+        mm = {k: v for k, v in m.items() if (k in keep if keep is not None else
+                                             k not in ("authors_fields", "authors_task_name", "authors_group_name"))}
         mm["group_name"] = theirs[m["group_name"]]
         for k in ("observation_shape", "action_dim", "obs_mean", "obs_std", "reward_scale"):
             mm[k] = m[k]

@@ -15,12 +15,13 @@ from typing import Any
 import numpy as np
 
 from ..errors import FlowDPTError
+from .base import Demonstrator
 
 _ACTIVATIONS = {"relu": lambda h: np.maximum(h, 0.0), "tanh": np.tanh}
 
 
-class NumpyActor:
-    """observation -> action of an exported actor network (stateless; ``reset`` is a no-op)."""
+class NumpyActor(Demonstrator):
+    """observation -> action of an exported actor network (stateless)."""
 
     def __init__(self, arrays: dict[str, np.ndarray]):
         self.info = {k: (v.item() if np.ndim(v) == 0 else v) for k, v in arrays.items()}
@@ -49,9 +50,6 @@ class NumpyActor:
             raise FlowDPTError(f"no demonstrator weights at {path}") from e
         except ValueError as e:  # an object array: numpy refuses to unpickle it, and so do we
             raise FlowDPTError(f"{path}: demonstrator weights must be plain numeric arrays ({e})") from None
-
-    def reset(self) -> None:
-        pass
 
     def __call__(self, observation: np.ndarray) -> np.ndarray:
         h = np.asarray(observation, np.float64).reshape(-1)

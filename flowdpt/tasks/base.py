@@ -16,7 +16,8 @@ class Demonstrator(Protocol):
 
     A demonstrator is built per environment (``make_demonstrator(task, env)``) so that it may read privileged
     state from the environment (a hidden goal, the true state): DPT's demonstrator is allowed to see the task.
-    ``reset()`` is called after every ``env.reset``.
+    ``reset()`` is called after every ``env.reset``; a class that subclasses this protocol explicitly inherits
+    a no-op one.
     """
 
     def __call__(self, observation: np.ndarray) -> np.ndarray: ...

@@ -103,8 +103,6 @@ class DetourSeeker:
 class DetourEnv(gym.Env):
     """Point mass in [-1, 1]^2 from ``START``; goal and obstacle hidden; touching the obstacle terminates."""
 
-    metadata = {"render_modes": []}
-
     def __init__(self, goal, obstacle, *, obstacle_radius: float = OBSTACLE_RADIUS, step_size: float = STEP_SIZE,
                  episode_length: int = EPISODE_LENGTH, seed: int | None = None):
         self.goal = np.asarray(goal, np.float64)

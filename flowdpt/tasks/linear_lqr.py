@@ -14,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 import scipy.linalg
 
-from .base import Task
+from .base import Demonstrator, Task
 from .registry import register_family
 
 STATE_DIM, ACTION_DIM = 2, 1
@@ -38,8 +38,6 @@ def system(index: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 class LinearLQREnv(gym.Env):
-    metadata = {"render_modes": []}
-
     def __init__(self, A, B, *, episode_length: int = EPISODE_LENGTH, r_cost: float = R_COST,
                  seed: int | None = None):
         self.A, self.B = np.asarray(A, np.float64), np.asarray(B, np.float64)
@@ -71,16 +69,13 @@ def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.n
     return np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
 
 
-class LQRController:
+class LQRController(Demonstrator):
     """State-feedback u = clip(-K x) on the true state, with K from the task's hidden A, B."""
 
     def __init__(self, A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, low: float = -1.0,
                  high: float = 1.0, state_fn: Callable[[np.ndarray], np.ndarray] | None = None):
         self.K = lqr_gain(A, B, Q, R)
         self.low, self.high, self.state_fn = low, high, state_fn
-
-    def reset(self) -> None:
-        pass
 
     def __call__(self, observation: np.ndarray) -> np.ndarray:
         x = self.state_fn(observation) if self.state_fn else observation

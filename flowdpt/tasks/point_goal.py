@@ -15,7 +15,7 @@ from typing import Callable
 import gymnasium as gym
 import numpy as np
 
-from .base import Task, ring_split
+from .base import Demonstrator, Task, ring_split
 from .registry import register_family
 
 RING_RADIUS = 0.6
@@ -28,8 +28,6 @@ N_TRAIN, N_TEST = 40, 8
 
 class PointGoalEnv(gym.Env):
     """Point mass in [-1, 1]^2; action = displacement / step_size in [-1, 1]^2; goal hidden from the agent."""
-
-    metadata = {"render_modes": []}
 
     def __init__(self, goal, *, step_size: float = STEP_SIZE, reward_radius: float = REWARD_RADIUS,
                  episode_length: int = EPISODE_LENGTH, start_box: float = START_BOX, seed: int | None = None):
@@ -57,7 +55,7 @@ class PointGoalEnv(gym.Env):
         return self.pos.astype(np.float32), reward, False, self.t >= self.episode_length, {"distance": dist}
 
 
-class GoalSeeker:
+class GoalSeeker(Demonstrator):
     """Heads straight for a goal it is told about, at full speed, and stops on it.
 
     ``goal_fn`` reads the (privileged) goal from the environment each call, so one seeker serves every reset.
@@ -65,9 +63,6 @@ class GoalSeeker:
 
     def __init__(self, goal_fn: Callable[[], np.ndarray], step_size: float):
         self.goal_fn, self.step_size = goal_fn, float(step_size)
-
-    def reset(self) -> None:
-        pass
 
     def __call__(self, observation: np.ndarray) -> np.ndarray:
         delta = (np.asarray(self.goal_fn(), np.float64) - observation[:2]) / self.step_size

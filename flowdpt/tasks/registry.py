@@ -50,12 +50,10 @@ def register_family(name: str, tasks: Iterable[Task | Mapping[str, Any]], make_e
 
 
 def reference_task(name: str) -> Task | None:
-    """The task registered under the full name ``name`` right now, or ``None``; never raises.
+    """The task registered under the full name ``name`` right now, or ``None`` (no aliases, never raises).
 
     Until a suite adapter replaces it this is the authors'-table row, so an adapter building its own rows
     calls this to carry the authors' values (``reward_scale``, ``episode_sparsity``, ``.reference``) over.
-    Unlike :func:`get_task` it resolves no aliases and suggests nothing: an adapter must tell "no such row
-    yet" from "a row of that name exists" without a try/except around a lookup error.
     """
     _ensure_loaded()
     return _TASKS.get(name)
@@ -63,12 +61,9 @@ def reference_task(name: str) -> Task | None:
 
 def unregister(names: Iterable[str]) -> list[Task]:
     """Remove the tasks with these full names (their family entries and the aliases that lead to them) and
-    return them, in the order given.
-
-    ``register_family(replace=True)`` replaces rows of the *same* name only; an adapter whose tasks take
-    over rows under a *new* name (MetaWorld's ``<c>-v3`` tasks keep the authors' ``metaworld/<c>-v2`` rows'
-    names as aliases) removes the old rows with this first, then registers. An unknown name is an error
-    naming it, and then nothing is removed. A family left with no tasks stays in :func:`families`, empty.
+    return them, in the order given: for an adapter whose tasks take over rows under a *new* name, which
+    ``register_family(replace=True)`` does not replace. An unknown name is an error naming it, and then
+    nothing is removed. A family left with no tasks stays in :func:`families`, empty.
     """
     _ensure_loaded()
     names = list(dict.fromkeys(names))
@@ -91,9 +86,7 @@ def _register(name, tasks, make_env, make_demonstrator, *, extra=None, replace=F
     made = []
     for t in tasks:
         if isinstance(t, Mapping):
-            t = dict(t)
-            t.setdefault("domain", name)
-            t = Task(**t)
+            t = Task(**{"domain": name, **t})
         if not t.name.startswith(name + "/"):
             t = t.replace(name=f"{name}/{t.name}")
         if t.split not in ("train", "test"):
@@ -110,8 +103,7 @@ def _register(name, tasks, make_env, make_demonstrator, *, extra=None, replace=F
         for a in t.aliases + ((old.aliases if old else ())):
             _ALIASES[a] = t.name
         made.append(t)
-    _FAMILIES.setdefault(name, [])
-    _FAMILIES[name] = sorted(set(_FAMILIES[name]) | {t.name for t in made})
+    _FAMILIES[name] = sorted(set(_FAMILIES.get(name, [])) | {t.name for t in made})
     return made
 
 

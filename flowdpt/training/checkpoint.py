@@ -33,10 +33,9 @@ MODEL_FILE, CONFIG_FILE, META_FILE, STATE_FILE = "model.safetensors", "config.js
 def save_checkpoint(path: str | Path, model: torch.nn.Module, config: dict[str, Any], metadata: dict[str, Any],
                     state: dict[str, Any] | None = None, *, extra: dict[str, dict[str, torch.Tensor]] | None = None,
                     latest: bool = True) -> Path:
-    """Write into a unique ``<name>.*.tmp`` folder, fsync it, then rename: a save that fails half-way (a crash,
-    a full disk, a power loss) never touches the checkpoints already there. ``extra``: more safetensors files
-    (name -> tensors) written into the same folder before the rename. ``latest``: point the parent's
-    ``latest`` file at this checkpoint (a training run's checkpoints folder; not a converted checkpoint)."""
+    """Save atomically (the module docstring); a failed save leaves the checkpoints already there untouched.
+    ``extra``: more safetensors files (name -> tensors) in the folder. ``latest``: point the parent's ``latest``
+    file at this checkpoint (a training run's checkpoints folder; not a converted checkpoint)."""
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -74,18 +73,17 @@ def resolve_checkpoint(path: str | Path) -> Path:
             ck = latest_child(cand)
             if (ck / MODEL_FILE).exists():
                 return ck
-        # no (valid) ``latest``, e.g. a crash between replacing a checkpoint and updating it: the newest
-        # complete step-* directory (``.tmp`` ones are unfinished writes, never picked)
-        done = sorted(p for p in cand.glob("step-*") if p.is_dir() and not p.is_symlink() and _final_name(p)
-                      and all((p / f).exists() for f in (MODEL_FILE, CONFIG_FILE, META_FILE)))
+        # no (valid) ``latest``, e.g. after a crash between replacing a checkpoint and updating it
+        done = [p for p in _step_dirs(cand) if all((p / f).exists() for f in (MODEL_FILE, CONFIG_FILE, META_FILE))]
         if done:
             return done[-1]
     raise FlowDPTError(f"{path}: no checkpoint found (expected {MODEL_FILE} there, or a run directory with "
                        f"checkpoints/latest)")
 
 
-def _final_name(p: Path) -> bool:
-    return not p.name.endswith(".tmp")
+def _step_dirs(ckdir: Path) -> list[Path]:
+    """The ``step-*`` checkpoint folders in ``ckdir``, oldest first, but ``.tmp`` ones (unfinished writes)."""
+    return sorted(p for p in ckdir.glob("step-*") if p.is_dir() and not p.is_symlink() and not p.name.endswith(".tmp"))
 
 
 def latest_child(ckdir: Path) -> Path:
@@ -182,7 +180,7 @@ def model_cfg(config: Any, where: Path) -> ModelConfig:
 def verify_file(ck: Path, name: str, config: dict[str, Any]) -> None:
     """Compare a checkpoint file with the SHA-256 config.json recorded for it (required: one missing is an
     error like a changed file)."""
-    want = (config.get("checksums") or {}).get(name) if isinstance(config.get("checksums"), dict) else None
+    want = config["checksums"].get(name) if isinstance(config.get("checksums"), dict) else None
     p = ck / name
     if not p.is_file():
         raise FlowDPTError(f"{p}: missing or not a regular file")
@@ -266,8 +264,7 @@ def build_checked(config: dict[str, Any], where: Path) -> torch.nn.Module:
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, dict, dict, Path]:
     """Rebuild the model from config.json and load the weights. Returns (model, config, metadata, dir)."""
-    ck = resolve_checkpoint(path)
-    config, metadata, _ = read_checkpoint_info(ck)
+    config, metadata, ck = read_checkpoint_info(path)
     with torch.device("meta"):  # shapes only: the tensors loaded below become the parameters (no second copy)
         model = build_checked(config, ck / CONFIG_FILE)
     load_weights(ck, model, config, device)
@@ -298,8 +295,7 @@ def load_training_state(path: str | Path, device: str | torch.device = "cpu") ->
 def prune_checkpoints(ckdir: Path, keep: int) -> None:
     """Keep the ``keep`` newest checkpoints, and remove the temp folders and files that killed saves left
     (called by the run holding the directory's lock, so no save is in progress)."""
-    steps = sorted(p for p in ckdir.glob("step-*") if p.is_dir() and not p.is_symlink() and _final_name(p))
-    for p in steps[:-keep] if keep > 0 else []:
+    for p in _step_dirs(ckdir)[:-keep] if keep > 0 else []:
         shutil.rmtree(p, ignore_errors=True)
     for p in ckdir.glob("step-*.tmp"):
         if p.is_dir() and not p.is_symlink():

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -75,13 +76,12 @@ class TrainConfig:
     def from_yaml(cls, path: str | Path) -> "TrainConfig":
         """A YAML file, or the name of a shipped config (``tiny``, ``paper``)."""
         p = Path(path)
-        if not p.exists() and p.suffix == "" and p.name in shipped_configs():
-            from importlib import resources
-            text = resources.files("flowdpt.configs").joinpath(f"{p.name}.yaml").read_text()
-        elif not p.exists():
-            raise FileNotFoundError(f"config {str(path)!r} not found (shipped configs: {', '.join(shipped_configs())})")
-        else:
+        if p.exists():
             text = p.read_text()
+        elif p.suffix == "" and p.name in shipped_configs():
+            text = resources.files("flowdpt.configs").joinpath(f"{p.name}.yaml").read_text()
+        else:
+            raise FileNotFoundError(f"config {str(path)!r} not found (shipped configs: {', '.join(shipped_configs())})")
         return cls.from_dict(parse_yaml(text, str(path)) or {})
 
 
@@ -96,7 +96,6 @@ def parse_yaml(text: str, where: str) -> Any:
 
 
 def shipped_configs() -> list[str]:
-    from importlib import resources
     return sorted(f.name[:-5] for f in resources.files("flowdpt.configs").iterdir() if f.name.endswith(".yaml"))
 
 

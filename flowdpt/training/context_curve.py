@@ -31,12 +31,9 @@ class ContextCurve:
 
     def add(self, groups: list[str], counts: list[int], per_position: torch.Tensor) -> None:
         pp = per_position.float().cpu().numpy()
-        start = 0
-        for g, n in zip(groups, counts):
-            block = pp[start:start + n]
+        for g, block in zip(groups, np.split(pp, np.cumsum(counts)[:-1])):
             self.sums[g] = self.sums.get(g, 0.0) + np.nansum(block, 0)
             self.rows[g] = self.rows.get(g, 0) + (~np.isnan(block)).sum(0)
-            start += n
 
     def flush(self) -> dict[str, dict[str, float]]:
         """{group: {"0": loss, "1": ..., "2-3": ..., ...}} for the interval, then start over."""

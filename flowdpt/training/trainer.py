@@ -35,6 +35,8 @@ from .config import TrainConfig
 from .context_curve import ContextCurve
 from .context_gain import other_context_gain
 
+LOSSES = ("loss", "loss_query_only", "loss_last")  # averaged over each log interval into metrics.jsonl
+
 
 def configure_optimizer(model: torch.nn.Module, lr: float, betas, weight_decay: float) -> torch.optim.AdamW:
     """Weight decay on Linear weights only; biases, norms, BOS and Fourier frequencies are not decayed."""
@@ -61,11 +63,9 @@ def warmup_cosine(total: int, warmup_ratio: float, min_ratio: float = 0.0):
 
 
 def _device(spec: str, local_rank: int) -> torch.device:
-    if spec == "auto":
-        return torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
-    if spec == "cuda" and torch.cuda.is_available():
+    if spec in ("auto", "cuda") and torch.cuda.is_available():
         return torch.device(f"cuda:{local_rank}")
-    return torch.device(spec)
+    return torch.device("cpu" if spec == "auto" else spec)
 
 
 def _seed_all(seed: int) -> None:
@@ -140,10 +140,8 @@ class Trainer:
             net = DDP(net, device_ids=[self.device.index] if self.device.type == "cuda" else None,
                       find_unused_parameters=len(groups) > 1)
         self.net = torch.compile(net) if cfg.compile else net
-        if cfg.precision == "bf16" or (cfg.precision == "auto" and self.device.type == "cuda"):
-            self.autocast = lambda: torch.autocast(self.device.type, dtype=torch.bfloat16)
-        else:
-            self.autocast = nullcontext
+        bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and self.device.type == "cuda")
+        self.autocast = (lambda: torch.autocast(self.device.type, dtype=torch.bfloat16)) if bf16 else nullcontext
         self.batch_sampler = DPTBatchSampler(self.dataset, cfg.batch_size, rank=self.rank, world_size=self.world)
         if len(self.batch_sampler) == 0:
             n = len(self.dataset)
@@ -173,12 +171,11 @@ class Trainer:
             self.step = int(st["step"])
             rng = st["rng"][self.rank] if self.rank < len(st["rng"]) else st["rng"][0]
             _set_rng_state(rng, self.device)
-            for group in self.optimizer.param_groups:
-                for prm in group["params"]:
-                    for k, v in self.optimizer.state.get(prm, {}).items():
-                        if k != "step" and torch.is_tensor(v) and v.shape != prm.shape:
-                            raise ValueError(f"optimizer {k} of shape {tuple(v.shape)} for a parameter of "
-                                             f"shape {tuple(prm.shape)}")
+            for prm in (p for group in self.optimizer.param_groups for p in group["params"]):
+                for k, v in self.optimizer.state.get(prm, {}).items():
+                    if k != "step" and torch.is_tensor(v) and v.shape != prm.shape:
+                        raise ValueError(f"optimizer {k} of shape {tuple(v.shape)} for a parameter of "
+                                         f"shape {tuple(prm.shape)}")
         except (KeyError, TypeError, ValueError, IndexError, AttributeError, RuntimeError) as e:
             raise FlowDPTError(f"{ck / STATE_FILE}: the training state does not fit this run "
                                f"({describe(e, 160)})") from None
@@ -247,8 +244,8 @@ class Trainer:
         tokens_per_step = cfg.batch_size * seq * self.world
         bar = tqdm(total=cfg.steps, initial=self.step, desc="train", unit="step", disable=not self.progress)
         self.model.train()
-        t_last, n_last, last_path = time.perf_counter(), self.step, None
-        acc = {"loss": 0.0, "loss_query_only": 0.0, "loss_last": 0.0, "n": 0}
+        t_last, n_last = time.perf_counter(), self.step
+        acc = dict.fromkeys(LOSSES, 0.0)
         curve = ContextCurve()
         try:
             for batch in self._batches():
@@ -263,17 +260,15 @@ class Trainer:
                 self.optimizer.step()
                 self.scheduler.step()
                 self.step += 1
-                for k in ("loss", "loss_query_only", "loss_last"):
+                for k in LOSSES:
                     acc[k] += float(out[k].detach())
-                acc["n"] += 1
-                curve.add([g.group for g in batch], [len(g) for g in batch],
-                          out["per_position"])
+                curve.add([g.group for g in batch], [len(g) for g in batch], out["per_position"])
                 bar.update()
                 if self.step % cfg.log_every == 0 or self.step == cfg.steps:
                     dt = time.perf_counter() - t_last
-                    row = {k: acc[k] / acc["n"] for k in ("loss", "loss_query_only", "loss_last")}
+                    row = {k: acc[k] / (self.step - n_last) for k in LOSSES}
                     if self.distributed:
-                        v = torch.tensor([row["loss"], row["loss_query_only"], row["loss_last"]], device=self.device)
+                        v = torch.tensor([row[k] for k in LOSSES], device=self.device)
                         dist.all_reduce(v)
                         row = dict(zip(row, (v / self.world).tolist()))
                     row.update(step=self.step, lr=self.scheduler.get_last_lr()[0], grad_norm=float(gnorm),
@@ -288,17 +283,17 @@ class Trainer:
                         metrics.write(json.dumps(row) + "\n")
                         metrics.flush()
                         if tb:
-                            for k in ("loss", "loss_query_only", "loss_last", "lr", "tokens_per_s"):
+                            for k in (*LOSSES, "lr", "tokens_per_s"):
                                 tb.add_scalar(k, row[k], self.step)
                     bar.set_postfix(loss=f"{row['loss']:.4f}", tok_s=f"{row['tokens_per_s']:.0f}")
                     t_last, n_last = time.perf_counter(), self.step
-                    acc = {"loss": 0.0, "loss_query_only": 0.0, "loss_last": 0.0, "n": 0}
+                    acc = dict.fromkeys(LOSSES, 0.0)
                 if cfg.save_every and self.step % cfg.save_every == 0 and self.step < cfg.steps:
-                    last_path = self.save()
+                    self.save()
         except KeyboardInterrupt:
             if self.rank == 0:
                 print(f"\ninterrupted at step {self.step}; saving a checkpoint to resume from")
-            last_path = self.save()
+            self.save()
             raise
         finally:
             bar.close()
@@ -306,8 +301,7 @@ class Trainer:
                 metrics.close()
             if tb:
                 tb.close()
-        last_path = self.save()
-        return last_path
+        return self.save()
 
 
 def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, fresh: bool = False) -> Path | None:

@@ -47,9 +47,12 @@ class BatteryLP:
         self.r_dyn0, self.r_imp, self.r_pc0, self.r_pd0 = [], [], [], []
         r = 0
         inf = np.inf
+        P = np.array([s.nominal_power for s in specs])
+        C = np.array([s.capacity for s in specs])
+        slope = np.array([(1.0 - s.curve_end) / (1.0 - s.curve_soc) for s in specs])  # 4 for the default curve
+        self._slopes = slope * P / C
+        self._tops = (1.0 + slope * np.array([s.curve_soc for s in specs])) * P      # 4.2 P
         for b, s in enumerate(specs):
-            slope = (1.0 - s.curve_end) / (1.0 - s.curve_soc)            # 4 for the default curve
-            top = 1.0 + slope * s.curve_soc                              # 4.2
             for k in range(H):
                 j = b * H + k
                 # dynamics: E_k - E_{k-1} - eta c_k + d_k / eta = 0 (rhs E_now for k = 0)
@@ -67,24 +70,18 @@ class BatteryLP:
                 for blk, store in ((self.ic, self.r_pc0), (self.id, self.r_pd0)):
                     rows.append(r); cols.append(blk + j); vals.append(1.0)
                     if k > 0:
-                        rows.append(r); cols.append(self.iE + j - 1); vals.append(slope * s.nominal_power / s.capacity)
+                        rows.append(r); cols.append(self.iE + j - 1); vals.append(self._slopes[b])
                     else:
                         store.append(r)
-                    row_lo.append(-inf); row_hi.append(top * s.nominal_power); r += 1
+                    row_lo.append(-inf); row_hi.append(self._tops[b]); r += 1
         self.m = r
         self.A = sp.csc_matrix((vals, (rows, cols)), shape=(r, 4 * n))
         self.row_lo, self.row_hi = np.array(row_lo), np.array(row_hi)
-        P = np.repeat([s.nominal_power for s in specs], H)
-        C = np.repeat([s.capacity for s in specs], H)
         self.col_lo = np.zeros(4 * n)
-        self.col_hi = np.concatenate([P, P, C, np.full(n, inf)])
+        self.col_hi = np.concatenate([np.repeat(P, H), np.repeat(P, H), np.repeat(C, H), np.full(n, inf)])
         self.cost = np.concatenate([np.full(2 * n, EPS_THROUGHPUT), np.zeros(2 * n)])
         self.r_dyn0, self.r_imp = np.array(self.r_dyn0), np.array(self.r_imp)
         self.r_pc0, self.r_pd0 = np.array(self.r_pc0), np.array(self.r_pd0)
-        self._tops = np.array([(1.0 + (1.0 - s.curve_end) / (1.0 - s.curve_soc) * s.curve_soc) * s.nominal_power
-                               for s in specs])
-        self._slopes = np.array([(1.0 - s.curve_end) / (1.0 - s.curve_soc) * s.nominal_power / s.capacity
-                                 for s in specs])
         self.backend = _pick_backend(backend)
         self._h = None
         if self.backend == "highspy":
@@ -107,10 +104,7 @@ class BatteryLP:
         """Return the planned grid-side battery energy for step 0, per building (kWh, + = charge)."""
         e_now = np.minimum(np.maximum(np.asarray(e_now, np.float64), 0.0), np.asarray(cap, np.float64))
         lo, hi, cost, col_hi = self._update(e_now, base, weight, cap)
-        if self.backend == "highspy":
-            x = self._solve_highs(lo, hi, cost, col_hi)
-        else:
-            x = self._solve_scipy(lo, hi, cost, col_hi)
+        x = (self._solve_highs if self.backend == "highspy" else self._solve_scipy)(lo, hi, cost, col_hi)
         k0 = np.arange(self.B) * self.H
         return x[self.ic + k0] - x[self.id + k0]
 

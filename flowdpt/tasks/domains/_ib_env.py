@@ -69,8 +69,6 @@ class IndustrialBenchmarkEnv(gym.Env):
     """One stationary setpoint. Observation: [setpoint, velocity, gain, shift, fatigue, consumption];
     action: deltas in [-1, 1]^3; reward: -(3 fatigue + consumption) / 100; 250 steps, then truncated."""
 
-    metadata = {"render_modes": []}
-
     def __init__(self, setpoint: float, *, episode_length: int = EPISODE_LENGTH,
                  reward_divisor: float = REWARD_DIVISOR, seed: int | None = None):
         self._mod = ids_module()
@@ -127,9 +125,7 @@ class _RandomNamespace:
         self._rs = rs
 
     def __getattr__(self, name: str) -> Any:
-        if hasattr(self._rs, name):
-            return getattr(self._rs, name)
-        return getattr(np.random, name)
+        return getattr(self._rs if hasattr(self._rs, name) else np.random, name)
 
 
 def policy_features(ids: Any) -> np.ndarray:

@@ -25,7 +25,6 @@ class MLPPolicy(NumpyActor):
         out = np.asarray(weights[f"w{int(weights['n_layers']) - 1}"]).shape[0]
         super().__init__({"activation": np.array("tanh"), "squash": np.array("clip"),
                           "action_low": -np.ones(out), "action_high": np.ones(out), **weights})
-        self.features_version = int(weights.get("features_version", 1))
 
     @classmethod
     def load(cls, path: str | Path | Any | None = None) -> "MLPPolicy":

@@ -25,6 +25,8 @@ from typing import Callable
 
 import numpy as np
 
+from ..base import Demonstrator
+
 Vec = np.ndarray
 OPEN, CLOSE = -1.0, 1.0
 
@@ -61,17 +63,7 @@ def _grasp_from_above(hand: Vec, aim: Vec, tol: float, clear: float, slope: floa
     return _act(hand, np.array([*aim[:2], z]), CLOSE if d < tol and hand[2] < aim[2] + 2 * tol else OPEN)
 
 
-class ScriptedPolicy:
-    """A stateless observation -> action map; ``reset`` is a no-op kept for the demonstrator interface."""
-
-    def reset(self) -> None:
-        pass
-
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
-
-
-class PickOutOfHole(ScriptedPolicy):
+class PickOutOfHole(Demonstrator):
     """Grasp the puck in the hole, lift it and carry it to the goal.
 
     Faster: descends while approaching (staying above the rim of the hole), closes the gripper at full effort
@@ -96,7 +88,7 @@ class PickOutOfHole(ScriptedPolicy):
         return _act(hand, np.array([*puck[:2], z]), CLOSE if closing else OPEN, 50)
 
 
-class HandlePull(ScriptedPolicy):
+class HandlePull(Demonstrator):
     """Grasp the handle's grip and pull it straight up.
 
     Faster: the shipped policy pushes the grip from in front with the closed gripper, slips off every few
@@ -123,7 +115,7 @@ class HandlePull(ScriptedPolicy):
         return _act(hand, np.array([*grasp[:2], z]), OPEN)
 
 
-class BinPicking(ScriptedPolicy):
+class BinPicking(Demonstrator):
     """Pick the cube from the red bin, carry it over the walls and lower it into the blue bin.
 
     Faster: closes at full effort as soon as the fingers are around the cube (the shipped policy waits for a
@@ -163,7 +155,7 @@ class BinPicking(ScriptedPolicy):
         return _act(hand, np.array([*aim[:2], z]), CLOSE if closing else OPEN, self.gain)
 
 
-class DoorLock(ScriptedPolicy):
+class DoorLock(Demonstrator):
     """Push the lock lever on the door down through a quarter turn.
 
     Faster: the shipped policy rises 30 cm above the lock before it descends, and its pressing phase ends as
@@ -193,7 +185,7 @@ class DoorLock(ScriptedPolicy):
         return _act(hand, np.array([above[0], y, z]), self.grip)
 
 
-class PegUnplugSide(ScriptedPolicy):
+class PegUnplugSide(Demonstrator):
     """Grasp the peg sticking out of the side of the box and pull it out along +x.
 
     Faster: the shipped policy rises 20 cm above the peg first, grips with effort 0.1 (the peg slips) and pulls
@@ -217,7 +209,7 @@ class PegUnplugSide(ScriptedPolicy):
         return _act(hand, np.array([*aim[:2], z]), CLOSE if d < 0.02 and hand[2] < aim[2] + 0.03 else OPEN)
 
 
-class Basketball(ScriptedPolicy):
+class Basketball(Demonstrator):
     """Grasp the ball, lift it over the hoop and drop it in.
 
     Faster: the shipped policy rises 30 cm above the ball before it descends, and lifts the ball vertically to
@@ -238,7 +230,7 @@ class Basketball(ScriptedPolicy):
         return _grasp_from_above(hand, aim, tol=0.02, clear=0.05)
 
 
-class Disassemble(ScriptedPolicy):
+class Disassemble(Demonstrator):
     """Grasp the wrench's handle and lift the wrench off its peg.
 
     Faster: the shipped policy aims the hand lower than it can go (the fingertips reach the table first), so
@@ -259,7 +251,7 @@ class Disassemble(ScriptedPolicy):
         return _grasp_from_above(hand, aim, tol=0.015, clear=0.02, slope=0.8)
 
 
-class BoxClose(ScriptedPolicy):
+class BoxClose(Demonstrator):
     """Grasp the lid by its handle, carry it over the box and put it on.
 
     Faster: the shipped policy closes its gripper before it is over the handle and then pushes down on it
@@ -282,7 +274,7 @@ class BoxClose(ScriptedPolicy):
         return _grasp_from_above(hand, aim, tol=0.015, clear=self.clear)
 
 
-POLICIES: dict[str, Callable[[], ScriptedPolicy]] = {
+POLICIES: dict[str, Callable[[], Demonstrator]] = {
     "pick-out-of-hole-v3": PickOutOfHole,
     "handle-pull-v3": HandlePull,
     "bin-picking-v3": BinPicking,

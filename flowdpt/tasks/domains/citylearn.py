@@ -11,8 +11,7 @@ price and carbon intensity (``_citylearn_lp``), re-planned from the battery stat
 every call, so it answers for any visited state.
 
 Needs ``citylearn==2.1.2`` (the last release that ships its datasets; later ones download at run time),
-installed with ``--no-deps``: see docs/domains/citylearn.md. This module imports CityLearn only inside the
-factories.
+installed with ``--no-deps``: see docs/domains/citylearn.md.
 """
 from __future__ import annotations
 
@@ -20,14 +19,13 @@ import contextlib
 import io
 import sys
 import time
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 from ...errors import FlowDPTError, MissingExtraError
 from . import INSTALL_ALL, package_json
-from ..base import Task
+from ..base import Demonstrator, Task
 from ..registry import register_family
 
 EXTRA = "citylearn"
@@ -60,18 +58,14 @@ def _citylearn_env_class():
 class CityLearnWindowEnv(gym.Env):
     """Gymnasium view of one central-agent CityLearn window, with the authors' cost-and-carbon reward."""
 
-    metadata = {"render_modes": []}
-
     def __init__(self, dataset: str, start: int, end: int, seed: int | None = None):
         cls = _citylearn_env_class()
         self.dataset, self.start, self.end = dataset, int(start), int(end)
         self.cl = cls(DATASETS[dataset], central_agent=True, simulation_start_time_step=self.start,
                       simulation_end_time_step=self.end, random_seed=0 if seed is None else int(seed) % 2**31)
-        osp, asp = self.cl.observation_space[0], self.cl.action_space[0]
-        self.observation_space = gym.spaces.Box(np.asarray(osp.low, np.float32), np.asarray(osp.high, np.float32),
-                                                dtype=np.float32)
-        self.action_space = gym.spaces.Box(np.asarray(asp.low, np.float32), np.asarray(asp.high, np.float32),
-                                           dtype=np.float32)
+        self.observation_space, self.action_space = (
+            gym.spaces.Box(np.asarray(s.low, np.float32), np.asarray(s.high, np.float32), dtype=np.float32)
+            for s in (self.cl.observation_space[0], self.cl.action_space[0]))
         self.observation_names = list(self.cl.observation_names[0])
         self._done = True
 
@@ -100,16 +94,15 @@ class CityLearnWindowEnv(gym.Env):
         return total
 
 
-class LPDemonstrator:
+class LPDemonstrator(Demonstrator):
     """Perfect-foresight receding-horizon LP over the window's data; re-plans from the true battery state."""
 
     def __init__(self, env: CityLearnWindowEnv, horizon: int = LP_HORIZON, eta: float = LP_ETA,
                  backend: str = "auto"):
         from ._citylearn_lp import BatteryLP, BatterySpec
         self.env = env
-        cl = env.cl
         base, weight, specs = [], [], []
-        for b in cl.buildings:
+        for b in env.cl.buildings:
             es = b.energy_simulation
             thermal = np.abs(es.cooling_demand).sum() + np.abs(es.heating_demand).sum() + np.abs(es.dhw_demand).sum()
             if thermal > 0:
@@ -126,19 +119,14 @@ class LPDemonstrator:
             specs.append(BatterySpec(capacity=float(bat.capacity), nominal_power=float(bat.nominal_power), eta=eta,
                                      curve_soc=float(curve[0, 1]), curve_end=float(curve[1, 2])))
         self.H = int(horizon)
-        T = len(base[0])
         pad = np.zeros((len(base), self.H))
         self.base = np.concatenate([np.stack(base), pad], 1)   # (B, T + H): zero load and
         self.weight = np.concatenate([np.stack(weight), pad], 1)  # zero weight past the window
-        self.T = T
         self.lp = BatteryLP(specs, self.H, backend=backend)
         self.capacity = np.array([s.capacity for s in specs])
         self.low, self.high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
         self.solves = 0
         self.cpu_seconds = 0.0  # process CPU time spent in LP solves (robust to a loaded machine)
-
-    def reset(self) -> None:
-        pass
 
     def __call__(self, observation: np.ndarray) -> np.ndarray:
         cl = self.env.cl
@@ -155,21 +143,13 @@ class LPDemonstrator:
 
 
 # ------------------------------------------------------------------------------------------ the task table
-def _window(idx: int) -> tuple[int, int]:
-    return idx * WINDOW, idx * WINDOW + WINDOW - 1
-
-
-def _scores() -> dict[str, Any]:
-    return package_json("data/citylearn/scores.json")
-
-
 def _tasks() -> list[Task]:
-    scores = _scores()
+    scores = package_json("data/citylearn/scores.json")
     out = []
     for ds in DATASETS:
         for idx in range(N_WINDOWS):
             name = f"{ds}_task_{idx:02d}"
-            start, end = _window(idx)
+            start, end = idx * WINDOW, idx * WINDOW + WINDOW - 1
             s = scores.get(name, {})
             out.append(Task(
                 name=f"citylearn/{name}", domain="citylearn", group=ds,
@@ -178,7 +158,7 @@ def _tasks() -> list[Task]:
                 random_score=s.get("random_score"), demonstrator_score=s.get("demonstrator_score"),
                 params={"dataset": ds, "schema": DATASETS[ds], "window": idx, "simulation_start_time_step": start,
                         "simulation_end_time_step": end, "lp_horizon": LP_HORIZON, "lp_eta": LP_ETA},
-                extra=EXTRA, aliases=(name,)))
+                aliases=(name,)))
     return out
 
 
@@ -201,6 +181,5 @@ def _make_demonstrator(task: Task, env: gym.Env) -> LPDemonstrator:
                           eta=task.params.get("lp_eta", LP_ETA))
 
 
-# register_family (not the bare _register): it loads the authors' table first, so importing this module
-# directly (before any lookup) still replaces the metadata rows instead of clashing with them later.
+# register_family loads the authors' table first, so a direct import of this module replaces its rows too
 register_family("citylearn", _tasks(), _make_env, _make_demonstrator, extra=EXTRA, replace=True)

@@ -19,8 +19,8 @@
   seeded (see :func:`perturbed_system`). Seeds 0-15 of train tasks are train; seeds 1000-1003, and every
   variant of a test task, are test: held-out systems for in-context identification.
 
-Importing this module is cheap and needs no ControlGym. ControlGym's own import turns every warning into an
-error process-wide (``controllers/h2hinf.py``); :func:`import_controlgym` undoes that.
+ControlGym's own import turns every warning into an error process-wide (``controllers/h2hinf.py``);
+:func:`import_controlgym` undoes that.
 """
 from __future__ import annotations
 
@@ -32,7 +32,7 @@ import numpy as np
 
 from ...errors import FlowDPTError, MissingExtraError
 from . import INSTALL_ALL, package_json
-from ..base import Task
+from ..base import Demonstrator, Task
 from .. import registry
 
 DOMAIN = "controlgym"
@@ -111,23 +111,13 @@ class _IsotropicFastRNG:
 
 
 class ControlGymEnv(gym.Env):
-    """A ControlGym system behind the Gymnasium API, with bounded float32 spaces.
+    """A ControlGym system behind the Gymnasium API, with bounded float32 spaces."""
 
-    ``A`` and ``B`` replace the system's (discrete-time) state and control matrices, for perturbed variants.
-    """
-
-    metadata = {"render_modes": []}
-
-    def __init__(self, cg_id: str, *, seed: int | None = None, A: np.ndarray | None = None,
-                 B: np.ndarray | None = None):
+    def __init__(self, cg_id: str, *, seed: int | None = None):
         self.cg_id = cg_id
         self.system_key: tuple | None = None  # identifies (A, B) for the demonstrator's gain cache
         self.base = base = _make_base(cg_id, seed)
         base.rng = _IsotropicFastRNG(np.random.default_rng(seed))
-        if A is not None:
-            if base.category != "linear":
-                raise FlowDPTError(f"{cg_id}: only linear systems can be perturbed")
-            base.A, base.B2 = np.asarray(A, np.float64), np.asarray(B, np.float64)
         self.n_state, self.n_action, self.n_observation = base.n_state, base.n_action, base.n_observation
         self.episode_length = int(base.n_steps)
         self.observation_space = gym.spaces.Box(-OBSERVATION_LIMIT, OBSERVATION_LIMIT, (self.n_observation,),
@@ -216,9 +206,7 @@ def closed_loop_radius(A: np.ndarray, B: np.ndarray, K: np.ndarray) -> float:
 
 def system_matrices(base) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     n, m = base.n_state, base.n_action
-    Q = getattr(base, "Q", None)
-    R = getattr(base, "R", None)
-    S = getattr(base, "S", None)
+    Q, R, S = (getattr(base, k, None) for k in "QRS")
     return (np.asarray(base.A, np.float64), np.asarray(base.B2, np.float64),
             np.eye(n) if Q is None else np.asarray(Q, np.float64),
             np.eye(m) if R is None else np.asarray(R, np.float64),
@@ -228,28 +216,23 @@ def system_matrices(base) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarra
 _GAINS: dict[tuple, tuple[np.ndarray, str, float]] = {}  # (system key) -> (K, method, radius), per process
 
 
-class LQRDemonstrator:
-    """u = clip(-K (x - x*)) on the true state x of the env (``info["state"]``), x* the target (PDEs)."""
+class LQRDemonstrator(Demonstrator):
+    """u = clip(-K x) on the true state x of the env (``info["state"]``); a nonzero target state is refused."""
 
     def __init__(self, env: ControlGymEnv):
         self.env = env
         key = getattr(env, "system_key", None)
-        if key is None or key not in _GAINS:
+        entry = _GAINS.get(key)  # None is never a key: an env without one computes its gain every time
+        if entry is None:
             A, B, Q, R, S = system_matrices(env.base)
             K, method = lqr_gain(A, B, Q, R, S)
             entry = (K, method, closed_loop_radius(A, B, K))
             if key is not None:
                 _GAINS[key] = entry
-        else:
-            entry = _GAINS[key]
         self.K, self.method, self.radius = entry
         target = getattr(env.base, "target_state", None)
-        self.target = None if target is None or not np.any(target) else np.asarray(target, np.float64)
-        if self.target is not None:  # steady-state feed-forward for tracking a nonzero target
+        if target is not None and np.any(target):  # tracking it would need a steady-state feed-forward
             raise FlowDPTError(f"{env.cg_id}: nonzero target states are not supported")
-
-    def reset(self) -> None:
-        pass
 
     def __call__(self, observation: np.ndarray) -> np.ndarray:
         u = -self.K @ self.env.base.state
@@ -318,16 +301,12 @@ def _make_demonstrator(task: Task, env: gym.Env) -> LQRDemonstrator:
     return LQRDemonstrator(env.unwrapped)
 
 
-def measured_scores() -> dict[str, dict[str, Any]]:
-    return package_json(SCORES_FILE).get("tasks", {})
-
-
 def group_of(obs_dim: int, action_dim: int) -> str:
     return f"controlgym-o{obs_dim}-a{action_dim}"
 
 
 def _tasks() -> tuple[list[Task], list[Task]]:
-    scores = measured_scores()
+    scores = package_json(SCORES_FILE).get("tasks", {})
     main, perturbed = [], []
     for name, (cg_id, split, obs, act, n_state, length) in SYSTEMS.items():
         if name in EXCLUDED:
@@ -342,15 +321,13 @@ def _tasks() -> tuple[list[Task], list[Task]]:
                     params={"controlgym_id": cg_id, "n_state": n_state, "action_limit": ACTION_LIMIT,
                             "observation_limit": OBSERVATION_LIMIT, "suite": f"controlgym=={SUITE_VERSION}",
                             **(PDE_KWARGS if name.startswith("pde_") else {})},
-                    extra=EXTRA, aliases=(name, cg_id, f"{DOMAIN}/{cg_id}"))
+                    aliases=(name, cg_id, f"{DOMAIN}/{cg_id}"))
         main.append(base)
         if name.startswith("pde_"):
             continue
         seeds = ([(s_, "train") for s_ in PERTURB_TRAIN_SEEDS] if split == "train" else []) + \
             [(s_, "test") for s_ in PERTURB_TEST_SEEDS]
         for seed, vsplit in seeds:
-            if split == "test":
-                vsplit = "test"
             perturbed.append(base.replace(
                 name=f"{PERTURBED_DOMAIN}/{name}-s{seed:04d}", domain=PERTURBED_DOMAIN, split=vsplit,
                 random_score=None, demonstrator_score=None, aliases=(), reference=None,

@@ -1,16 +1,13 @@
 """``industrial_benchmark``: the Industrial Benchmark at 21 stationary setpoints (0, 5, ..., 100).
 
-As the authors' tasks: ``industrial-benchmark-{p}-v1``, 250-step episodes, 6-dim observation
-[setpoint, velocity, gain, shift, fatigue, consumption], 3 continuous action deltas in [-1, 1], reward =
--(3 fatigue + consumption) / 100; setpoints <= 75 train, >= 80 test. The environment (``_ib_env``) seeds
-each instance privately and never touches numpy's global RNG.
+As the authors' tasks: ``industrial-benchmark-{p}-v1``, setpoints <= 75 train, >= 80 test; observation,
+action and reward as in ``_ib_env.IndustrialBenchmarkEnv``, which never touches numpy's global RNG.
 
 The demonstrator is one setpoint-conditioned PPO policy (Stable-Baselines3, trained by
 ``scripts/train_ib_demonstrator.py``), shipped as a small numpy MLP (``data/ib/ppo_policy.npz``) that reads
 the simulator's true state, so running it needs neither SB3 nor torch.
 
-Needs ``industrial-benchmark-python`` and scipy (``pip install 'flowdpt[ib]'``); imported only inside the
-factories.
+Needs ``industrial-benchmark-python`` and scipy (``pip install 'flowdpt[ib]'``).
 """
 from __future__ import annotations
 
@@ -21,22 +18,19 @@ import numpy as np
 
 from ...errors import FlowDPTError
 from . import package_json
-from ..base import Task
+from ..base import Demonstrator, Task
 from ..registry import register_family
+from ._ib_env import EPISODE_LENGTH, REWARD_DIVISOR, IndustrialBenchmarkEnv, policy_features
+from ._ib_policy import MLPPolicy
 
 EXTRA = "ib"
 SETPOINTS = tuple(range(0, 101, 5))
 TEST_FROM = 80
-EPISODE_LENGTH = 250
 GROUP = "industrial_benchmark_overall"
 
 
-def _scores() -> dict[str, Any]:
-    return package_json("data/ib/scores.json")
-
-
 def _tasks() -> list[Task]:
-    scores = _scores()
+    scores = package_json("data/ib/scores.json")
     out = []
     for p in SETPOINTS:
         name = f"industrial-benchmark-{p}-v1"
@@ -46,24 +40,21 @@ def _tasks() -> list[Task]:
             split="test" if p >= TEST_FROM else "train", obs_dim=6, action_dim=3, episode_length=EPISODE_LENGTH,
             reward_scale=1.0, episode_sparsity=1.0, random_score=s.get("random_score"),
             demonstrator_score=s.get("demonstrator_score"),
-            params={"setpoint": p, "reward_divisor": 100.0}, extra=EXTRA, aliases=(name,)))
+            params={"setpoint": p, "reward_divisor": REWARD_DIVISOR}, aliases=(name,)))
     return out
 
 
 def _make_env(task: Task, seed: int | None) -> gym.Env:
-    from ._ib_env import IndustrialBenchmarkEnv
     return IndustrialBenchmarkEnv(task.params["setpoint"], episode_length=task.episode_length,
-                                  reward_divisor=task.params.get("reward_divisor", 100.0), seed=seed)
+                                  reward_divisor=task.params.get("reward_divisor", REWARD_DIVISOR), seed=seed)
 
 
-class PPODemonstrator:
+class PPODemonstrator(Demonstrator):
     """The exported PPO actor on the simulator's privileged features (deterministic mean action)."""
 
     _shared: Any = None  # the weights, loaded once per process
 
     def __init__(self, env: gym.Env, policy: Any = None):
-        from ._ib_env import IndustrialBenchmarkEnv
-        from ._ib_policy import MLPPolicy
         base = env.unwrapped
         if not isinstance(base, IndustrialBenchmarkEnv):
             raise FlowDPTError(f"the IB demonstrator needs an IndustrialBenchmarkEnv, got {type(base).__name__}")
@@ -73,11 +64,7 @@ class PPODemonstrator:
             policy = PPODemonstrator._shared
         self.base, self.policy = base, policy
 
-    def reset(self) -> None:
-        pass
-
     def __call__(self, observation: np.ndarray) -> np.ndarray:
-        from ._ib_env import policy_features
         return self.policy(policy_features(self.base.ids))
 
 

@@ -90,14 +90,13 @@ def levels_root() -> Path:
 
 
 def available_levels() -> list[str]:
-    root = levels_root()
-    return sorted(f"{p.parent.name}/{p.stem}" for p in root.glob("*/*.json"))
+    return sorted(f"{p.parent.name}/{p.stem}" for p in levels_root().glob("*/*.json"))
 
 
 @functools.lru_cache(maxsize=None)
 def level_state(level: str) -> Any:
     """The level's start state, expanded to its size's engine (a pytree of JAX arrays); cached per process."""
-    import_kinetix()
+    jax = import_kinetix()
     from kinetix.environment import static_env_params_from_size
     from kinetix.util.saving import load_evaluation_levels
     size = level.split("/", 1)[0]
@@ -106,7 +105,6 @@ def level_state(level: str) -> Any:
         close = difflib.get_close_matches(level, available_levels(), n=3, cutoff=0.5)
         hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else ""
         raise FlowDPTError(f"Kinetix level {level!r} is not in the installed kinetix-env wheel (no {path}){hint}")
-    import jax
     stacked, _ = load_evaluation_levels([level], static_env_params_override=static_env_params_from_size(size))
     return jax.tree.map(lambda x: x[0], stacked)
 
@@ -143,16 +141,13 @@ def _compiled(size: str) -> tuple[Any, Any]:
 class KinetixTaskEnv(gym.Env):
     """One Kinetix level behind the Gymnasium API (numpy in, numpy out)."""
 
-    metadata = {"render_modes": []}
-
     def __init__(self, level: str, seed: int | None = None):
         jax = import_kinetix()
         self.level = level
         self.size = level.split("/", 1)[0]
         self._start = level_state(level)
         self._reset, self._step = _compiled(self.size)
-        n = OBS_DIMS[self.size]
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (n,), np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIMS[self.size],), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self._jax = jax
         self._key = jax.random.PRNGKey(0 if seed is None else seed)
@@ -227,12 +222,8 @@ def _tasks() -> list[Task]:
             episode_length=EPISODE_LENGTH, reward_scale=ref.reward_scale, episode_sparsity=ref.episode_sparsity,
             random_score=s.get("random_score", ref.random_score),
             demonstrator_score=s.get("demonstrator_score", ref.demonstrator_score),
-            params=params, extra=EXTRA, aliases=ref.aliases))
+            params=params, aliases=ref.aliases))
     return out
 
 
-def _register_all() -> None:
-    registry.register_family(DOMAIN, _tasks(), _make_env, _make_demonstrator, extra=EXTRA, replace=True)
-
-
-_register_all()
+registry.register_family(DOMAIN, _tasks(), _make_env, _make_demonstrator, extra=EXTRA, replace=True)

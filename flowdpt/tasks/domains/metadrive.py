@@ -33,7 +33,7 @@ import numpy as np
 
 from ...errors import FlowDPTError, MissingExtraError
 from . import package_json
-from ..base import Task
+from ..base import Demonstrator, Task
 from .. import registry
 
 DOMAIN = "metadrive"
@@ -121,14 +121,11 @@ class MetaDriveTaskEnv(gym.Env):
     engine per process: a second env while one is open raises; ``close()`` the first.
     """
 
-    metadata = {"render_modes": []}
-
     def __init__(self, blocks: str, map_seed: int, accident_prob: float, horizon: int = EPISODE_LENGTH,
                  lane_num: int = LANE_NUM, seed: int | None = None):
         cls = _import_metadrive()
         from metadrive.engine.engine_utils import engine_initialized
-        open_envs = [e for e in _LIVE if not e._closed]
-        if open_envs or engine_initialized():
+        if any(not e._closed for e in _LIVE) or engine_initialized():
             raise FlowDPTError("MetaDrive runs one environment per process and one is open already: close() it "
                                "before making another (or run the tasks in separate processes)")
         self.blocks, self.map_seed, self.accident_prob = str(blocks), int(map_seed), float(accident_prob)
@@ -164,15 +161,12 @@ class MetaDriveTaskEnv(gym.Env):
         """The ego vehicle (valid after reset)."""
         return self.md.agent
 
-    def _spawn_in(self, lane: int) -> None:
-        agent_cfg = self.md.config["agent_configs"]["default_agent"]
-        road_start, road_end = agent_cfg["spawn_lane_index"][:2]
-        agent_cfg["spawn_lane_index"] = (road_start, road_end, int(lane))
-
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self.spawn_lane = int(self.np_random.integers(self.lane_num))
-        self._spawn_in(self.spawn_lane)
+        agent_cfg = self.md.config["agent_configs"]["default_agent"]
+        road_start, road_end = agent_cfg["spawn_lane_index"][:2]
+        agent_cfg["spawn_lane_index"] = (road_start, road_end, self.spawn_lane)
         obs, info = self.md.reset(seed=self.map_seed)  # the task's one scenario: map and accident scene
         info = dict(info, spawn_lane=self.spawn_lane)
         return _correct(obs), info
@@ -180,8 +174,7 @@ class MetaDriveTaskEnv(gym.Env):
     def step(self, action):
         a = np.clip(np.asarray(action, np.float64).reshape(ACTION_DIM), -1.0, 1.0)
         obs, r, term, trunc, info = self.md.step(a)
-        info = dict(info)
-        info["success"] = bool(info.get("arrive_dest", False))
+        info = dict(info, success=bool(info.get("arrive_dest", False)))
         return _correct(obs), float(r), bool(term), bool(trunc), info
 
     def close(self) -> None:
@@ -193,8 +186,7 @@ class MetaDriveTaskEnv(gym.Env):
 def _correct(obs: np.ndarray) -> np.ndarray:
     """The authors' ObsCorrectionWrapper (and MetaDrive's expert): flip two navigation entries."""
     obs = np.array(obs, np.float32, copy=True)
-    for i in CORRECTED:
-        obs[i] = 1.0 - obs[i]
+    obs[list(CORRECTED)] = 1.0 - obs[list(CORRECTED)]
     return obs
 
 
@@ -214,23 +206,13 @@ def map_signature(env: MetaDriveTaskEnv) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------------------ demonstrators
-def _base(env: gym.Env, task: Task) -> MetaDriveTaskEnv:
-    base = env.unwrapped
-    if not isinstance(base, MetaDriveTaskEnv):
-        raise FlowDPTError(f"task {task.name!r}: the MetaDrive demonstrators need a MetaDriveTaskEnv, got {type(base)}")
-    return base
-
-
-class ExpertDemonstrator:
+class ExpertDemonstrator(Demonstrator):
     """MetaDrive's PPO expert (``metadrive.examples.expert``), deterministic (its mean action), on the live ego
     vehicle. The expert's throttle can exceed 1 (seen: 1.28); it is clipped into the action box."""
 
     def __init__(self, env: MetaDriveTaskEnv):
         from metadrive.examples import expert
         self.env, self._expert = env, expert
-
-    def reset(self) -> None:
-        pass
 
     def __call__(self, observation: np.ndarray) -> np.ndarray:
         a = self._expert(self.env.agent, deterministic=True)
@@ -245,8 +227,7 @@ class IDMDemonstrator:
     def __init__(self, env: MetaDriveTaskEnv, seed: int = 0):
         from metadrive.policy.idm_policy import IDMPolicy
         self.env, self._cls, self.seed = env, IDMPolicy, int(seed)
-        self._policy = None
-        self._vehicle = None
+        self._policy = self._vehicle = None
         self._episode = 0
 
     def reset(self) -> None:
@@ -266,7 +247,7 @@ def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
-class RouteDemonstrator:
+class RouteDemonstrator(Demonstrator):
     """Lane keeping along MetaDrive's navigation route, for the roundabouts, where the stock expert leaves the road
     from the outer spawn lane and IDM crosses continuous lines. It follows the centre of the route lane the car is
     in (same lane index on every later road of the route: no traffic, so no lane changes), steering with a
@@ -279,9 +260,6 @@ class RouteDemonstrator:
                  a_lat: float = 5.0, v_max_kmh: float = 50.0, speed_gain: float = 0.5, preview: float = 25.0):
         self.env, self.offset_gain, self.feed_forward = env, float(offset_gain), float(feed_forward)
         self.a_lat, self.v_max, self.speed_gain, self.preview = float(a_lat), v_max_kmh / 3.6, speed_gain, preview
-
-    def reset(self) -> None:
-        pass
 
     def _route_lanes(self, agent: Any) -> list:
         """The lane the car is on, then the same-index lanes of the rest of the route."""
@@ -363,27 +341,23 @@ def _tasks() -> list[Task]:
             random_score=s.get("random_score"), demonstrator_score=s.get("demonstrator_score"),
             params={"blocks": blocks, "map_seed": map_seed, "accident_prob": acc, "lane_num": LANE_NUM,
                     "traffic_density": 0.0, "horizon": EPISODE_LENGTH, "lidar": dict(LIDAR),
-                    "obs_correction": list(CORRECTED), "demonstrator": demo,
-                    "demonstrator_why": DEMONSTRATOR_WHY[demo],
-                    "env_per_process": True},
-            extra=EXTRA, aliases=(name,)))
+                    "obs_correction": list(CORRECTED), "demonstrator": demo, "demonstrator_why": DEMONSTRATOR_WHY[demo],
+                    "env_per_process": True}, aliases=(name,)))
     return out
 
 
 def _make_env(task: Task, seed: int | None) -> MetaDriveTaskEnv:
     p = task.params
-    env = MetaDriveTaskEnv(p["blocks"], p["map_seed"], p["accident_prob"], horizon=p["horizon"],
-                           lane_num=p["lane_num"], seed=seed)
-    return env
+    return MetaDriveTaskEnv(p["blocks"], p["map_seed"], p["accident_prob"], horizon=p["horizon"],
+                            lane_num=p["lane_num"], seed=seed)
 
 
 def _make_demonstrator(task: Task, env: gym.Env):
-    return make_demonstrator(_base(env, task), task.params["demonstrator"], seed=task.params["map_seed"])
+    base = env.unwrapped
+    if not isinstance(base, MetaDriveTaskEnv):
+        raise FlowDPTError(f"task {task.name!r}: the MetaDrive demonstrators need a MetaDriveTaskEnv, got {type(base)}")
+    return make_demonstrator(base, task.params["demonstrator"], seed=task.params["map_seed"])
 
 
-def _register_all() -> None:
-    tasks = _tasks()  # reference_task loads the authors' rows first, so their reference values carry over
-    registry.register_family(DOMAIN, tasks, _make_env, _make_demonstrator, extra=EXTRA, replace=True)
-
-
-_register_all()
+# _tasks' reference_task loads the authors' rows first, so their reference values carry over
+registry.register_family(DOMAIN, _tasks(), _make_env, _make_demonstrator, extra=EXTRA, replace=True)

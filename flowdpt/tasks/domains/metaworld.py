@@ -20,14 +20,11 @@ of ``ML1(<class>, seed=0).test_tasks``, none of which is an ML45 goal, for onlin
 
 The dynamics are Meta-World **v3**. The authors used v2 (a fork on mujoco-py); their v2 names resolve as
 aliases of the v3 tasks, and their metadata stays in ``Task.reference``.
-
-Importing this module is cheap and needs no Meta-World: the suite is imported when an env is made.
 """
 from __future__ import annotations
 
 import importlib.metadata
 import json
-import os
 import pickle
 import warnings
 from functools import lru_cache
@@ -38,10 +35,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ...atomic import cache_dir as flowdpt_cache
+from ...atomic import atomic_write, cache_dir as flowdpt_cache
 from ...errors import FlowDPTError, MissingExtraError
 from . import INSTALL_ALL, package_json
-from ..base import Task
+from ..base import Demonstrator, Task
 from .. import registry
 
 DOMAIN = "metaworld"
@@ -109,9 +106,7 @@ def build_goal_tables() -> dict[str, Any]:
                               "ml1_seed": ML1_SEED, "ml45": {}, "ml1-test": {}}
     for t in list(ml45.train_tasks) + list(ml45.test_tasks):
         tables["ml45"].setdefault(t.env_name, []).append(_rand_vec(t).tolist())
-    for c in CLASSES:
-        if c in ML45_TEST:
-            continue
+    for c in [c for c in CLASSES if c not in ML45_TEST]:
         name = f"{c}-v3"
         ml1 = mw.ML1(name, seed=ML1_SEED)
         held = [_rand_vec(t) for t in ml1.test_tasks]
@@ -131,8 +126,7 @@ def _rand_vec(mw_task) -> np.ndarray:
 def goal_tables() -> dict[str, Any]:
     """The goal tables: shipped package data, else the user cache, else built (and cached) once."""
     try:
-        text = resources.files("flowdpt.tasks.domains").joinpath(GOALS_FILE).read_text()
-        return json.loads(text)
+        return json.loads(resources.files("flowdpt.tasks.domains").joinpath(GOALS_FILE).read_text())
     except (FileNotFoundError, OSError):
         pass
     path = cache_dir() / GOALS_FILE
@@ -140,9 +134,7 @@ def goal_tables() -> dict[str, Any]:
         return json.loads(path.read_text())
     tables = build_goal_tables()
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".{os.getpid()}.partial")
-    tmp.write_text(json.dumps(tables, separators=(",", ":")))
-    os.replace(tmp, path)
+    atomic_write(path, json.dumps(tables, separators=(",", ":")))
     return tables
 
 
@@ -158,8 +150,6 @@ def goals(goal_set: str, env_name: str) -> np.ndarray:
 
 class MetaWorldTaskEnv(gym.Env):
     """One Meta-World v3 class with one fixed goal, goal-hidden observations and 100-step episodes."""
-
-    metadata = {"render_modes": []}
 
     def __init__(self, env_name: str, rand_vec: np.ndarray, *, episode_length: int = EPISODE_LENGTH,
                  hide_goal: bool = True):
@@ -216,12 +206,9 @@ class MetaWorldTaskEnv(gym.Env):
         self.base.close()
 
 
-class MetaWorldExpert:
-    """The class's scripted demonstrator, shown the true goal in place of the hidden one.
-
-    For the classes in ``_metaworld_policies.POLICIES`` (whose shipped policies are too slow for 100 steps) it
-    is our faster state-feedback policy; otherwise Meta-World's shipped scripted policy. ``source`` says which.
-    """
+class MetaWorldExpert(Demonstrator):
+    """The class's scripted demonstrator, shown the true goal in place of the hidden one: ours where
+    ``_metaworld_policies.POLICIES`` has one (``source`` "flowdpt"), else Meta-World's (``source`` "metaworld")."""
 
     def __init__(self, env: MetaWorldTaskEnv):
         import_metaworld()
@@ -234,9 +221,6 @@ class MetaWorldExpert:
         else:
             self.source = "metaworld"
             self._act = ENV_POLICY_MAP[env.env_name]().get_action
-
-    def reset(self) -> None:
-        pass
 
     def __call__(self, observation: np.ndarray) -> np.ndarray:
         full = np.asarray(observation, np.float64).copy()
@@ -266,14 +250,8 @@ def _make_demonstrator(task: Task, env: gym.Env) -> MetaWorldExpert:
 
 # ---------------------------------------------------------------------------------------------- catalog
 
-def measured_scores() -> dict[str, dict[str, Any]]:
-    """Scores measured by ``scripts/score_table.py --suite metaworld --write`` (package data), keyed by
-    task name."""
-    return package_json(SCORES_FILE).get("tasks", {})
-
-
 def _tasks() -> tuple[list[Task], list[Task]]:
-    scores = measured_scores()
+    scores = package_json(SCORES_FILE).get("tasks", {})  # from scripts/score_table.py --suite metaworld --write
     main, ml1 = [], []
     for c in CLASSES:
         v3 = f"{c}-v3"
@@ -292,7 +270,6 @@ def _tasks() -> tuple[list[Task], list[Task]]:
                         "goal_index": None, "hide_goal": True, "suite": f"metaworld=={SUITE_VERSION}",
                         "demonstrator_success": s.get("demonstrator_success"),
                         "random_success": s.get("random_success")},
-                extra=EXTRA,
                 aliases=(v3, f"{c}-v2", f"{DOMAIN}/{c}-v2") if domain == DOMAIN else ())
             (main if domain == DOMAIN else ml1).append(task)
     return main, ml1

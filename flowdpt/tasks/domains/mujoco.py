@@ -168,13 +168,9 @@ def _tasks() -> list[Task]:
                     random_score=s.get("random_score"), demonstrator_score=s.get("demonstrator_score"),
                     params={"env_id": env_id, "physics": physics,
                             **({"unavailable": NOT_RUNNABLE[env_id]} if env_id in NOT_RUNNABLE else {})},
-                    extra=EXTRA, aliases=(name,)))
+                    aliases=(name,)))
     return out
 
 
-def _register_all() -> None:
-    tasks = _tasks()  # reference_task loads the authors' rows first, so their reference values carry over
-    registry.register_family(DOMAIN, tasks, _make_env, _make_demonstrator, extra=EXTRA, replace=True)
-
-
-_register_all()
+# _tasks' reference_task loads the authors' rows first, so their reference values carry over
+registry.register_family(DOMAIN, _tasks(), _make_env, _make_demonstrator, extra=EXTRA, replace=True)

@@ -19,7 +19,7 @@ The demonstrator is SinerGym's ``RBC5Zone`` rule (ASHRAE-55 seasonal comfort ban
 answered in our [-1, 1] box; the warehouse uses the same rule for its office zone (its reward's band too).
 
 SinerGym 3.5.1 is the last release for Python 3.11 and goes in with ``--no-deps`` (it names opyplus by a git
-URL); see docs/domains/sinergym.md. The suite is imported only inside the env factory.
+URL); see docs/domains/sinergym.md.
 """
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ import numpy as np
 
 from ...errors import FlowDPTError, MissingExtraError
 from . import package_json
-from ..base import Task
+from ..base import Demonstrator, Task
 from ..registry import register_family
 
 DOMAIN = "sinergym"
@@ -133,7 +133,7 @@ def _import_sinergym(task_name: str):
     # SinerGym prints banners on every make/reset and a progress bar from the simulation thread; a module
     # global `print` shadows the builtin for those modules only
     for mod in (eplus_env, simulator):
-        mod.print = _silent
+        mod.print = lambda *args, **kwargs: None
     if not getattr(simulator.EnergyPlus, "_flowdpt_lockstep", False):
         simulator.EnergyPlus._process_action = _process_action_lockstep
         simulator.EnergyPlus._flowdpt_lockstep = True
@@ -158,10 +158,6 @@ def _text_epw_reader(weather_data_cls):
             return weather_data_cls.from_epw(buffer_or_path, *args, **kwargs)
 
     return TextEPWWeatherData
-
-
-def _silent(*args: Any, **kwargs: Any) -> None:
-    pass
 
 
 def _process_action_lockstep(self: Any, state_argument: int) -> None:
@@ -198,18 +194,12 @@ def _quiet_opyplus():
         yield
 
 
-def _remove(path: str) -> None:
-    shutil.rmtree(path, ignore_errors=True)
-
-
 class SinergymMonthEnv(gym.Env):
     """One SinerGym building/weather whose episodes are single months drawn from ``months``.
 
     Observations: (raw - mean) / std with fixed constants (or raw where ``norm`` is None, for measuring them).
     Actions: [-1, 1]^d, mapped linearly onto the building's setpoint box and clipped.
     """
-
-    metadata = {"render_modes": []}
 
     def __init__(self, building: str, weather: str, months: tuple[int, ...], *, norm: dict | None,
                  task_name: str = "", seed: int | None = None):
@@ -224,7 +214,7 @@ class SinergymMonthEnv(gym.Env):
         kwargs = dict(gym.registry[self.env_id].kwargs)
         kwargs["max_ep_data_store_num"] = 1  # keep only the running episode's output folder
         self.scratch = tempfile.mkdtemp(prefix=SCRATCH_PREFIX)
-        self._cleanup = weakref.finalize(self, _remove, self.scratch)  # also runs at interpreter exit
+        self._cleanup = weakref.finalize(self, shutil.rmtree, self.scratch, ignore_errors=True)  # also at exit
         with _CWD_LOCK:  # SinerGym makes its run folders (and a .lock file) under modeling.CWD
             old = modeling.CWD
             modeling.CWD = self.scratch
@@ -316,8 +306,7 @@ class SinergymMonthEnv(gym.Env):
 
         SinerGym's own stop flushes the queues *before* joining, so a thread blocked on a full queue puts one
         more observation after the flush, and the next episode would start from that stale one."""
-        sim = self.sim.energyplus_simulator
-        sim.stop()
+        self.sim.energyplus_simulator.stop()
         for q in (self.sim.obs_queue, self.sim.info_queue, self.sim.act_queue):
             while not q.empty():
                 q.get_nowait()
@@ -355,7 +344,7 @@ class SinergymMonthEnv(gym.Env):
 
 
 # ------------------------------------------------------------------------------------------ demonstrator
-class RBCDemonstrator:
+class RBCDemonstrator(Demonstrator):
     """SinerGym's ``RBC5Zone`` (seasonal comfort band from the date) as a flowdpt demonstrator in [-1, 1].
 
     It reads the date from the env's raw observation (privileged, un-normalised), not from ``observation``."""
@@ -364,9 +353,6 @@ class RBCDemonstrator:
         from sinergym.utils.controllers import RBC5Zone
         self.env = env
         self.rbc = RBC5Zone(env.sim)  # the bare EplusEnv: the controller reads its variable names
-
-    def reset(self) -> None:
-        pass
 
     def __call__(self, observation: np.ndarray) -> np.ndarray:
         setpoints = np.asarray(self.rbc.act(self.env.raw_obs), np.float64)
@@ -403,13 +389,12 @@ def _tasks() -> list[Task]:
                             "episode_steps": {str(m): month_steps(m) for m in months},
                             # two EnergyPlus runs in one process crash it (a segfault in its C API, seen
                             # in evaluation with two seeds): each env gets its own process
-                            "env_per_process": True},
-                    extra=EXTRA, aliases=(name,)))
+                            "env_per_process": True}, aliases=(name,)))
     return out
 
 
 def make_env(task: Task, seed: int | None = None, *, normalise: bool = True) -> SinergymMonthEnv:
-    """The task's env; ``normalise=False`` gives raw observations (used to measure the constants)."""
+    """The family's env factory; ``normalise=False`` gives raw observations (to measure the constants)."""
     p = task.params
     _import_sinergym(task.name)  # a missing suite is the first thing to say
     norm = None
@@ -423,10 +408,6 @@ def make_env(task: Task, seed: int | None = None, *, normalise: bool = True) -> 
                             seed=seed)
 
 
-def _make_env(task: Task, seed: int | None) -> gym.Env:
-    return make_env(task, seed)
-
-
 def _make_demonstrator(task: Task, env: gym.Env) -> RBCDemonstrator:
     base = env.unwrapped
     if not isinstance(base, SinergymMonthEnv):
@@ -434,4 +415,4 @@ def _make_demonstrator(task: Task, env: gym.Env) -> RBCDemonstrator:
     return RBCDemonstrator(base)
 
 
-register_family(DOMAIN, _tasks(), _make_env, _make_demonstrator, extra=EXTRA, replace=True)
+register_family(DOMAIN, _tasks(), make_env, _make_demonstrator, extra=EXTRA, replace=True)

@@ -90,7 +90,8 @@ def test_recipe_base_merges_key_by_key(tmp_path):
     assert (kin.train.data.late_windows, kin.train.steps, kin.train.model) == (0.3, 4500, cpu.train.model)
     assert kin.eval.retrieval_lambda == 10 and kin.eval.workers == cpu.eval.workers
     assert (kin.eval.prompt_source, kin.eval.prompt_select, kin.train.data.nearest_windows,
-            kin.train.data.nearest_domains) == ("demonstrator", "auto", 0.3, ["metaworld"])
+            kin.train.data.nearest_domains) == ("demonstrator", "auto", 0.3, ["metaworld", "kinetix"])
+    assert (kin.train.data.augment, kin.train.data.augment_domains) == (0.5, ["kinetix"])
     (tmp_path / "sub").mkdir()
     (tmp_path / "sub" / "a.yaml").write_text("base: cpu\nsuites:\n  mujoco: {eval_seeds: 7}\n"
                                              "train: {steps: 10, model: {n_layers: 2}}\n")
@@ -152,11 +153,13 @@ def test_only_suites_keeps_the_recipe_and_gives_new_suites_the_default_budget():
     assert mine.suites["my-family"] == SuiteBudget() and mine.suites["kinetix"] == kin.suites["kinetix"]
     assert (mine.eval, mine.collect, mine.name) == (kin.eval, kin.collect, kin.name)
     assert (mine.train.steps, mine.train.model, mine.train.optim) == (kin.train.steps, kin.train.model, kin.train.optim)
-    # the per-domain levers keep the suites that remain: a share for Kinetix, no retrieved Meta-World contexts
+    # the per-domain levers keep the suites that remain: Kinetix's share, retrieval and augmentation, not Meta-World's
     assert mine.train.data.domain_share == {"kinetix": kin.train.data.domain_share["kinetix"]}
-    assert kin.train.data.nearest_windows and not mine.train.data.nearest_windows
+    assert (mine.train.data.nearest_domains, mine.train.data.augment_domains) == (["kinetix"], ["kinetix"])
+    assert mine.train.data.nearest_windows == kin.train.data.nearest_windows and mine.train.data.augment == 0.5
     alone = kin.only_suites("point-goal").train.data
     assert alone.domain_share is None and alone.late_windows == kin.train.data.late_windows
+    assert (alone.nearest_windows, alone.nearest_domains, alone.augment, alone.augment_domains) == (0, None, 0, None)
     assert "metaworld" in kin.suites and mine.suites["kinetix"] is not kin.suites["kinetix"]  # a copy
     assert list(kin.only_suites(["mujoco"]).suites) == ["mujoco"]
     # a domain whose selected tasks are all held out trains nothing: its share goes, as the sampler requires

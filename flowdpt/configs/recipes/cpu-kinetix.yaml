@@ -16,10 +16,14 @@ suites:
 train:
   # late_windows: 30 % of windows from the history's last tenth, where a context looks like a demonstrator prompt
   # context_query: a quarter of the query states taken from the context, so copying a matching state is rewarded
-  # nearest_*: 30 % of Meta-World samples get the query's 128 nearest transitions (of a 4-window span) as context,
-  #   as prompt_select reads them at evaluation; Meta-World only, since elsewhere it costs imitation
+  # nearest_*: 30 % of Meta-World and Kinetix samples get the query's 128 nearest transitions (of a 4-window span)
+  #   as context, as prompt_select reads them at evaluation; not elsewhere, since there it costs imitation
+  # augment: half of the Kinetix samples seen through a random orthogonal map of the observations and a signed
+  #   permutation of the actions, so the query alone no longer names the level and copying the retrieved
+  #   neighbours' actions is what pays (the model alone then reads Kinetix prompts)
   # domain_share: MuJoCo's share doubled (still learning at 4,500 steps), taken from domains already at their demonstrators
-  data: {late_windows: 0.3, context_query: 0.25, nearest_windows: 0.3, nearest_span: 4, nearest_domains: [metaworld],
+  data: {late_windows: 0.3, context_query: 0.25, nearest_windows: 0.3, nearest_span: 4,
+         nearest_domains: [metaworld, kinetix], augment: 0.5, augment_domains: [kinetix],
          domain_share: {kinetix: 1.25, mujoco: 3.0, controlgym: 0.5, sinergym: 0.25}}
   steps: 4500                      # keeps collect + train + evaluate within 2 hours on 2 cores
 # Offline prompts: 512 transitions rolled by the demonstrator (a collected history's end mixes in noisy episodes);

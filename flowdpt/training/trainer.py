@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
+from threadpoolctl import threadpool_limits
 from torch.nn.parallel import DistributedDataParallel as DDP
 from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
@@ -221,13 +222,16 @@ class Trainer:
         """``resume``: whether this run continues the folder's run (default: as the Trainer was built; a
         Trainer that loaded a checkpoint resumes). ``fresh``: replace a run already in the folder. A folder
         holding a run is refused without one of them."""
-        if self.rank != 0:
-            return self._train()
-        if resume is None:
-            resume = self.resume or self.step > 0
-        with exclusive(self.out, "flowdpt train"):  # a second run into the same directory refuses
-            claim_run_dir(self.out, resume, fresh)
-            return self._train()
+        # numpy's BLAS threads (task augmentation's per-sample QR) keep spinning after each call on the cores torch
+        # computes on: with Kinetix augmented, one BLAS thread took a step from 0.39 to 0.32 s (0.30 unaugmented)
+        with threadpool_limits(limits=1, user_api="blas"):
+            if self.rank != 0:
+                return self._train()
+            if resume is None:
+                resume = self.resume or self.step > 0
+            with exclusive(self.out, "flowdpt train"):  # a second run into the same directory refuses
+                claim_run_dir(self.out, resume, fresh)
+                return self._train()
 
     def _train(self) -> Path | None:
         cfg = self.cfg

@@ -1,10 +1,7 @@
 """Durable, atomic file writes: a unique temp file in the target's folder, fsync, rename, fsync of the folder.
-
-A reader sees the old file or the new one, never half of one, after a kill and after a power loss; two writers
-never share a temp name; and no write goes through a symbolic link, so a downloaded folder holding
-``metrics.jsonl -> ~/.bashrc`` cannot make flowdpt overwrite the user's file. Temp names end in ``.partial``
-(directories in ``.tmp``), the suffixes that collection and ``data check`` already treat as unfinished.
-"""
+A reader sees the old file or the new one, never half of one, even after a kill or a power loss; no write goes
+through a symbolic link (a downloaded ``metrics.jsonl -> ~/.bashrc`` must not overwrite the user's file). Temp
+names end in ``.partial`` (folders ``.tmp``), which collection and ``data check`` treat as unfinished."""
 from __future__ import annotations
 
 import hashlib
@@ -33,38 +30,40 @@ def refuse_symlink(path: str | Path) -> None:
 def real_dirs(root: str | Path, path: str | Path) -> Path:
     """Create ``path``'s folders below ``root`` (which the user chose, and may be a link), refusing any of
     them that is a symbolic link: a downloaded ``jobs -> /elsewhere`` would put every write there."""
-    root, path = Path(root), Path(path)
-    cur = root
-    for part in path.relative_to(root).parts:
+    cur, path = Path(root), Path(path)
+    for part in path.relative_to(cur).parts:
         cur = cur / part
         refuse_symlink(cur)
         cur.mkdir(parents=True, exist_ok=True)
     return path
 
 
-def fsync_dir(directory: str | Path) -> None:
-    """Make a rename or a new entry in ``directory`` durable (a no-op where folders cannot be opened)."""
-    with suppress(OSError):
-        fd = os.open(directory, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def fsync_file(path: str | Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+def fsync_file(path: str | Path, flags: int = os.O_NOFOLLOW) -> None:
+    fd = os.open(path, os.O_RDONLY | flags)
     try:
         os.fsync(fd)
     finally:
         os.close(fd)
 
 
+def fsync_dir(directory: str | Path) -> None:
+    """Make a rename or a new entry in ``directory`` durable (a no-op where folders cannot be opened)."""
+    with suppress(OSError):
+        fsync_file(directory, getattr(os, "O_DIRECTORY", 0))
+
+
+def fsync_tree(folder: str | Path) -> None:
+    """fsync every regular file below ``folder``, then the folder: before it is renamed into place."""
+    for p in Path(folder).rglob("*"):
+        if p.is_file() and not p.is_symlink():
+            fsync_file(p)
+    fsync_dir(folder)
+
+
 @contextmanager
 def atomic_path(path: str | Path, suffix: str = ".partial") -> Iterator[Path]:
-    """Yield a fresh temp path beside ``path`` for writers that need a file name (h5py, safetensors,
-    torch.save, numpy); when the block ends without an error it is fsynced and renamed onto ``path``.
-    On an error the temp file is removed and ``path`` is untouched."""
+    """Yield a fresh temp path beside ``path`` for writers that need a file name (h5py, torch.save, numpy),
+    fsynced and renamed onto ``path`` when the block succeeds; on an error removed, ``path`` untouched."""
     path = Path(path)
     refuse_symlink(path)
     fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)  # O_EXCL: no link
@@ -84,10 +83,15 @@ def atomic_path(path: str | Path, suffix: str = ".partial") -> Iterator[Path]:
         raise
 
 
+def save_npz_atomic(path: str | Path, arrays: dict) -> None:
+    import numpy as np
+    with atomic_path(path, suffix=".partial.npz") as tmp:  # numpy adds .npz to a name without it
+        np.savez(tmp, **arrays)
+
+
 def remove_temps(folder: str | Path, names: set[str]) -> None:
-    """Remove ``atomic_path``'s temp files (``.<name>.<random>.partial``) of the files ``names`` in ``folder``:
-    what a killed writer left. Only for a writer that no live process shares the files with (it holds their
-    folder's lock)."""
+    """Remove what killed writers left of ``atomic_path``'s temp files (``.<name>.<random>.partial``) for the
+    files ``names`` in ``folder``. Only for a writer holding the folder's lock (no live process shares them)."""
     for p in Path(folder).glob(".*.partial"):
         if p.name[1:-len(".partial")].rsplit(".", 1)[0] in names:
             p.unlink(missing_ok=True)
@@ -96,26 +100,20 @@ def remove_temps(folder: str | Path, names: set[str]) -> None:
 def atomic_write(path: str | Path, data: bytes | str) -> None:
     """Write ``data`` (str as UTF-8) to ``path`` atomically and durably."""
     raw = data.encode() if isinstance(data, str) else data
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(raw)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(raw)
 
 
 @contextmanager
 def atomic_dir(path: str | Path) -> Iterator[Path]:
-    """Yield a fresh temp folder beside ``path``; on success every file in it and the folder are fsynced and
-    it is renamed onto ``path``, replacing a folder of that name (``path`` may not be a symbolic link). On an
-    error it is removed and ``path`` is untouched."""
+    """``atomic_path`` for a folder, which replaces a folder of that name (its files and itself fsynced first)."""
     path = Path(path)
     refuse_symlink(path)
     tmp = Path(tempfile.mkdtemp(prefix=f"{path.name}.", suffix=".tmp", dir=path.parent))
     try:
         os.chmod(tmp, 0o777 & ~_UMASK)
         yield tmp
-        for p in tmp.rglob("*"):
-            if p.is_file() and not p.is_symlink():
-                fsync_file(p)
-        fsync_dir(tmp)
+        fsync_tree(tmp)
         refuse_symlink(path)
         if path.is_dir():  # an older copy under the same name (a checkpoint of one step saved again)
             shutil.rmtree(path)
@@ -126,15 +124,19 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
         raise
 
 
-def open_append(path: str | Path) -> IO[str]:
-    """``open(path, "a")`` that refuses a symbolic link (O_NOFOLLOW) instead of appending to its target."""
+def open_nofollow(path: str | Path, flags: int, mode: int, what: str) -> int:
+    """``os.open`` with O_NOFOLLOW: a symbolic link at ``path``, or any failure, is a FlowDPTError naming it."""
     refuse_symlink(path)
     try:
-        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW, 0o666)
+        return os.open(path, flags | os.O_NOFOLLOW, mode)
     except OSError as e:
         refuse_symlink(path)  # replaced by a link since the check
-        raise FlowDPTError(f"{path}: cannot open for appending ({e.strerror})") from None
-    return os.fdopen(fd, "a")
+        raise FlowDPTError(f"{path}: cannot open {what} ({e.strerror})") from None
+
+
+def open_append(path: str | Path) -> IO[str]:
+    """``open(path, "a")`` that refuses a symbolic link (O_NOFOLLOW) instead of appending to its target."""
+    return os.fdopen(open_nofollow(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666, "for appending"), "a")
 
 
 def cache_dir() -> Path:

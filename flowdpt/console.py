@@ -17,7 +17,5 @@ def print_table(rows: list[dict[str, Any]], cols: Sequence[str], file=None) -> N
     file = file or sys.stdout
     cells = [[fmt(r.get(c)) for c in cols] for r in rows]
     w = [max(len(c), *(len(row[i]) for row in cells)) if cells else len(c) for i, c in enumerate(cols)]
-    print("  ".join(c.ljust(w[i]) for i, c in enumerate(cols)), file=file)
-    print("  ".join("-" * w[i] for i in range(len(cols))), file=file)
-    for row in cells:
+    for row in [list(cols), ["-" * x for x in w], *cells]:  # header, rule, rows
         print("  ".join(v.ljust(w[i]) for i, v in enumerate(row)), file=file)

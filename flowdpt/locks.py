@@ -1,11 +1,7 @@
-"""One writer per directory: an advisory ``flock`` on ``DIR/.flowdpt.lock``.
-
-The kernel drops a flock when its holder exits, however it exits, so a crashed or killed run never leaves a
-directory locked and nothing needs cleaning up. The lock file names its holder for the error message and is
-removed on release (a killed holder leaves it behind, unlocked, and the next run takes it). Locks are
-re-entrant within a process (``flowdpt reproduce`` collects and trains in one). flock is not reliable on
-every network file system; sharded cluster runs write disjoint task directories and do not rely on it.
-"""
+"""One writer per directory: an advisory ``flock`` on ``DIR/.flowdpt.lock``, which the kernel drops however its
+holder exits (a killed run never leaves a directory locked); the file names the holder for the error message.
+Re-entrant within a process (``flowdpt reproduce`` collects and trains in one). flock is unreliable on some
+network file systems; sharded runs write disjoint directories."""
 from __future__ import annotations
 
 import fcntl
@@ -18,7 +14,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
-from .atomic import refuse_symlink
+from .atomic import open_nofollow, refuse_symlink
 from .errors import FlowDPTError
 
 LOCK_FILE = ".flowdpt.lock"
@@ -26,14 +22,9 @@ _held: dict[str, int] = {}  # lock path -> depth, for re-entry within this proce
 
 
 def _open_lock(path: Path) -> int:
-    """Open (or create) the lock file without following a symbolic link: a downloaded folder whose lock file
-    points at one of the user's files must not get that file truncated or overwritten."""
-    refuse_symlink(path)
-    try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
-    except OSError as e:
-        refuse_symlink(path)  # replaced by a link since the check
-        raise FlowDPTError(f"{path}: cannot open the lock file ({e.strerror})") from None
+    """Open (or create) the lock file without following a symbolic link: a downloaded lock file pointing at
+    one of the user's files must not get it truncated."""
+    fd = open_nofollow(path, os.O_RDWR | os.O_CREAT, 0o644, "the lock file")
     if not stat.S_ISREG(os.fstat(fd).st_mode):
         os.close(fd)
         raise FlowDPTError(f"{path}: the lock file is not a regular file; remove it and rerun")

@@ -273,3 +273,18 @@ def test_a_task_collected_with_other_settings_is_not_done_and_is_refused_with_it
     rows = collect(name, out, CollectConfig(episodes=3, score_episodes=1, workers=1), progress=False, overwrite=True)
     assert not rows[0]["skipped"] and json.loads(metadata_path(d).read_text())["collection"]["episodes"] == 3
     assert collect(name, out, CollectConfig(episodes=3, score_episodes=1, workers=1), progress=False)[0]["skipped"]
+
+
+def test_a_lock_file_left_on_a_complete_task_is_removed_by_the_next_run(tmp_path):
+    """A run killed after the task's JSON says complete but before it released its lock leaves the (unlocked)
+    lock file in the task folder: the next run skips the task and removes it, so `data check` finds no extra
+    file and the folder is what an uninterrupted run leaves."""
+    from flowdpt.locks import LOCK_FILE
+    out, name = tmp_path / "data", "point-goal/angle-000.0"
+    cfg = CollectConfig(episodes=2, score_episodes=1, workers=1)
+    collect(name, out, cfg, progress=False)
+    d = task_dir(out, get_task(name))
+    files = sorted(p.name for p in d.iterdir())
+    (d / LOCK_FILE).write_text(json.dumps({"what": "flowdpt collect", "pid": 1}))
+    assert collect(name, out, cfg, progress=False)[0]["skipped"]
+    assert sorted(p.name for p in d.iterdir()) == files

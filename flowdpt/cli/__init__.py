@@ -1,5 +1,5 @@
-"""The ``flowdpt`` command line. Each command group lives in a module of its own that registers its subparsers
-through ``add(subparsers)``; a command's implementation (and torch) is imported only when that command runs."""
+"""The ``flowdpt`` command line: each command group's module registers its subparsers (``add``); a command's
+implementation (and torch) is imported only when it runs."""
 from __future__ import annotations
 
 import argparse
@@ -14,8 +14,8 @@ GROUPS = (data, model, evaluation, experiments, demonstrators, interop)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="flowdpt", description="The ``flowdpt`` command line: tasks, collect, data, "
-                                "model, train, eval, analyze, reproduce, ablate, demo, demonstrators, convert.")
+    p = argparse.ArgumentParser(prog="flowdpt", description="flowdpt: collect learning histories, train the "
+                                "in-context transformer, evaluate it on held-out tasks.")
     p.add_argument("--plugin", action="append", help="import this module first (it may register task families)")
     sub = p.add_subparsers(dest="cmd", required=True)
     for group in GROUPS:

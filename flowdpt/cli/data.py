@@ -28,8 +28,7 @@ def add(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--workers", type=int, default=0, help="parallel processes (0: one per core)")
     c.add_argument("--shard", help="K/N: collect only the K-th of N disjoint slices of the task list")
-    c.add_argument("--overwrite", action="store_true",
-                   help="collect again the tasks that were collected with other settings (else refused)")
+    c.add_argument("--overwrite", action="store_true", help="collect again tasks collected with other settings")
     c.set_defaults(fn=cmd_collect)
 
     data = sub.add_parser("data", help="dataset tools").add_subparsers(dest="sub", required=True)
@@ -106,6 +105,5 @@ def cmd_data_check(a: argparse.Namespace) -> int:
 
 def cmd_data_merge(a: argparse.Namespace) -> int:
     from ..data.check import merge_datasets
-    n = merge_datasets(a.out, a.sources, move=a.move)
-    print(f"merged {n} task(s) into {a.out}")
+    print(f"merged {merge_datasets(a.out, a.sources, move=a.move)} task(s) into {a.out}")
     return 0

@@ -8,19 +8,15 @@ from ..errors import FlowDPTError
 
 def add(sub: argparse._SubParsersAction) -> None:
     dm = sub.add_parser("demonstrators", help="trained demonstrators").add_subparsers(dest="sub", required=True)
-    dt = dm.add_parser("train", help="train a demonstrator (Stable-Baselines3; PPO in JAX for kinetix/<level>) "
-                                     "and export its actor")
-    dt.add_argument("--env", required=True, help="a Gymnasium id with a recipe, e.g. Hopper-v4, or a Kinetix task, "
-                                                 "e.g. kinetix/s-h0-weak-thrust-v1")
+    dt = dm.add_parser("train", help="train a demonstrator and export its actor")
+    dt.add_argument("--env", required=True, help="a Gymnasium id with a recipe (Hopper-v4) or a Kinetix task")
     dt.add_argument("--steps", type=int, help="environment steps (default: the env's recipe)")
     dt.add_argument("--algo", choices=["sac", "td3", "ppo"], help="default: the env's recipe")
     dt.add_argument("--seed", type=int, default=0)
     dt.add_argument("--out", help="default: runs/demonstrators/<env>")
-    dt.add_argument("--eval-every", type=int, help="environment steps between evaluations (default 10000; Kinetix: "
-                                                   "every 5 PPO updates)")
+    dt.add_argument("--eval-every", type=int, help="env steps between evaluations (default 10000; Kinetix: 5 updates)")
     dt.add_argument("--eval-episodes", type=int, default=5)
-    dt.add_argument("--resume", action="store_true",
-                    help="continue from <out>/sb3_model.zip (Kinetix: <out>/ppo_state.msgpack)")
+    dt.add_argument("--resume", action="store_true", help="continue from the saved model in --out")
     dt.set_defaults(fn=cmd_demonstrators_train)
 
 

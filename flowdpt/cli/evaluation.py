@@ -1,5 +1,4 @@
-"""Evaluation commands: ``eval``, ``eval-merge`` (sharded evaluations into one), ``analyze`` and
-``analyze-report`` (the report rebuilt from the analyses' JSON alone)."""
+"""Evaluation commands: ``eval``, ``eval-merge`` (sharded evaluations into one), ``analyze``, ``analyze-report``."""
 from __future__ import annotations
 
 import argparse
@@ -28,41 +27,29 @@ def add(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--device", default="auto")
     e.add_argument("--steps", type=int, help="Heun steps (default: the checkpoint's, 32)")
     e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--other-prompt", action="store_true",
-                   help="offline: also run each task with another task's prompt (same group) and report the "
-                        "context gain, own - other")
-    e.add_argument("--empty-context", action="store_true",
-                   help="offline: also run each task with an empty context (the query alone) and report the "
-                        "context gain, own - empty")
+    e.add_argument("--other-prompt", action="store_true", help="offline: also with another task's prompt (same group)")
+    e.add_argument("--empty-context", action="store_true", help="offline: also with an empty context (the query alone)")
     e.add_argument("--policy", choices=["model", "retrieval"], default="model",
-                   help="retrieval: no model, the nearest prompt state's action (REGENT's Retrieve and Play "
-                        "baseline; offline only): what copying the prompt alone scores")
+                   help="retrieval: the nearest prompt state's action, no model (REGENT's baseline; offline only)")
     e.add_argument("--retrieval-lambda", type=float, default=0.0,
-                   help="> 0: mix the model's action with the nearest prompt state's, weight exp(-lambda d/d_max) "
-                        "(REGENT's interpolation; 0: the model alone)")
-    e.add_argument("--prompt-select", choices=["auto", "last", "nearest"], default="auto",
-                   help="of a prompt longer than the context, the model sees its last transitions, or at every "
-                        "step the ones nearest the observation (REGENT's retrieved context); auto: nearest for "
-                        "the groups the checkpoint was trained on retrieved contexts, last elsewhere")
+                   help="> 0: mix in the nearest prompt state's action, weight exp(-lambda d/d_max) (REGENT)")
+    e.add_argument("--prompt-select", choices=["auto", "last", "nearest"], default="auto", help="of a prompt longer "
+                   "than the context: its last transitions, or those nearest the observation (auto: as trained)")
     e.add_argument("--workers", type=int, default=1, help="batches of tasks evaluated in parallel processes")
-    e.add_argument("--batch-tasks", type=int, default=16,
-                   help="tasks of one group stepped together through one forward per step (1: one at a time)")
+    e.add_argument("--batch-tasks", type=int, default=16, help="tasks of one group stepped through one forward")
     e.add_argument("--shard", help="K/N: run only the K-th of N disjoint slices of the jobs (then `eval-merge`)")
     e.set_defaults(fn=cmd_eval)
 
-    em = sub.add_parser("eval-merge", help="merge the job results of sharded `eval --shard` runs into one "
-                                           "results.json and plot")
+    em = sub.add_parser("eval-merge", help="merge the results of sharded `eval --shard` runs into one")
     em.add_argument("dirs", nargs="+", metavar="DIR", help="the evaluation directories of the shards")
     em.add_argument("--out", required=True, help="the merged evaluation directory")
     em.add_argument("--mode", choices=MODES, default="online", help="which of the shards' results to merge")
     em.set_defaults(fn=cmd_eval_merge)
 
-    an = sub.add_parser("analyze", help="the paper's analyses of a checkpoint: prompt sweep, online curves, "
-                                        "action-belief contraction (JSON + PNG + report.md)")
+    an = sub.add_parser("analyze", help="the paper's analyses of a checkpoint: prompt sweep, online curves, belief")
     an.add_argument("checkpoint", help="a checkpoint or run directory")
     an.add_argument("--out", required=True, help="the report directory")
-    an.add_argument("--analysis", action="append", choices=["prompt-sweep", "online", "belief"],
-                    help="which (repeatable; default: all three)")
+    an.add_argument("--analysis", action="append", choices=["prompt-sweep", "online", "belief"], help="default: all")
     an.add_argument("--tasks", default="test", help="held-out tasks analysed (globs, or train / test / all)")
     an.add_argument("--train-tasks", default="train", help="training tasks of the online curves")
     an.add_argument("--belief-tasks", help="tasks of the belief analysis (default: the first two of --tasks)")
@@ -75,8 +62,7 @@ def add(sub: argparse._SubParsersAction) -> None:
     an.add_argument("--seed", type=int, default=0)
     an.set_defaults(fn=cmd_analyze)
 
-    ar = sub.add_parser("analyze-report", help="rebuild DIR/report.md and its PNGs from the JSON that `analyze` "
-                                               "wrote there (no model, no environment)")
+    ar = sub.add_parser("analyze-report", help="rebuild DIR/report.md and its PNGs from `analyze`'s JSON alone")
     ar.add_argument("dir", help="the report directory of an earlier `analyze --out`")
     ar.set_defaults(fn=cmd_analyze_report)
 
@@ -90,10 +76,8 @@ def cmd_eval(a: argparse.Namespace) -> int:
     tasks = select_checkpoint_tasks(metadata, a.tasks)
     if isinstance(config.get("converted_from"), dict):  # the authors' weights on flowdpt's envs
         from ..interop import layout_warning
-        for t in tasks:
-            w = layout_warning(t, metadata[t])
-            if w:
-                print(f"warning: {w}", file=sys.stderr)
+        for w in filter(None, (layout_warning(t, metadata[t]) for t in tasks)):
+            print(f"warning: {w}", file=sys.stderr)
     if a.mode == "offline" and a.prompt_source == "dataset" and not a.data:
         raise FlowDPTError("--prompt-source dataset needs --data DIR (the dataset holding the tasks' histories)")
     if a.mode == "offline":
@@ -127,8 +111,7 @@ def cmd_eval(a: argparse.Namespace) -> int:
         from ..data.format import write_json_atomic
         from ..evaluation.report import context_gain_table
         res["context_gain"] = context_gain_table(own, records)
-        for c in controls:
-            res[f"records_{c}"] = [r for r in records if r.get("condition") == c]
+        res.update({f"records_{c}": [r for r in records if r.get("condition") == c] for c in controls})
         write_json_atomic(out / "results.json", res)
         print("context gain (mean normalised score with the task's own prompt minus with another task's prompt, "
               "and minus with an empty context):")
@@ -145,8 +128,7 @@ def cmd_eval_merge(a: argparse.Namespace) -> int:
     if not records:
         raise FlowDPTError(f"no {a.mode} job results under {', '.join(a.dirs)} (expected <dir>/jobs/*.json)")
     out = Path(a.out)
-    res = write_results(out, records, a.mode, {"merged_from": a.dirs})
-    _print_eval(res, a.mode, out)
+    _print_eval(write_results(out, records, a.mode, {"merged_from": a.dirs}), a.mode, out)
     return 0
 
 
@@ -170,17 +152,15 @@ def cmd_analyze(a: argparse.Namespace) -> int:
     config, metadata, ck = read_checkpoint_info(a.checkpoint)
     L = int(config["model"]["context_len"])
     test = select_checkpoint_tasks(metadata, a.tasks)
-    common = dict(seeds=a.seeds, source=a.prompt_source, data=a.data, workers=a.workers, seed0=a.seed,
-                  plugins=tuple(a.plugin or ()))
+    common = dict(context_len=L, seeds=a.seeds, source=a.prompt_source, data=a.data, workers=a.workers,
+                  seed0=a.seed, plugins=tuple(a.plugin or ()))
     for name in a.analysis or analyses.ANALYSES:
         t0 = time.perf_counter()
         if name == "prompt-sweep":
-            res = analyses.prompt_sweep(ck, test, out / "prompt-sweep", context_len=L, episodes=a.episodes or 2,
-                                        **common)
+            res = analyses.prompt_sweep(ck, test, out / "prompt-sweep", episodes=a.episodes or 2, **common)
         elif name == "online":
             train = select_checkpoint_tasks(metadata, a.train_tasks)
-            res = analyses.online_curves(ck, train, test, out / "online", context_len=L,
-                                         episodes=a.episodes or 10, **common)
+            res = analyses.online_curves(ck, train, test, out / "online", episodes=a.episodes or 10, **common)
         else:
             from ..inference import Agent
             tasks = select_checkpoint_tasks(metadata, a.belief_tasks) if a.belief_tasks else test[:2]
@@ -199,9 +179,8 @@ def cmd_analyze_report(a: argparse.Namespace) -> int:
 
 
 def default_eval_dir(ck: Path, what: str) -> Path:
-    """Where ``flowdpt eval`` writes without ``--out``: ``<run>/eval/<checkpoint>-<what>`` for a training run's
-    checkpoint, else ``eval-<checkpoint>-<what>`` beside it; never inside it, since a checkpoint folder is
-    replaced whole when it is saved again."""
+    """``flowdpt eval``'s default ``--out``: ``<run>/eval/<checkpoint>-<what>``, else ``eval-<checkpoint>-<what>``
+    beside it; never inside it (a checkpoint folder is replaced whole when saved again)."""
     if ck.parent.name == "checkpoints":
         return ck.parent.parent / "eval" / f"{ck.name}-{what}"
     return ck.parent / f"eval-{ck.name}-{what}"

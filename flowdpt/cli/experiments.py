@@ -1,5 +1,4 @@
-"""Experiment commands, each a resumable collect -> train -> evaluate -> report run: ``reproduce``, ``ablate``
-and ``demo``."""
+"""Experiment commands, each a resumable collect -> train -> evaluate -> report run: reproduce, ablate, demo."""
 from __future__ import annotations
 
 import argparse
@@ -11,33 +10,25 @@ def add(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser("reproduce", help="collect -> train -> evaluate -> report for a recipe (resumable)")
     r.add_argument("--recipe", default="cpu", help="a shipped recipe (cpu, paper, smoke) or a YAML path")
     r.add_argument("--out", help="output directory (data/, train/, eval/, results.json, report.md)")
-    r.add_argument("--stage", action="append", choices=["collect", "train", "evaluate", "report"],
-                   help="run only this stage (repeatable); default: all four")
+    r.add_argument("--stage", action="append", choices=["collect", "train", "evaluate", "report"], help="default: all")
     r.add_argument("--dry-run", action="store_true", help="print the plan and the expected time; run nothing")
     r.add_argument("--workers", type=int, help="evaluation processes (default: the recipe's)")
     r.add_argument("--shard", help="K/N: evaluate only the K-th of N slices of the jobs (a SLURM array)")
     r.add_argument("--no-progress", action="store_true")
-    r.add_argument("--suites", help="A[,B]: run only these suites; one the recipe does not name gets the default "
-                                    "budget (a plugin family with a shipped recipe's settings)")
+    r.add_argument("--suites", help="A[,B]: run only these suites (one the recipe does not name: the default budget)")
     r.set_defaults(fn=cmd_reproduce)
 
     ab = sub.add_parser("ablate", help="ablations as one command: train the variants alike, evaluate, report")
-    ab.add_argument("what", choices=["head", "ad"], help="head: the flow head against the Gaussian head; ad: DPT "
-                                                         "against Algorithm Distillation on the same data")
-    ab.add_argument("--family", help="the task family (default: detour, the multimodal one, for head; point-goal "
-                                     "for ad)")
-    ab.add_argument("--out", required=True, help="the ablation directory (data/, one run dir per arm, eval/, "
-                                                 "the report's JSON, markdown and PNGs)")
+    ab.add_argument("what", choices=["head", "ad"], help="head: flow vs Gaussian head; ad: DPT vs AD (Vintix I)")
+    ab.add_argument("--family", help="the task family (default: detour for head, point-goal for ad)")
+    ab.add_argument("--out", required=True, help="the ablation directory (data/, a run dir per arm, eval/, report)")
     ab.add_argument("--steps", type=int, help="training steps of each arm (default: the ablation's budget)")
     ab.add_argument("--seed", type=int, default=0)
-    ab.add_argument("--config", help="a TrainConfig YAML or shipped name used for both arms (default: the "
-                                     "ablation's small model)")
-    ab.add_argument("--dpt", metavar="CKPT", help="ad: the DPT arm is this checkpoint; AD is trained with its "
-                                                  "training config (data, model, batch, steps, seed)")
+    ab.add_argument("--config", help="a TrainConfig YAML or shipped name for both arms (default: a small model)")
+    ab.add_argument("--dpt", metavar="CKPT", help="ad: the DPT arm is this checkpoint; AD trains with its config")
     ab.add_argument("--data", metavar="DIR", help="ad: an existing dataset holding the family (no collection)")
     ab.add_argument("--stage", action="append", choices=["collect", "train", "evaluate", "belief", "report"],
-                    help="run only this stage (repeatable; default: all; `report` alone rebuilds the report "
-                         "from the JSON; belief: head only)")
+                    help="run only this stage (repeatable; default: all; belief: head only)")
     ab.add_argument("--workers", type=int, default=1, help="evaluation processes")
     ab.add_argument("--no-progress", action="store_true")
     ab.set_defaults(fn=cmd_ablate)
@@ -47,9 +38,7 @@ def add(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--quick", action="store_true", help="a 2-minute smoke version (thresholds not enforced)")
     d.add_argument("--steps", type=int, help="training steps (default: the demo's budget)")
     d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--layout", choices=["paper", "cached"], default="paper",
-                   help="the model layout (cached: the context's keys and values are kept between actions, "
-                        "and each training query copy has a query state of its own)")
+    d.add_argument("--layout", choices=["paper", "cached"], default="paper", help="cached: keys and values are kept")
     d.set_defaults(fn=cmd_demo)
 
 
@@ -77,12 +66,11 @@ def cmd_demo(a: argparse.Namespace) -> int:
 def cmd_ablate(a: argparse.Namespace) -> int:
     common = dict(steps=a.steps, seed=a.seed, config=a.config, stages=a.stage, workers=a.workers,
                   progress=not a.no_progress)
+    from ..experiments import ablate
     if a.what == "ad":
-        from ..experiments.ablate import run_ad_ablation
-        run_ad_ablation(a.out, family=a.family or "point-goal", dpt=a.dpt, data=a.data, **common)
+        ablate.run_ad_ablation(a.out, family=a.family or "point-goal", dpt=a.dpt, data=a.data, **common)
     elif a.dpt or a.data:
         raise FlowDPTError("--dpt and --data belong to `flowdpt ablate ad`")
     else:
-        from ..experiments.ablate import run_head_ablation
-        run_head_ablation(a.family or "detour", a.out, **common)
+        ablate.run_head_ablation(a.family or "detour", a.out, **common)
     return 0

@@ -1,9 +1,6 @@
-"""Continuous Noise Distillation: one long history per task whose actions go from random to demonstrator.
-
-Executed action a = clip((1 - eps) * demo(s) + eps * u), u ~ U(action box), eps decaying over the history;
-every step also stores demo(s) for the visited state (the DPT target). Tasks run in parallel processes; a
-task counts as done only once its metadata JSON, written last and atomically, says so.
-"""
+"""Continuous Noise Distillation: one long history per task whose actions go from random to demonstrator:
+a = clip((1 - eps) * demo(s) + eps * u), u ~ U(action box), eps decaying over the history; each step also stores
+demo(s) (the DPT target). A task is done only once its metadata JSON, written last, says so."""
 from __future__ import annotations
 
 import multiprocessing as mp
@@ -22,10 +19,9 @@ from tqdm.auto import tqdm
 
 from .. import __version__
 from ..atomic import real_dirs
-from ..data.format import (file_sha256, history_files, metadata_path, task_complete, write_history,
-                           write_json_atomic)
+from ..data.format import file_sha256, history_files, metadata_path, task_complete, write_history, write_json_atomic
 from ..errors import FlowDPTError
-from ..locks import exclusive
+from ..locks import LOCK_FILE, exclusive
 from ..shards import take_shard
 from ..tasks import Task, get_task, load_plugins, policy_episodes, select_tasks
 from .schedules import make_schedule
@@ -86,7 +82,7 @@ def collect_history(task: Task, cfg: CollectConfig, index: int = 0) -> dict[str,
         raise FlowDPTError(f"task {task.name!r}: CND needs a bounded action box, got low={low}, high={high}")
     rng = np.random.default_rng(ss.spawn(1)[0])
     schedule = make_schedule(cfg.schedule, **cfg.schedule_kwargs)
-    obs_l, act_l, rew_l, step_l, demo_l, returns, eps_l, success_l = [], [], [], [], [], [], [], []
+    rows, returns, eps_l, success_l = [], [], [], []  # rows: (observation, action, reward, step, demo action)
     for n in range(cfg.episodes):
         eps = schedule(n, cfg.episodes)
         obs, _ = env.reset(seed=int(ss.generate_state(1)[0]) + n)
@@ -96,12 +92,9 @@ def collect_history(task: Task, cfg: CollectConfig, index: int = 0) -> dict[str,
             d = np.asarray(demo(obs), np.float64).reshape(low.shape)
             u = rng.uniform(low, high)
             a = np.clip((1.0 - eps) * d + eps * u, low, high)
-            obs_l.append(np.asarray(obs, np.float32))
-            demo_l.append(d)
-            act_l.append(a)
-            step_l.append(t)
+            o = np.asarray(obs, np.float32)
             obs, r, term, trunc, info = env.step(a.astype(np.float32))
-            rew_l.append(float(r))
+            rows.append((o, a, float(r), t, d))
             total += float(r)
             t += 1
             done = term or trunc
@@ -109,6 +102,7 @@ def collect_history(task: Task, cfg: CollectConfig, index: int = 0) -> dict[str,
         success_l.append(_episode_success(info))
         eps_l.append(eps)
     env.close()
+    obs_l, act_l, rew_l, step_l, demo_l = zip(*rows)
     return {"observations": np.stack(obs_l), "actions": np.stack(act_l), "rewards": np.asarray(rew_l),
             "step_nums": np.asarray(step_l), "demonstrator_actions": np.stack(demo_l),
             "episode_returns": returns, "episode_success": success_l, "eps": eps_l}
@@ -143,8 +137,7 @@ def refuse_other_settings(task: Task, tdir: Path, cfg: CollectConfig, others: in
 
 
 def is_complete(tdir: Path, cfg: CollectConfig | None = None) -> bool:
-    """A task directory is complete iff its histories are (``data.format.task_complete``) and, given ``cfg``,
-    it was collected with ``cfg``'s history settings."""
+    """Its histories are complete (``data.format.task_complete``) and, given ``cfg``, of its history settings."""
     if not task_complete(tdir):
         return False
     try:
@@ -163,7 +156,9 @@ def collect_task(task_name: str, out: str, cfg: CollectConfig, plugins: tuple[st
     real_dirs(out, tdir)  # a linked domain or task folder would take the histories elsewhere
     if not overwrite:
         refuse_other_settings(task, tdir, cfg)
-    if is_complete(tdir, cfg):  # checked before locking too, so that skipping a complete task touches nothing
+    # checked before locking too, so that skipping a complete task touches nothing; a lock file a run killed after
+    # finishing the task left behind is taken and so removed
+    if is_complete(tdir, cfg) and not (tdir / LOCK_FILE).exists():
         return _collect_task(task, tdir, cfg, overwrite)
     with exclusive(tdir, f"flowdpt collect {task.name}"):  # two runs on one task: the second refuses
         return _collect_task(task, tdir, cfg, overwrite)
@@ -188,8 +183,7 @@ def _collect_task(task, tdir: Path, cfg: CollectConfig, overwrite: bool = False)
         write_history(tdir / name, h["observations"], h["actions"], h["rewards"], h["step_nums"],
                       h["demonstrator_actions"], attrs={"task_name": task.name})
         n = len(h["rewards"])
-        files[name] = {"transitions": n, "sha256": file_sha256(tdir / name),
-                       "episodes": len(h["episode_returns"]),
+        files[name] = {"transitions": n, "sha256": file_sha256(tdir / name), "episodes": len(h["episode_returns"]),
                        "episode_returns": h["episode_returns"], "eps": h["eps"]}
         if any(x is not None for x in h["episode_success"]):  # next to the returns, where the suite has it
             files[name]["episode_success"] = h["episode_success"]

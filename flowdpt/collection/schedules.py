@@ -1,8 +1,6 @@
 """Noise schedules for Continuous Noise Distillation: eps for episode n of N, from 1 (random) to 0 (demonstrator).
-
-The paper does not give its formula, so the schedule is a choice: ``power`` is (1 - n/(N-1))^p, ``linear``
-is p = 1, ``exponential`` decays as exp(-k n/(N-1)) rescaled to end at 0. New ones can be registered.
-"""
+The paper gives no formula: ``power`` is (1 - n/(N-1))^p, ``linear`` p = 1, ``exponential`` exp(-k n/(N-1))
+rescaled to end at 0; others can be registered."""
 from __future__ import annotations
 
 import math

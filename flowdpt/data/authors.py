@@ -1,7 +1,6 @@
-"""The authors' dataset-level statistics file, ``<root>/stats.json`` (REFERENCE.md §2.4): per task
-``obs_mean``, ``obs_std`` (ddof 1, over every row of every file, as ours) and ``acs_mean``, ``acs_std``. Their
-per-task JSON carries no statistics, so a directory as they ship it takes them from here rather than
-recomputing them over hundreds of millions of rows."""
+"""The authors' dataset-level statistics, ``<root>/stats.json`` (REFERENCE.md §2.4): per task ``obs_mean``,
+``obs_std`` (ddof 1 over every row, as ours), ``acs_mean``, ``acs_std``. Their per-task JSON has none, so a
+directory as they ship it takes them from here rather than recomputing them over hundreds of millions of rows."""
 from __future__ import annotations
 
 import json
@@ -16,8 +15,7 @@ STATS_FILE = "stats.json"
 
 
 def read_stats_json(root: str | Path) -> dict[str, dict[str, Any]]:
-    """``{task_name: {obs_mean, obs_std, ...}}`` from ``root/stats.json``, or {} where there is none; a
-    damaged file is a DatasetError naming it and the task."""
+    """``{task_name: {obs_mean, obs_std, ...}}`` from ``root/stats.json`` ({} if none); damage is a DatasetError."""
     p = Path(root) / STATS_FILE
     if not p.is_file():
         return {}

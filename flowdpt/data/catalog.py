@@ -1,9 +1,6 @@
-"""What a dataset directory holds: its tasks, their metadata, files, episode index and statistics.
-
-Metadata comes from each task's JSON; fields the authors kept in their task YAMLs instead (group, split,
-reward_scale, episode_sparsity, scores) fall back to flowdpt's task catalog, which ships their table.
-The episode index (where ``step_num == 0``) is built with numpy and cached per file.
-"""
+"""What a dataset directory holds: its tasks, their metadata, files, episode index and statistics. Fields the
+authors kept in their task YAMLs, not the JSON (group, split, reward_scale, episode_sparsity, scores), fall back
+to flowdpt's task catalog, which ships their table."""
 from __future__ import annotations
 
 import hashlib
@@ -14,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from ..atomic import atomic_path, cache_dir
+from ..atomic import cache_dir, save_npz_atomic
 from ..errors import DatasetError, UnknownTaskError
 from .authors import read_stats_json, stats_for
 from .format import (OBS_KEY, STEP_KEY, check_file_values, check_listed_files, episode_starts, find_task_dirs,
@@ -60,11 +57,10 @@ class TaskData:
 
 def index_file(path: Path, use_cache: bool = True, sha256: str | None = None,
                values: bool = True) -> tuple[FileIndex, int, int]:
-    """Episode index of one history file (cached on path, size and mtime). Returns (index, obs_dim, act_dim).
-    ``sha256``: the checksum the metadata records, verified whenever the index is built (so once per change
-    of the file, not on every run), as is every value (NaN/inf, step_num): the lazy reader of datasets over
-    2 GiB reads rows as it samples them and relies on this check. ``values=False`` (``data check``, which
-    reads every value itself) skips that check and then never writes the cache."""
+    """(index, obs_dim, act_dim) of one history file, cached on path, size and mtime. Building it verifies the
+    ``sha256`` the metadata records and every value (NaN/inf, step_num), once per change of the file: the lazy
+    reader (datasets over 2 GiB) relies on that. ``values=False`` (``data check`` reads every value itself)
+    skips the value check and never writes the cache."""
     if not path.is_file():
         raise DatasetError(f"{path}: not a regular file")
     st = path.stat()
@@ -73,8 +69,7 @@ def index_file(path: Path, use_cache: bool = True, sha256: str | None = None,
     if use_cache and cfile.exists():
         try:
             z = np.load(cfile)
-            return (FileIndex(path, int(z["length"]), z["starts"], z["stops"]), int(z["obs_dim"]),
-                    int(z["act_dim"]))
+            return FileIndex(path, int(z["length"]), z["starts"], z["stops"]), int(z["obs_dim"]), int(z["act_dim"])
         except Exception:
             pass  # a damaged cache entry is rebuilt below
     verify_sha256(path, sha256)
@@ -90,8 +85,8 @@ def index_file(path: Path, use_cache: bool = True, sha256: str | None = None,
     idx = FileIndex(path, len(steps), starts, stops)
     if use_cache and values:
         cfile.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(cfile, suffix=".partial.npz") as tmp:
-            np.savez(tmp, length=idx.length, starts=starts, stops=stops, obs_dim=lay.obs_dim, act_dim=lay.action_dim)
+        save_npz_atomic(cfile, {"length": idx.length, "starts": starts, "stops": stops, "obs_dim": lay.obs_dim,
+                                "act_dim": lay.action_dim})
     return idx, lay.obs_dim, lay.action_dim
 
 
@@ -131,10 +126,10 @@ def load_task_dir(tdir: Path, use_cache: bool = True, root_stats: dict[str, Any]
     if meta.get("action_dim") is not None and meta["action_dim"] != act_dim:
         raise DatasetError(f"{tdir}: metadata says action_dim {meta['action_dim']}, files hold {act_dim}")
 
-    def pick(key, cat_attr, default=None):
+    def pick(key, cat_attr=None, default=None):
         v = meta.get(key)
         if v is None and cat is not None:
-            v = getattr(cat, cat_attr)
+            v = getattr(cat, cat_attr or key)
         return default if v is None else v
 
     group = pick("group_name", "group")
@@ -144,9 +139,8 @@ def load_task_dir(tdir: Path, use_cache: bool = True, root_stats: dict[str, Any]
         (cat.split if cat else "train")
     td = TaskData(name=name, task_dir=tdir, meta=meta, group=group,
                   domain=meta.get("domain") or (cat.domain if cat else tdir.parent.name), split=split,
-                  obs_dim=obs_dim, action_dim=act_dim, reward_scale=float(pick("reward_scale", "reward_scale", 1.0)),
-                  episode_sparsity=float(pick("episode_sparsity", "episode_sparsity", 1.0)),
-                  files=[i for i, _, _ in indexed])
+                  obs_dim=obs_dim, action_dim=act_dim, reward_scale=float(pick("reward_scale", default=1.0)),
+                  episode_sparsity=float(pick("episode_sparsity", default=1.0)), files=[i for i, _, _ in indexed])
     if meta.get("obs_mean") is not None and meta.get("obs_std") is not None:
         td.obs_mean, td.obs_std = (np.asarray(meta[k], np.float64) for k in ("obs_mean", "obs_std"))
         for k, v in (("obs_mean", td.obs_mean), ("obs_std", td.obs_std)):
@@ -180,8 +174,7 @@ def _stats_from_files(td: TaskData, use_cache: bool) -> tuple[np.ndarray, np.nda
     mean = mean + shift
     if use_cache:
         cfile.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(cfile, suffix=".partial.npz") as tmp:
-            np.savez(tmp, mean=mean, std=std)
+        save_npz_atomic(cfile, {"mean": mean, "std": std})
     return mean, std
 
 

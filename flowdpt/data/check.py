@@ -11,13 +11,22 @@ from typing import Any
 
 import numpy as np
 
-from ..atomic import fsync_dir, fsync_file
+from ..atomic import fsync_dir, fsync_tree
 from ..errors import DatasetError
 from ..locks import exclusive
 from .authors import read_stats_json
 from .catalog import check_group_dims, load_task_dir, summary
 from .format import (find_task_dirs, history_files, metadata_path, open_h5, read_history, read_layout, read_metadata,
                      task_complete)
+
+
+def _noted(errors: list[str], fn, *args, **kw) -> Any:
+    """``fn(*args, **kw)``; None where it raises a DatasetError, whose message is added to ``errors``."""
+    try:
+        return fn(*args, **kw)
+    except DatasetError as e:
+        errors.append(str(e))
+        return None
 
 
 def check_dataset(root: str | Path, deep: bool = True) -> dict[str, Any]:
@@ -29,21 +38,14 @@ def check_dataset(root: str | Path, deep: bool = True) -> dict[str, Any]:
     if not root.is_dir():
         return {"ok": False, "errors": [f"{root}: dataset directory does not exist"], "tasks": 0}
     dirs = list(find_task_dirs(root))
-    try:
-        stats = read_stats_json(root)  # the authors' layout: statistics at the root
-    except DatasetError as e:
-        errors.append(str(e))
-        stats = {}
+    stats = _noted(errors, read_stats_json, root) or {}  # the authors' layout: statistics at the root
     if not dirs:
         errors.append(f"{root}: no task directories found (expected <task_dir>/<task_dir>.json and *.h5 files)")
     for d in dirs:
         if not metadata_path(d).exists():
             errors.append(f"{d}: no metadata file {metadata_path(d).name}")
             continue
-        try:
-            read_metadata(d)
-        except DatasetError as e:
-            errors.append(str(e))
+        if _noted(errors, read_metadata, d) is None:
             continue
         bad_here = False
         for p in history_files(d):
@@ -58,22 +60,17 @@ def check_dataset(root: str | Path, deep: bool = True) -> dict[str, Any]:
             except DatasetError as e:
                 errors.append(str(e))
                 bad_here = True
-        for p in d.glob("*.partial"):
-            errors.append(f"{p}: a half-written file (an interrupted collection); rerun `flowdpt collect` to redo it")
+        errors += [f"{p}: a half-written file (an interrupted collection); rerun `flowdpt collect` to redo it"
+                   for p in d.glob("*.partial")]
         if bad_here:
             continue
-        try:
-            td = load_task_dir(d, use_cache=False, root_stats=stats, root=root, values=False)  # read above if deep
-        except DatasetError as e:
-            errors.append(str(e))
+        td = _noted(errors, load_task_dir, d, use_cache=False, root_stats=stats, root=root, values=False)
+        if td is None:  # its files were read above if deep
             continue
         if not np.all(np.isfinite(td.obs_std)) or np.any(np.asarray(td.obs_std) < 0):
             errors.append(f"{d}: obs_std in the metadata is not finite and non-negative")
         loaded.append(td)
-    try:
-        check_group_dims(loaded)
-    except DatasetError as e:
-        errors.append(str(e))
+    _noted(errors, check_group_dims, loaded)
     counts = summary(loaded)
     per_task = counts.pop("per_task")
     return {"ok": not errors, "root": str(root), **counts, "errors": errors, "per_task": per_task}
@@ -84,13 +81,10 @@ MERGED = ".merged"     # a source task of a --move across file systems, already 
 
 
 def merge_datasets(out: str | Path, sources: list[str | Path], move: bool = False) -> int:
-    """Gather the complete task directories of several collection shards under ``out`` (same relative
-    paths). A task found complete in two places is an error unless the copies hold the same files.
-
-    A kill at any point loses nothing and the same command finishes the merge: a task is either where it
-    was or complete in ``out``. ``move`` renames a task into place (one atomic step on one file system; across
-    file systems it is copied, made durable and renamed, and only then removed from its source). A copy that
-    a kill left half-way is removed, a complete one put in place, on the next run."""
+    """Gather the complete task directories of several collection shards under ``out`` (same relative paths);
+    a task complete in two places is an error unless the copies hold the same files. A kill loses nothing and
+    the same command finishes the merge: a task is where it was or complete in ``out``. ``move`` renames a task
+    into place (across file systems: copied, made durable, renamed, and only then removed from its source)."""
     out = Path(out)
     with exclusive(out, f"flowdpt data merge{' --move' if move else ''}"):
         _recover(out, list(map(Path, sources)))
@@ -108,9 +102,8 @@ def _is_temp(p: Path) -> bool:
 
 
 def _recover(out: Path, sources: list[Path]) -> None:
-    """Finish or undo what a killed merge left: a complete copy in ``out`` is renamed onto its task (unless
-    the task is there already), a partial one removed; a moved source's leftover is removed (its task is in
-    ``out``, put there before the source was renamed)."""
+    """Finish or undo a killed merge: a complete copy in ``out`` goes onto its task (unless there already), a
+    partial one is removed, and so is a moved source's leftover (its task reached ``out`` before)."""
     for tmp in sorted(p for p in out.rglob(f"*{MERGING}") if _is_temp(p)):
         stem = tmp.name[: -len(MERGING)]
         dest = tmp.with_name(stem[1:].rsplit(".", 1)[0] if stem.startswith(".") else stem)  # .NAME.TOKEN or NAME
@@ -150,10 +143,7 @@ def _merge_task(d: Path, dest: Path, move: bool) -> int:
                 raise
     tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=MERGING, dir=dest.parent))
     shutil.copytree(d, tmp, dirs_exist_ok=True)
-    for p in tmp.rglob("*"):
-        if p.is_file() and not p.is_symlink():
-            fsync_file(p)
-    fsync_dir(tmp)
+    fsync_tree(tmp)
     tmp.rename(dest)
     fsync_dir(dest.parent)
     if move:  # across file systems: out holds the task durably; only now does the source go

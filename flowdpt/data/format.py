@@ -1,9 +1,6 @@
-"""The HDF5 learning-history format of the authors' release, and the per-task metadata JSON.
-
-One ``.h5`` file holds one learning history (consecutive episodes of one task), split into HDF5 groups named
-``"start-end"`` (global step indices, ``end`` inclusive) of at most 10,000 steps. A task directory holds its
-files and ``<basename(dir)>.json``.
-"""
+"""The HDF5 learning-history format of the authors' release, and the per-task metadata JSON. One ``.h5`` file
+holds one learning history (consecutive episodes of one task) in groups named ``"start-end"`` (global steps,
+``end`` inclusive) of at most 10,000 steps; a task directory holds them and ``<dirname>.json``."""
 from __future__ import annotations
 
 import json
@@ -28,8 +25,7 @@ _GROUP_RE = re.compile(r"^(\d+)-(\d+)$")
 def write_history(path: str | Path, observations: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
                   step_nums: np.ndarray, demonstrator_actions: np.ndarray, *, group_size: int = GROUP_SIZE,
                   attrs: dict[str, Any] | None = None) -> None:
-    """Write one history atomically (a unique ``.partial`` temp file, fsynced, then renamed), so a crash
-    or a power loss never leaves a file that looks complete."""
+    """Write one history atomically (``atomic_path``): a crash never leaves a file that looks complete."""
     path = Path(path)
     n = len(observations)
     arrays = {OBS_KEY: np.asarray(observations, np.float32), ACT_KEY: np.asarray(actions, np.float32),
@@ -50,7 +46,6 @@ def write_history(path: str | Path, observations: np.ndarray, actions: np.ndarra
 @dataclass
 class HistoryLayout:
     """Where each global step of a file lives: sorted group names and their [start, stop) ranges."""
-
     groups: list[str]
     starts: np.ndarray
     stops: np.ndarray
@@ -101,8 +96,7 @@ def refuse_external(f: h5py.File, name: str = "") -> None:
 
 
 def read_layout(f: h5py.File, name: str = "") -> HistoryLayout:
-    """Parse and check group names and keys; raise one clear DatasetError naming the file and the fault.
-    Files that link to other files are refused first."""
+    """Parse and check group names and keys (refusing links to other files first): one DatasetError per fault."""
     name = name or f.filename
     refuse_external(f, name)
     parsed = []
@@ -176,9 +170,8 @@ _VALUE_NAMES = {OBS_KEY: "observation", ACT_KEY: "action", REW_KEY: "reward", ST
 
 
 def check_values(name: str, key: str, v: np.ndarray, offset: int = 0) -> None:
-    """The values of one array of a history: finite, and for ``step_num`` whole numbers >= 0 (the step within
-    its episode). ``offset``: the global step of ``v[0]``, for the message. Shared by the in-RAM reader and
-    the index build that the lazy (over 2 GiB) reader relies on."""
+    """Check one array of a history: finite, and ``step_num`` whole numbers >= 0 (the step in its episode);
+    ``offset`` is ``v[0]``'s global step. Used by the in-RAM reader and by the index build the lazy one relies on."""
     key = _VALUE_NAMES.get(key, "demonstrator_action" if key in DEMO_KEYS else key)
     if v.dtype.kind == "f":
         bad = ~np.isfinite(v)
@@ -253,13 +246,9 @@ def _count(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
-def _string(v: Any) -> bool:
-    return isinstance(v, str) and v != ""
-
-
 _SHA_RE = re.compile(r"^[0-9a-f]{64}$")
 _META_TYPES: dict[str, tuple[str, Any]] = {  # field: (what it must be, test); absent or null fields are fine
-    **dict.fromkeys(("task_name", "group_name"), ("a non-empty string", _string)),
+    **dict.fromkeys(("task_name", "group_name"), ("a non-empty string", lambda v: isinstance(v, str) and v != "")),
     "split": ("'train' or 'test'", lambda v: v in ("train", "test")),
     **dict.fromkeys(("type", "domain", "action_type"), ("a string", lambda v: isinstance(v, str))),
     "episode_length": ("a positive integer", lambda v: _count(v) and v > 0),
@@ -309,9 +298,8 @@ def _nonfinite(v: Any, path: str) -> str | None:
 
 
 def check_metadata_types(meta: dict[str, Any], where: str | Path) -> None:
-    """Each known field, where present, has the type and range readers rely on, no number anywhere is NaN/inf,
-    and the score anchors differ (normalised scores divide by their difference): a bad one is a DatasetError
-    naming the file and the field, not a TypeError deep inside training or a silently wrong score."""
+    """Known fields have the type and range readers rely on, no number is NaN/inf and the score anchors differ
+    (normalised scores divide by their difference): a DatasetError naming the field, not a TypeError in training."""
     for k, (what, ok) in _META_TYPES.items():
         if meta.get(k) is not None and not ok(meta[k]):
             raise DatasetError(f"{where}: metadata field {k!r} must be {what}, got {json.dumps(meta[k])[:80]}")
@@ -325,7 +313,7 @@ def check_metadata_types(meta: dict[str, Any], where: str | Path) -> None:
             raise DatasetError(f"{where}: metadata fields {lo!r} and {hi!r} are both {meta[lo]}; normalised "
                                f"scores divide by their difference, so they must differ")
     for name, info in (meta.get("files") or {}).items():
-        if not _string(name) or Path(name).name != name or not name.endswith(".h5"):
+        if Path(name).name != name or not name.endswith(".h5"):  # JSON keys are strings
             raise DatasetError(f"{where}: metadata field 'files' lists {name!r}, expected a file name ending "
                                f"in .h5 (no folders)")
         for k, (what, ok) in _FILE_TYPES.items():
@@ -335,9 +323,8 @@ def check_metadata_types(meta: dict[str, Any], where: str | Path) -> None:
 
 
 def check_listed_files(task_dir: str | Path, meta: dict[str, Any], files: Iterable[Path]) -> None:
-    """Where the metadata lists its history files (ours does, even an empty map; the authors' release has no
-    ``files``), the directory must hold exactly those: a missing or extra history is an error, not a silently
-    different dataset. Metadata written by ``flowdpt collect`` (it has ``collection``) must list them."""
+    """Where the metadata lists its histories (``flowdpt collect``'s, which has ``collection``, must; the authors'
+    has no ``files``), the directory holds exactly those: a missing or extra one is an error, not another dataset."""
     listed = meta.get("files")
     where = metadata_path(task_dir)
     if listed is None:
@@ -365,13 +352,10 @@ def history_files(task_dir: str | Path) -> list[Path]:
 
 
 def task_complete(tdir: str | Path, name: str | None = None) -> bool:
-    """A task directory is complete iff its JSON says so and every history it lists is there, of the listed
-    length and checksum, with no other. ``name``: the task folder's name where ``tdir`` is a temp folder (the
-    JSON is ``<name>.json``)."""
+    """Its JSON says complete and it holds exactly the histories listed, of their length and checksum. ``name``:
+    the task folder's name where ``tdir`` is a temp folder (the JSON is ``<name>.json``)."""
     tdir = Path(tdir)
     p = tdir / f"{name}.json" if name else metadata_path(tdir)
-    if not p.exists():
-        return False
     try:
         meta = json.loads(p.read_text())
         if not meta.get("complete"):

@@ -29,21 +29,20 @@ def prompt_from_demonstrator(task, count: int, seed: int = 0) -> dict[str, np.nd
     """Roll the task's demonstrator for ``count`` transitions (whole episodes, the last one cut)."""
     env = task.make_env(seed)
     demo = task.make_demonstrator(env)
-    obs_l, act_l, rew_l, step_l, ep = [], [], [], [], 0
-    while len(rew_l) < count:
+    rows, ep = [], 0  # (observation, action, reward, step within the episode)
+    while len(rows) < count:
         obs, _ = env.reset(seed=seed + ep)
         demo.reset()
         done, t = False, 0
-        while not done and len(rew_l) < count:
+        while not done and len(rows) < count:
             a = np.asarray(demo(obs), np.float32)
-            obs_l.append(np.asarray(obs, np.float32))
-            act_l.append(a)
+            o = np.asarray(obs, np.float32)
             obs, r, term, trunc, _ = env.step(a)
-            rew_l.append(float(r))
-            step_l.append(t)
+            rows.append((o, a, float(r), t))
             t += 1
             done = term or trunc
         ep += 1
     env.close()
+    obs_l, act_l, rew_l, step_l = zip(*rows)
     return {"observations": np.stack(obs_l), "actions": np.stack(act_l), "rewards": np.asarray(rew_l, np.float32),
             "step_nums": np.asarray(step_l, np.int64)}

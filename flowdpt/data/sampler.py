@@ -1,11 +1,8 @@
-"""The DPT sampler: (query, context, target) samples from learning histories, batched by task group.
-
-A sample follows the authors' loader: from a random step t0 of one history, take the rest of that episode,
-then later episodes skipped Geometric(1/episode_sparsity) apart, until L+1 transitions are gathered (topping
-up with random unpicked episodes if the file runs out). The last gathered transition is the query: its
-observation is the query and its demonstrator action the target; the other L transitions, jointly
-permuted, are the context. The query's own action and reward never enter the context.
-"""
+"""The DPT sampler: (query, context, target) samples from learning histories, batched by task group. As the
+authors' loader: from a random step t0 of one history, the rest of that episode, then later episodes
+Geometric(1/episode_sparsity) apart (then random unpicked ones if the file runs out), until L+1 transitions.
+The last one is the query (its observation; its demonstrator action is the target); the other L, jointly
+permuted, are the context, which never holds the query's own action and reward."""
 from __future__ import annotations
 
 import fnmatch
@@ -38,6 +35,12 @@ def select(tasks: list[TaskData], patterns: str | Sequence[str] | None, split: s
     if not out:
         raise DatasetError(f"no task left after selecting patterns={patterns} split={split}")
     return out
+
+
+def _share(name: str, value: float, of: str) -> float:
+    if not 0.0 <= value <= 1.0:
+        raise ConfigError(f"{name} is a share of {of} in [0, 1], got {value}")
+    return float(value)
 
 
 def range_steps(ranges: np.ndarray) -> np.ndarray:
@@ -93,14 +96,11 @@ def gather_window(fi: FileIndex, t0: int, need: int, sparsity: float, rng: np.ra
     picked[e0] = True
     if have < need and e0 + 1 < fi.episodes:
         # Geometric gaps (mean = episode_sparsity), drawn in one go: enough for the worst case of 1-step episodes.
-        p = 1.0 / max(sparsity, 1.0)
         lens = fi.ep_stops - fi.ep_starts
         k = min(fi.episodes - e0 - 1, need)
-        eps = e0 + np.cumsum(rng.geometric(p, size=k))
+        eps = e0 + np.cumsum(rng.geometric(1.0 / max(sparsity, 1.0), size=k))
         eps = eps[eps < fi.episodes]
-        cum = np.cumsum(lens[eps])
-        n_take = int(np.searchsorted(cum, need - have, side="left")) + 1
-        eps = eps[:n_take]
+        eps = eps[:int(np.searchsorted(np.cumsum(lens[eps]), need - have, side="left")) + 1]  # enough to fill it
         picked[eps] = True
         have += int(lens[eps].sum())
         pieces += [(int(fi.ep_starts[e]), int(fi.ep_stops[e])) for e in eps]
@@ -127,42 +127,23 @@ def gather_window(fi: FileIndex, t0: int, need: int, sparsity: float, rng: np.ra
 
 
 class DPTDataset(Dataset):
-    """DPT samples from a dataset directory. Item ``i`` of epoch ``e`` is a fresh random sample that depends
-    only on (seed, e, i), so runs are reproducible with any number of workers or ranks.
-
-    ``weights``: ``"volume"`` (by transitions, the authors' implicit mixing), ``"task"`` (uniform),
-    ``"domain"`` (uniform over domains, then tasks), or a mapping of task-name globs to weights.
-    ``obs_norm``: ``"task"`` z-scores with each task's own statistics (the authors' choice); ``"group"`` with
-    statistics pooled over the group's training tasks (it works for unseen tasks and does not leak task
-    identity); ``"none"``.
-    ``domain_share``: with ``weights="domain"``, each domain's share relative to the others (default 1), to
-    spend the steps where the domains are hard.
-    ``independent_query``: the share of samples whose query is a random transition of the history, not the
-    window's last one (DPT's independent query state, Lee et al. 2023). Like a fixed offline prompt's query, it
-    cannot be answered by copying a neighbouring step, only by reading what task the context shows.
-    ``late_windows``: the share of windows that start in the last ``late_fraction`` of their history (CND noise
-    near 0): their contexts look like offline evaluation's demonstrator prompt; uniform ones are mostly noise.
-    ``context_query``: the share of queries drawn from the window's own context, labelled with the demonstrator's
-    action there: training then rewards finding the matching context state and copying its action, the
-    retrieval a demonstrator prompt on a held-out task asks for (REGENT, Sridhar et al. 2024).
-    ``independent_query + context_query`` is at most 1; the other queries are the window's end.
-    ``nearest_windows``: the share of samples with a retrieved context (REGENT's training): the query is a random
-    transition of a span of ``nearest_span`` windows, the context the span's ``context_len`` transitions nearest
-    it (normalised), other episodes' first, nearest first, unshuffled: what ``Agent(prompt_select="nearest")``
-    shows the model. Every query copy is that query, so copy k learns from its k nearest transitions.
-    ``nearest_domains``: the domains whose samples may have a retrieved context (None: all); the others sample as
-    with ``nearest_windows=0``. Retrieval can name a task by where its states lie (Meta-World's goals), not by
-    how it moves (MuJoCo's physics), and it supervises one query state where a window supervises ``queries``.
-    ``queries``: query states per sample (the cached layout's query copies; the paper layout has one). With more,
-    the query and the target are (queries, dim), each copy drawn anew by the same rule.
-    ``augment``: the share of samples seen through a random invertible transform (task augmentation, GPICL,
-    Kirsch et al. 2022): a Haar-random orthogonal map of the normalised observations and a random signed
-    permutation of the action dimensions, the same for the context, the query and the target of the sample.
-    The query alone then no longer names the policy, so memorising per-task policies stops paying and only
-    reading the context does. The transform is drawn anew for every sample, from the sample's own generator
-    (seed, epoch, index), so no transform recurs often enough to be memorised and runs stay reproducible.
-    A signed permutation keeps actions in a symmetric box such as [-1, 1]. Training only: evaluation never
-    augments. ``augment_domains``: the domains whose samples may be augmented (None: every domain).
+    """DPT samples from a dataset directory; item ``i`` of epoch ``e`` depends only on (seed, e, i), so runs
+    reproduce with any number of workers or ranks. ``weights``: ``"volume"`` (by transitions, as the authors),
+    ``"task"``, ``"domain"`` (uniform over domains, each scaled by ``domain_share``, then tasks) or task-name
+    globs to weights. ``obs_norm``: ``"task"`` (the authors'), ``"group"`` (pooled over the group's training
+    tasks: fits unseen tasks, leaks no task identity) or ``"none"``. Query shares: ``independent_query``, a random
+    transition of the history (Lee et al. 2023), which like an offline prompt's cannot be answered by copying a
+    neighbour; ``context_query``, one of the context's, labelled with the demonstrator's action there, the
+    retrieval a held-out task's prompt asks for (REGENT, Sridhar et al. 2024); the rest, the window's last.
+    ``late_windows``: the share of windows in the last ``late_fraction`` of their history (CND noise near 0),
+    like evaluation's demonstrator prompts. ``nearest_windows``: the share of samples whose context is the
+    ``context_len`` transitions nearest a random query in a span of ``nearest_span`` windows (other episodes'
+    first, nearest first, unshuffled), as ``Agent(prompt_select="nearest")`` shows it; ``nearest_domains``
+    limits it to domains whose states name the task (Meta-World's goals, not MuJoCo's physics). ``queries``:
+    query copies per sample (cached layout), each drawn anew; a retrieved context's are all its one query.
+    ``augment``: the share of samples seen through ``augmented``'s random transform, drawn from the sample's
+    own generator (task augmentation, GPICL, Kirsch et al. 2022): the query alone then no longer names the
+    policy, so only reading the context pays. Training only; ``augment_domains`` as ``nearest_domains``.
     """
 
     def __init__(self, root: str | Path, context_len: int = 256, tasks: str | Sequence[str] | None = None, *,
@@ -176,22 +157,19 @@ class DPTDataset(Dataset):
                  augment_domains: Sequence[str] | None = None):
         if context_len < 1:
             raise ConfigError(f"context_len must be >= 1, got {context_len}")
-        if not 0.0 <= independent_query <= 1.0:
-            raise ConfigError(f"independent_query is a share of samples in [0, 1], got {independent_query}")
+        self.independent_query = _share("independent_query", independent_query, "samples")
         if not 0.0 <= context_query <= 1.0 - independent_query:
             raise ConfigError(f"context_query is a share of queries in [0, 1 - independent_query] = "
                               f"[0, {1.0 - independent_query:g}], got {context_query}")
-        self.independent_query, self.context_query = float(independent_query), float(context_query)
-        if not 0.0 <= late_windows <= 1.0:
-            raise ConfigError(f"late_windows is a share of windows in [0, 1], got {late_windows}")
+        self.context_query = float(context_query)
+        self.late_windows = _share("late_windows", late_windows, "windows")
         if not 0.0 < late_fraction <= 1.0:
             raise ConfigError(f"late_fraction is a share of the history in (0, 1], got {late_fraction}")
-        self.late_windows, self.late_fraction = float(late_windows), float(late_fraction)
-        if not 0.0 <= nearest_windows <= 1.0:
-            raise ConfigError(f"nearest_windows is a share of samples in [0, 1], got {nearest_windows}")
+        self.late_fraction = float(late_fraction)
+        self.nearest_windows = _share("nearest_windows", nearest_windows, "samples")
         if int(nearest_span) < 1:
             raise ConfigError(f"nearest_span is a span in windows of context_len, >= 1, got {nearest_span}")
-        self.nearest_windows, self.nearest_span = float(nearest_windows), int(nearest_span)
+        self.nearest_span = int(nearest_span)
         if int(queries) < 1:
             raise ConfigError(f"queries must be >= 1, got {queries}")
         self.queries = int(queries)
@@ -214,26 +192,12 @@ class DPTDataset(Dataset):
         self.norm = {n: (np.asarray(m, np.float32), (np.asarray(sd) + 1e-6).astype(np.float32))
                      for n, (m, sd) in stats.items()}
         self.weights = self._weights(weights, domain_share)
-        if nearest_domains is not None and not nearest_windows:
-            raise ConfigError(f"nearest_domains={list(nearest_domains)} needs nearest_windows > 0 (the share of "
-                              f"those domains' samples with a retrieved context), got {nearest_windows}")
-        doms = sorted({t.domain for t in self.tasks})
-        unknown = sorted(set(nearest_domains or ()) - set(doms))
-        if unknown:
-            raise ConfigError(f"nearest_domains names domains with no {split or 'selected'} task: {unknown}; "
-                              f"the domains are {doms}")
-        self.nearest_task = [nearest_domains is None or t.domain in nearest_domains for t in self.tasks]
-        if not 0.0 <= augment <= 1.0:
-            raise ConfigError(f"augment is a share of samples in [0, 1], got {augment}")
-        if augment_domains is not None and not augment:
-            raise ConfigError(f"augment_domains={list(augment_domains)} needs augment > 0 (the share of those "
-                              f"domains' samples that are transformed), got {augment}")
-        unknown = sorted(set(augment_domains or ()) - set(doms))
-        if unknown:
-            raise ConfigError(f"augment_domains names domains with no {split or 'selected'} task: {unknown}; "
-                              f"the domains are {doms}")
-        self.augment = float(augment)
-        self.augment_task = [augment_domains is None or t.domain in augment_domains for t in self.tasks]
+        where = split or "selected"
+        self.nearest_task = self._domain_mask("nearest_domains", nearest_domains, "nearest_windows",
+                                              nearest_windows, "with a retrieved context", where)
+        self.augment = _share("augment", augment, "samples")
+        self.augment_task = self._domain_mask("augment_domains", augment_domains, "augment", augment,
+                                              "that are transformed", where)
         total_bytes = sum(f.path.stat().st_size for t in self.tasks for f in t.files)
         preload = total_bytes <= PRELOAD_LIMIT_BYTES if preload is None else preload
         self.readers = [[_FileReader(f, preload) for f in t.files] for t in self.tasks]
@@ -242,6 +206,18 @@ class DPTDataset(Dataset):
         vol = sum(t.transitions for t in self.tasks)
         self.samples_per_epoch = int(samples_per_epoch or max(1, vol // self.context_len))
         self.set_epoch(0)
+
+    def _domain_mask(self, name: str, domains: Sequence[str] | None, share_name: str, share: float, what: str,
+                     where: str) -> list[bool]:
+        """Per task, whether ``share`` applies to it: ``domains`` (None: all) must name selected domains."""
+        if domains is not None and not share:
+            raise ConfigError(f"{name}={list(domains)} needs {share_name} > 0 (the share of those domains' samples "
+                              f"{what}), got {share}")
+        doms = sorted({t.domain for t in self.tasks})
+        unknown = sorted(set(domains or ()) - set(doms))
+        if unknown:
+            raise ConfigError(f"{name} names domains with no {where} task: {unknown}; the domains are {doms}")
+        return [domains is None or t.domain in domains for t in self.tasks]
 
     def _weights(self, weights, domain_share=None) -> np.ndarray:
         if domain_share and weights != "domain":
@@ -294,13 +270,11 @@ class DPTDataset(Dataset):
         fi_idx = int(rng.choice(len(t.files), p=self.file_p[ti]))
         fi, reader = t.files[fi_idx], self.readers[ti][fi_idx]
         need = min(need or self.context_len + 1, fi.length)
-        t0_hi = max(1, fi.length - int(np.ceil(need * max(t.episode_sparsity, 1.0))))
-        hi = min(t0_hi, fi.length - need + 1)
+        hi = min(max(1, fi.length - int(np.ceil(need * max(t.episode_sparsity, 1.0)))), fi.length - need + 1)
         lo = 0
         if self.late_windows and rng.random() < self.late_windows:  # no draw at 0: the default stays draw for draw
             lo = min(hi - 1, int((1.0 - self.late_fraction) * fi.length))
-        t0 = int(rng.integers(lo, hi))
-        return t, fi, reader, gather_window(fi, t0, need, t.episode_sparsity, rng)
+        return t, fi, reader, gather_window(fi, int(rng.integers(lo, hi)), need, t.episode_sparsity, rng)
 
     def sample(self, ti: int, rng: np.random.Generator) -> dict[str, Any]:
         """One sample of task index ``ti``."""
@@ -342,11 +316,7 @@ class DPTDataset(Dataset):
         mean, std = self.norm[t.name]
         obs, query = (obs - mean) / std, (query - mean) / std
         perm = rng.permutation(self.context_len) if self.permute else np.arange(self.context_len)
-        return {"task": t.name, "group": t.group,
-                "query_observation": query.astype(np.float32), "target_action": target.astype(np.float32),
-                "context_observations": obs[:-1][perm].astype(np.float32),
-                "context_actions": act[:-1][perm].astype(np.float32),
-                "context_rewards": (rew[:-1][perm] * t.reward_scale).astype(np.float32)}
+        return _sample(t, query, target, obs[:-1][perm], act[:-1][perm], rew[:-1][perm])
 
     def _nearest_sample(self, ti: int, rng: np.random.Generator) -> dict[str, Any]:
         """A sample with a retrieved context (see ``nearest_windows``)."""
@@ -365,10 +335,7 @@ class DPTDataset(Dataset):
         query = obs[k]
         if self.queries > 1:
             query, target = np.repeat(query[None], self.queries, 0), np.repeat(target[None], self.queries, 0)
-        return {"task": t.name, "group": t.group,
-                "query_observation": query.astype(np.float32), "target_action": target.astype(np.float32),
-                "context_observations": obs[near].astype(np.float32), "context_actions": act.astype(np.float32),
-                "context_rewards": (rew * t.reward_scale).astype(np.float32)}
+        return _sample(t, query, target, obs[near], act, rew)
 
     @staticmethod
     def _inside(ranges: np.ndarray, rng: np.random.Generator, n: int) -> np.ndarray:
@@ -378,8 +345,7 @@ class DPTDataset(Dataset):
 
     @staticmethod
     def _outside(ranges: np.ndarray, length: int, rng: np.random.Generator, default: int) -> int:
-        """A uniformly random step of the file outside the window's ``[start, stop)`` ranges (``default`` when
-        the window is the whole file)."""
+        """A uniformly random step of the file outside the window's ranges (``default`` if the window is all)."""
         free = length - int((ranges[:, 1] - ranges[:, 0]).sum())
         if free <= 0:
             return default
@@ -390,6 +356,15 @@ class DPTDataset(Dataset):
         return k
 
 
+def _sample(t: TaskData, query: np.ndarray, target: np.ndarray, obs: np.ndarray, act: np.ndarray,
+            rew: np.ndarray) -> dict[str, Any]:
+    """A DPT sample of task ``t`` from its query, its target and its context's rows (rewards unscaled)."""
+    return {"task": t.name, "group": t.group,
+            "query_observation": query.astype(np.float32), "target_action": target.astype(np.float32),
+            "context_observations": obs.astype(np.float32), "context_actions": act.astype(np.float32),
+            "context_rewards": (rew * t.reward_scale).astype(np.float32)}
+
+
 def random_orthogonal(dim: int, rng: np.random.Generator) -> np.ndarray:
     """A Haar-random ``dim`` x ``dim`` orthogonal matrix (QR of a Gaussian, signs fixed by R's diagonal)."""
     q, r = np.linalg.qr(rng.standard_normal((dim, dim)))
@@ -397,10 +372,9 @@ def random_orthogonal(dim: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def augmented(sample: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
-    """``sample`` seen through one random transform: observations (context and query, rows of the last axis)
-    times a random orthogonal matrix, actions (context and target) through a random signed permutation of their
-    dimensions. Rewards are left as they are: the transform renames the task, it does not change how well
-    the history did."""
+    """``sample`` seen through one random transform: observations (rows of the last axis) times a Haar-random
+    orthogonal matrix, actions through a random signed permutation of their dimensions (keeping a box like
+    [-1, 1]). Rewards stay: the transform renames the task, it does not change how well the history did."""
     obs_dim, act_dim = sample["context_observations"].shape[-1], sample["context_actions"].shape[-1]
     q = random_orthogonal(obs_dim, rng)
     perm, sign = rng.permutation(act_dim), rng.choice(np.array([-1.0, 1.0]), size=act_dim)
@@ -426,7 +400,6 @@ class GroupRows:
 @dataclass
 class GroupBatch(GroupRows):
     """All rows of one task group in a batch, stacked so the group's encoders and head run once."""
-
     group: str
     tasks: list[str]
     query_observation: torch.Tensor     # (B, obs_dim), or (B, queries, obs_dim) with several query copies
@@ -437,8 +410,7 @@ class GroupBatch(GroupRows):
 
 
 def stack_by_group(items: list[dict[str, Any]], keys: Sequence[str]) -> list[tuple[str, list[str], list[torch.Tensor]]]:
-    """(group, tasks, one stacked tensor per key) per group: groups in sorted order, items in arrival order
-    within a group."""
+    """(group, tasks, one stacked tensor per key) per group: groups sorted, items in arrival order in a group."""
     by: dict[str, list[dict[str, Any]]] = {}
     for it in items:
         by.setdefault(it["group"], []).append(it)
@@ -472,9 +444,8 @@ class DPTBatchSampler(Sampler[list[int]]):
         return -(-n // self.batch_size)
 
     def __iter__(self) -> Iterator[list[int]]:
-        slots = np.arange(self.rank, len(self.ds), self.world)
         rng = np.random.default_rng([self.ds.seed, self.ds.epoch, self.rank, 0xB5])
-        slots = rng.permutation(slots)
+        slots = rng.permutation(np.arange(self.rank, len(self.ds), self.world))
         plan = self.ds.plan
         skip, self.skip = self.skip, 0
         for b in range(skip, len(self)):

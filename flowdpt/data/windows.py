@@ -1,12 +1,7 @@
-"""The AD sampler: chronological windows of a learning history, batched by task group (``layout: ad``).
-
-A window is ``context_len + 1`` transitions taken in order from a random step of one history, by the DPT
-sampler's own rules (file choice, start step, the episode_sparsity gaps of ``gather_window``), and never
-permuted. Its last ``context_len`` steps are the tokens, each carrying the previous step's action and reward;
-the first step only lends its action and reward to the second. Targets are the actions the history took
-(``action``, noise and all), never ``demonstrator_action``: AD distils the learning algorithm, not the expert.
-Observations, rewards and the task mix are normalised and weighted as for DPT (``DPTDataset``).
-"""
+"""The AD sampler (``layout: ad``): windows of ``context_len + 1`` transitions gathered by the DPT sampler's rules
+(``DPTDataset.window``), never permuted; the last ``context_len`` are the tokens, each carrying the previous
+step's action and reward. Targets are the actions the history took (noise and all), never
+``demonstrator_action``: AD distils the learning algorithm, not the expert."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -24,11 +19,9 @@ WINDOW_KEYS = ("observations", "prev_actions", "prev_rewards", "episode_start", 
 
 
 class ADDataset(DPTDataset):
-    """AD windows from a dataset directory; every option but the query ones is ``DPTDataset``'s. Item ``i``
-    of epoch ``e`` depends only on (seed, e, i), as there."""
+    """AD windows from a dataset directory, with ``DPTDataset``'s options (but the query ones) and seeding."""
 
-    def __init__(self, root: str | Path, context_len: int = 256, tasks: str | Sequence[str] | None = None,
-                 **kw: Any):
+    def __init__(self, root: str | Path, context_len: int = 256, tasks: str | Sequence[str] | None = None, **kw: Any):
         for k in ("independent_query", "context_query", "nearest_windows", "queries", "permute"):
             if k in kw:
                 raise ConfigError(f"ADDataset has no {k!r}: an AD window is one chronological stream, with no "
@@ -41,19 +34,17 @@ class ADDataset(DPTDataset):
         steps = range_steps(ranges)
         obs, act = reader.read(OBS_KEY, ranges), reader.read(ACT_KEY, ranges)
         rew = reader.read(REW_KEY, ranges).reshape(-1) * t.reward_scale
-        # step_num == 0 (the catalog's episode starts); a window's later pieces all begin at one
-        start = np.isin(steps, fi.ep_starts)
         mean, std = self.norm[t.name]
         return {"task": t.name, "group": t.group, "steps": steps[1:],
                 "observations": ((obs[1:] - mean) / std).astype(np.float32),
                 "prev_actions": act[:-1].astype(np.float32), "prev_rewards": rew[:-1].astype(np.float32),
-                "episode_start": start[1:], "target_actions": act[1:].astype(np.float32)}
+                # step_num == 0 (the catalog's episode starts); a window's later pieces all begin at one
+                "episode_start": np.isin(steps, fi.ep_starts)[1:], "target_actions": act[1:].astype(np.float32)}
 
 
 @dataclass
 class WindowBatch(GroupRows):
     """All windows of one task group in a batch, stacked so that the group's encoders and head run once."""
-
     group: str
     tasks: list[str]
     observations: torch.Tensor    # (B, T, obs_dim), normalised

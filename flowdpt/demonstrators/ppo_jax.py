@@ -1,18 +1,10 @@
 """PPO in JAX over vmapped Kinetix environments (``flowdpt demonstrators train --env kinetix/<level>``).
-
-The standard PureJaxRL recipe: ``num_envs`` environments stepped together inside one jitted update (a
-``lax.scan`` of ``num_steps`` steps), GAE, clipped surrogate, ``epochs`` x ``minibatches`` of Adam. Separate
-tanh MLPs for actor and critic, a state-independent log-std, running observation normalisation. The agent
-learns on Kinetix's shaped reward (``train_dense_reward_scale``: the distance of the green shape to its goal),
-but it is evaluated, selected and shipped on the task's own success-based return.
-
-Every ``eval_every`` updates the deterministic actor (the Gaussian's mean) plays the level once on the task's
-return; the best so far is exported as a :class:`~flowdpt.tasks.actor.NumpyActor` ``.npz`` (runs
-without JAX) and written atomically with ``train_log.json`` and the train state (``ppo_state.msgpack``) beside
-it, so a crash keeps the best actor and ``--resume`` continues from the last evaluation (the environments
-restart from the level's start). Training stops early once the actor has solved the level at ``patience``
-evaluations in a row. Needs the ``kinetix`` extra (JAX, flax, optax).
-"""
+PureJaxRL's recipe (one jitted ``lax.scan`` update over ``num_envs`` environments, GAE, clipped surrogate, tanh
+MLPs, a state-independent log-std, running observation normalisation). It learns on Kinetix's shaped reward
+(``train_dense_reward_scale``) but is evaluated, selected and shipped on the task's success-based return: every
+``eval_every`` updates the deterministic actor plays the level once, and the best is exported as a
+``NumpyActor`` ``.npz`` (runs without JAX) beside ``train_log.json`` and ``ppo_state.msgpack`` (``--resume``;
+the environments restart at the level's start). Stops once solved at ``patience`` evaluations in a row."""
 from __future__ import annotations
 
 import json
@@ -24,9 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from ..atomic import atomic_write
+from ..atomic import atomic_write, save_npz_atomic
 from ..errors import FlowDPTError
-from .train import save_npz_atomic
 
 
 @dataclass
@@ -90,8 +81,7 @@ def train_kinetix_demonstrator(task_name: str, out: str | Path, *, cfg: PPOConfi
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     best_path, log_path, state_path = out / f"{task.short_name}.npz", out / "train_log.json", out / "ppo_state.msgpack"
-    level = kx.level_state(task.params["level"])
-    size = task.params["size"]
+    level, size = kx.level_state(task.params["level"]), task.params["size"]
     env, params = kx.make_engine(size, cfg.train_dense_reward_scale, auto_reset=True)
     eval_env, eval_params = kx.make_engine(size, 0.0, auto_reset=False)
     obs_dim, act_dim, clip_obs = kx.OBS_DIMS[size], kx.ACTION_DIM, 10.0
@@ -100,8 +90,7 @@ def train_kinetix_demonstrator(task_name: str, out: str | Path, *, cfg: PPOConfi
     ortho = nn.initializers.orthogonal
 
     def mlp(x, out: int, out_scale: float):
-        """Two tanh layers and a linear output, PureJaxRL's initialisation; called inside a compact module, so
-        its layers are that module's Dense_0..2."""
+        """Two tanh layers and a linear output (PureJaxRL's init): the calling compact module's Dense_0..2."""
         for _ in range(2):
             x = nn.tanh(nn.Dense(cfg.hidden, kernel_init=ortho(np.sqrt(2)))(x))
         return nn.Dense(out, kernel_init=ortho(out_scale))(x)
@@ -133,12 +122,10 @@ def train_kinetix_demonstrator(task_name: str, out: str | Path, *, cfg: PPOConfi
         mean, var, count = stats
         b_mean, b_var, b_count = batch.mean(0), batch.var(0), batch.shape[0]
         delta, total = b_mean - mean, count + b_count
-        new_mean = mean + delta * b_count / total
         m2 = var * count + b_var * b_count + delta ** 2 * count * b_count / total
-        return new_mean, m2 / total, total
+        return mean + delta * b_count / total, m2 / total, total
 
-    key = jax.random.PRNGKey(cfg.seed)
-    key, ka, kc = jax.random.split(key, 3)
+    key, ka, kc = jax.random.split(jax.random.PRNGKey(cfg.seed), 3)
     dummy = jnp.zeros((obs_dim,))
     init = {"actor": actor.init(ka, dummy)["params"], "critic": critic.init(kc, dummy)["params"]}
     tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr, eps=1e-5))
@@ -156,19 +143,13 @@ def train_kinetix_demonstrator(task_name: str, out: str | Path, *, cfg: PPOConfi
     streak = len(list(takewhile(lambda e: e["return"] > 0, reversed(log["evals"]))))  # the last evals that solved it
 
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None, None))
-    v_obs = jax.vmap(env.get_obs)
-
-    def start_envs(n):
-        states = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), level)
-        return v_obs(states), states
 
     @jax.jit
     def update(state, stats, env_obs, env_states, ep_ret, key, level):  # level is an argument: one compile per size
         def one_step(carry, _):
             env_obs, env_states, ep_ret, key = carry
             key, ks, ke = jax.random.split(key, 3)
-            x = normalise(stats, env_obs)
-            mean, log_std, value = apply(state.params, x)
+            mean, log_std, value = apply(state.params, normalise(stats, env_obs))
             action = mean + jnp.exp(log_std) * jax.random.normal(ks, mean.shape)
             logp = log_prob(mean, log_std, action)
             keys = jax.random.split(ke, cfg.num_envs)
@@ -241,10 +222,11 @@ def train_kinetix_demonstrator(task_name: str, out: str | Path, *, cfg: PPOConfi
         (_, _, ret, _), _ = jax.lax.scan(body, (eval_env.get_obs(level), level, 0.0, True), None, kx.EPISODE_LENGTH)
         return ret
 
-    env_obs, env_states = start_envs(cfg.num_envs)
+    env_states = jax.tree.map(lambda x: jnp.broadcast_to(x, (cfg.num_envs,) + x.shape), level)
+    env_obs = jax.vmap(env.get_obs)(env_states)
     ep_ret = jnp.zeros(cfg.num_envs)
     t0 = time.perf_counter() - 60 * log["minutes"]
-    window = {"episodes": 0, "successes": 0}
+    episodes = successes = 0  # of the training episodes since the last evaluation
     bar = tqdm(total=updates_total, initial=min(log["updates"], updates_total), desc=task.short_name,
                unit="update", disable=not progress)
     while log["updates"] < updates_total and streak < cfg.patience:
@@ -252,14 +234,13 @@ def train_kinetix_demonstrator(task_name: str, out: str | Path, *, cfg: PPOConfi
                                                                    level)
         log["updates"] += 1
         log["env_steps"] = log["updates"] * cfg.batch
-        window["episodes"] += int(m["episodes"])
-        window["successes"] += int(m["successes"])
+        episodes, successes = episodes + int(m["episodes"]), successes + int(m["successes"])
         bar.update()
         if log["updates"] % cfg.eval_every and log["updates"] != updates_total:
             continue
         ret = float(evaluate(state.params, stats, level))
-        success = window["successes"] / max(window["episodes"], 1)
-        window = {"episodes": 0, "successes": 0}
+        success = successes / max(episodes, 1)
+        episodes = successes = 0
         log["minutes"] = (time.perf_counter() - t0) / 60
         log["evals"].append({"updates": log["updates"], "env_steps": log["env_steps"], "return": ret,
                              "stochastic_success": success, "shaped_return": float(m["shaped_return"]),

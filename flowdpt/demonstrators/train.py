@@ -1,11 +1,7 @@
-"""Train a demonstrator with Stable-Baselines3 and export its actor (``flowdpt demonstrators train``).
-
-The paper trains its MuJoCo demonstrators with RL; so do we. Every ``eval_every`` steps the current actor is
-exported to numpy (``NumpyActor``), scored on ``eval_episodes`` fresh episodes, and written atomically as
-``<out>/<env_id>.npz`` when it beats the best so far, with ``train_log.json`` beside it: a crash keeps the best
-actor and the log. The SB3 model is saved as ``sb3_model.zip`` at each evaluation (``--resume`` continues from
-it; SAC's replay buffer is not saved, so a resumed run refills it). Needs ``pip install 'flowdpt[train]'``.
-"""
+"""Train a MuJoCo demonstrator with Stable-Baselines3, as the paper does (``flowdpt demonstrators train``). Every
+``eval_every`` steps the actor is exported (``NumpyActor``), scored on ``eval_episodes`` episodes and, when it
+beats the best, written atomically as ``<out>/<env_id>.npz`` beside ``train_log.json``; the SB3 model is saved
+as ``sb3_model.zip`` for ``--resume`` (SAC's replay buffer is not: a resumed run refills it)."""
 from __future__ import annotations
 
 import json
@@ -16,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from ..atomic import atomic_path, atomic_write, file_signature
+from ..atomic import atomic_path, atomic_write, file_signature, save_npz_atomic
 from ..errors import FlowDPTError, MissingExtraError
 from ..tasks.actor import NumpyActor
 from ..tasks.base import policy_episodes
@@ -57,8 +53,7 @@ def recipe_for(env_id: str) -> Recipe:
 
 
 def export_actor(model, action_space, obs_rms=None, clip_obs: float = 10.0) -> dict[str, np.ndarray]:
-    """The deterministic actor of an SB3 SAC or PPO model as NumpyActor arrays (with VecNormalize's
-    observation statistics ``obs_rms`` where the model was trained on normalised observations)."""
+    """The deterministic actor of an SB3 SAC or PPO model as NumpyActor arrays, with VecNormalize's ``obs_rms``."""
     pol = model.policy
     if hasattr(pol, "actor") and hasattr(pol.actor, "mu"):          # SAC / TD3-style squashed actor
         linears = [m for m in pol.actor.latent_pi if hasattr(m, "weight")] + [pol.actor.mu]
@@ -80,11 +75,6 @@ def export_actor(model, action_space, obs_rms=None, clip_obs: float = 10.0) -> d
     return arrays
 
 
-def save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    with atomic_path(path, suffix=".partial.npz") as tmp:  # numpy adds .npz to a name without it
-        np.savez(tmp, **arrays)
-
-
 CHECKSUMS = "checksums.json"  # signatures (atomic.file_signature) of the pickles this program wrote there
 
 
@@ -98,9 +88,7 @@ def _read_checksums(out: Path) -> dict[str, list[str]]:
 
 
 def _allow(path: Path, sums: list[str]) -> None:
-    rec = _read_checksums(path.parent)
-    rec[path.name] = sums
-    atomic_write(path.parent / CHECKSUMS, json.dumps(rec, indent=1))
+    atomic_write(path.parent / CHECKSUMS, json.dumps({**_read_checksums(path.parent), path.name: sums}, indent=1))
 
 
 def save_pickle(path: Path, write, suffix: str = ".partial") -> None:
@@ -135,12 +123,11 @@ def train_demonstrator(env_id: str, out: str | Path, *, steps: int | None = None
     from ..locks import exclusive
     out = Path(out)
     with exclusive(out, f"flowdpt demonstrators train {env_id}"):
-        return _train_demonstrator(env_id, out, steps=steps, seed=seed, algo=algo, eval_every=eval_every,
-                                   eval_episodes=eval_episodes, resume=resume, progress=progress)
+        return _train_demonstrator(env_id, out, steps, seed, algo, eval_every, eval_episodes, resume, progress)
 
 
-def _train_demonstrator(env_id: str, out: Path, *, steps: int | None, seed: int, algo: str | None,
-                        eval_every: int, eval_episodes: int, resume: bool, progress: bool) -> Path:
+def _train_demonstrator(env_id: str, out: Path, steps: int | None, seed: int, algo: str | None, eval_every: int,
+                        eval_episodes: int, resume: bool, progress: bool) -> Path:
     try:
         import gymnasium as gym
         import stable_baselines3 as sb3
@@ -208,8 +195,7 @@ def _train_demonstrator(env_id: str, out: Path, *, steps: int | None, seed: int,
 
     remaining = steps - int(model.num_timesteps)
     if remaining > 0:
-        model.learn(total_timesteps=remaining, callback=_Eval(), reset_num_timesteps=False,
-                    progress_bar=False)
+        model.learn(total_timesteps=remaining, callback=_Eval(), reset_num_timesteps=False, progress_bar=False)
     if not best_path.exists():
         raise FlowDPTError(f"{env_id}: no evaluation ran (steps {steps} < eval_every {eval_every}?)")
     return best_path

@@ -1,7 +1,5 @@
-"""Evaluation scoring (normalised scores, IQM with stratified-bootstrap CIs) and plots.
-
-The plot functions are loaded on first use, so `import flowdpt.evaluation` does not import matplotlib.
-"""
+"""Evaluation scoring (normalised scores, IQM with stratified-bootstrap CIs) and plots. The plot functions load
+on first use, so `import flowdpt.evaluation` does not import matplotlib."""
 from .scores import (Aggregate, IQMResult, ScoreError, TaskSummary, aggregate, group_records, iqm,
                      iqm_ci, iqm_episode_range, normalize)
 

@@ -1,16 +1,9 @@
-"""``flowdpt analyze``: the paper's analyses of a trained checkpoint (§5.3), each written to one report
-directory as ``<name>.json`` + PNGs, with ``report.md`` rebuilt from the JSON files alone.
-
-- ``prompt-sweep``: offline on held-out tasks at prompt sizes on a log2 grid up to the context length (and 0,
-  the empty context), IQM with 95 % CIs per family.
-- ``online``: normalised IQM per episode with CIs, per family and split; with the training tasks' offline
-  scores beside their online ones (the paper's "prompted vs online" comparison).
-- ``belief``: action-belief contraction: for fixed queries from an evaluation rollout, 100 action samples at
-  context sizes 0, 10, 100, 500 demonstrator transitions (capped by the context length), their KDE in 2-D
-  (TruncatedSVD when actions have more dimensions) and their entropy against context size.
-
-Rollout conditions run as evaluation jobs (``jobs.py``) under ``DIR/jobs``, so a killed analysis resumes.
-"""
+"""``flowdpt analyze``: the paper's analyses of a checkpoint (§5.3), each written to one report directory as
+``<name>.json`` + PNGs, with ``report.md`` rebuilt from the JSON files alone:
+- ``prompt-sweep``: offline IQM per family on held-out tasks, prompt sizes 0 and a log2 grid to the context length.
+- ``online``: IQM per episode, per family and split; the training tasks' prompted scores beside their online ones.
+- ``belief``: for fixed queries, action samples at growing context sizes, their 2-D KDE and entropy.
+Rollouts run as evaluation jobs (``jobs.py``) under ``DIR/jobs``, so a killed analysis resumes."""
 from __future__ import annotations
 
 import json
@@ -38,9 +31,8 @@ def sweep_sizes(context_len: int) -> list[int]:
 
 
 def kde_entropy(samples: np.ndarray) -> float:
-    """Differential entropy (nats) of the distribution behind ``samples`` (n, d): the leave-one-out
-    resubstitution estimate -mean(log p_-i(x_i)) with scipy's Gaussian KDE (Scott's bandwidth). Leaving the
-    sample's own kernel out removes the estimator's main bias at small n."""
+    """Differential entropy (nats) behind ``samples`` (n, d): -mean(log p_-i(x_i)) with scipy's Gaussian KDE
+    (Scott's bandwidth). Leaving each sample's own kernel out removes the estimator's main bias at small n."""
     from scipy.stats import gaussian_kde
     x = np.asarray(samples, np.float64).reshape(len(samples), -1)
     n, d = x.shape
@@ -73,8 +65,8 @@ def prompt_sweep(checkpoint: str | Path, tasks: Sequence[str], out: Path, *, con
 
 def online_curves(checkpoint: str | Path, train: Sequence[str], test: Sequence[str], out: Path, *,
                   context_len: int, episodes: int = 10, seeds: int = 3, source: str = "demonstrator",
-                  data: str | None = None, workers: int = 1, seed0: int = 0,
-                  plugins: tuple[str, ...] = ()) -> dict[str, Any]:
+                  data: str | None = None, workers: int = 1, seed0: int = 0, plugins: tuple[str, ...] = ()
+                  ) -> dict[str, Any]:
     """Online curves on both splits, and the training tasks offline with a full prompt beside them."""
     train = [t for t in train if t not in set(test)]  # a task named in both is analysed once, as held out
     jobs = [EvalJob(t, "online", episodes, seeds, label="online") for t in list(train) + list(test)]
@@ -101,9 +93,8 @@ def online_curves(checkpoint: str | Path, train: Sequence[str], test: Sequence[s
 
 def belief(agent, tasks: Sequence[str], *, sizes: Sequence[int] = BELIEF_SIZES, samples: int = 100,
            queries: int = 4, source: str = "demonstrator", data: str | None = None, seed: int = 0) -> dict[str, Any]:
-    """Action samples at growing context sizes for fixed queries. The queries are observations of one online
-    rollout of the agent itself (its first episode, evenly spaced steps); the context is the first k
-    transitions of the task's demonstrator prompt; each query's samples share one seeded noise draw."""
+    """Action samples at growing context sizes (the first k transitions of a prompt) for fixed queries: evenly
+    spaced observations of the agent's own first online episode. A query's samples share one seeded noise draw."""
     import torch
     from ..tasks import get_task
     from .prompts import make_prompt

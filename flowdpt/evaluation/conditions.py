@@ -1,10 +1,6 @@
 """The conditions an evaluation job runs in: online, its own prompt, another task's prompt, an empty context,
-and its own prompt with REGENT's action mix.
-
-Every caller (``flowdpt eval``, the reproduction, the demo, the ablations) builds its jobs with
-``condition_jobs``, so "another task" means one thing everywhere: ``other_task`` (``tasks.base.halfway_round``,
-which training's context gain uses too).
-"""
+and its own prompt with REGENT's action mix. Every caller builds its jobs with ``condition_jobs``, so "another
+task" means one thing everywhere (``tasks.base.halfway_round``, which training's context gain uses too)."""
 from __future__ import annotations
 
 from typing import Sequence
@@ -31,13 +27,10 @@ def condition_jobs(tasks: Sequence[str | Task], conditions: Sequence[str], *, pr
                    episodes: int, seeds: int, online_episodes: int | None = None, online_seeds: int | None = None,
                    prompt_source: str = "demonstrator", pool: Sequence[str | Task] | None = None,
                    retrieval_lambda: float | None = None, mix_lambda: float | None = None) -> list[EvalJob]:
-    """The jobs of ``tasks`` under each of ``conditions`` (``CONDITIONS``). Offline jobs run ``episodes`` x
-    ``seeds``, online ones ``online_episodes`` x ``online_seeds`` (default: the same). ``other`` takes
-    ``other_task`` in ``pool`` (default: ``tasks``) and is left out for a task with none.
-    ``retrieval_lambda`` is carried by the online, own and other jobs (None: the run's; 0: the model alone in
-    a run that mixes; the mix needs a context, so empty jobs never carry one). ``mix`` is the own prompt with
-    REGENT's action mix ``mix_lambda`` (> 0), apart from ``own``, so that the model alone and the mix are
-    both measured."""
+    """The jobs of ``tasks`` under each of ``conditions``; online ones run ``online_episodes`` x ``online_seeds``
+    (default: the offline ``episodes`` x ``seeds``). ``other``: ``other_task`` in ``pool`` (default: ``tasks``),
+    none for a task without one. The online, own and other jobs carry ``retrieval_lambda`` (None: the run's; 0: the
+    model alone); ``mix`` is the own prompt with the mix ``mix_lambda`` (> 0), so both are measured."""
     bad = [c for c in conditions if c not in CONDITIONS]
     if bad:
         raise FlowDPTError(f"unknown evaluation condition {bad[0]!r}; expected one of {', '.join(CONDITIONS)}")

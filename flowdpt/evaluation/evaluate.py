@@ -1,6 +1,5 @@
 """``flowdpt eval``'s results: the checkpoint's tasks a pattern selects, and results.json with its summary and
-plot. The jobs themselves run through ``jobs.run_jobs``, the one evaluation path (rollouts: ``rollout.py``).
-"""
+plot. The jobs themselves run through ``jobs.run_jobs``, the one evaluation path (rollouts: ``rollout.py``)."""
 from __future__ import annotations
 
 import fnmatch
@@ -18,9 +17,8 @@ from .scores import aggregate, group_records
 
 def select_checkpoint_tasks(metadata: dict[str, dict], patterns: str) -> list[str]:
     pats = [p.strip() for p in patterns.split(",") if p.strip()]
-    out = [name for name, m in sorted(metadata.items())
-           if any(p in ("train", "test") and m.get("split") == p or p == "all" or fnmatch.fnmatchcase(name, p)
-                  for p in pats)]
+    out = [name for name, m in sorted(metadata.items()) if any(
+        p in ("train", "test") and m.get("split") == p or p == "all" or fnmatch.fnmatchcase(name, p) for p in pats)]
     if not out:
         raise FlowDPTError(f"--tasks {patterns!r} matches no task in the checkpoint "
                            f"(it has {', '.join(sorted(metadata)[:4])}, ...)")
@@ -57,6 +55,5 @@ def write_results(out_dir: str | Path, records: list[dict], mode: str, config: d
     x = "episode" if mode == "online" else "prompt_size"
     recs = records if mode == "online" else _offline_runs(records)
     curves = {fam: aggregate(rs, x=x).curve for fam, rs in group_records(recs, "family").items()}
-    plot = plot_online if mode == "online" else plot_offline
-    plot(curves, out / f"{mode}.png")
+    (plot_online if mode == "online" else plot_offline)(curves, out / f"{mode}.png")
     return res

@@ -1,17 +1,8 @@
-"""Evaluation as resumable jobs: one (task, mode, prompt) per job, run in parallel processes, each job's
-records written to its own JSON file the moment its batch finishes.
-
-Jobs of one group and one condition are batched (``batch_jobs``): their envs step together and the model runs
-one forward per step for all of them, which on a CPU costs little more than one task alone. Batches are cut
-from the whole job list in key order, so they are the same on every run, shard and resume: a job's records
-depend on its fields and the job list only, never on which worker ran it, in which order, or what was done
-before a kill. A killed evaluation loses only the batches that were running; rerunning the same command skips
-every batch whose jobs all have a file, and ``load_records`` builds the same results from the same files.
-
-A result file also holds its identity (``run_identity``): the checkpoint's bytes and every run-level setting
-that changes the numbers. A file of another identity is stale: it is rerun, never reused, so evaluating a
-second checkpoint (or seed, or action mix) into the same folder reports its own results.
-"""
+"""Evaluation as resumable jobs: one (task, mode, prompt) per job, run in parallel processes, each job's records
+written to its own JSON file when its batch finishes. Jobs of one group and condition are batched (one forward per
+step, on a CPU little dearer than one task alone), cut from the whole job list in key order, so a job's records
+never depend on the worker, the order or a kill. A result file holds its identity (``run_identity``: the
+checkpoint's bytes and every setting that changes the numbers); a file of another identity is rerun, never reused."""
 from __future__ import annotations
 
 import hashlib
@@ -35,9 +26,8 @@ from ..shards import parse_shard, take_shard
 
 @dataclass(frozen=True)
 class EvalJob:
-    """``prompt_task`` is the task whose data builds an offline prompt (itself by default; another task of the
-    same group measures how much the model reads its context). An offline job with ``prompt_size=0`` keeps the
-    context empty: the model acts from the query alone, the context-free baseline of the context gain.
+    """``prompt_task``: the task whose data builds an offline prompt (another task of the group measures how much
+    the model reads its context); ``prompt_size=0``: the query alone, the context gain's context-free baseline.
     ``retrieval_lambda``: this job's action mix (a suite's own, chosen on its training tasks); None: the run's."""
 
     task: str
@@ -75,9 +65,8 @@ class EvalJob:
 
 
 def data_identity(data: str | Path | None, jobs: Sequence[EvalJob]) -> str | None:
-    """One SHA-256 over the task metadata (which holds each history's SHA-256) of the tasks whose histories
-    build the jobs' dataset prompts; None when no job reads a dataset. By content, not path: a copy of the
-    data gives the same results, another collection in the same place does not."""
+    """One SHA-256 over the metadata (holding the history's SHA-256) of the tasks whose histories build dataset
+    prompts; None when none does. By content, not path: a copy of the data gives the same results."""
     need = {j.prompt_task or j.task for j in jobs
             if j.mode == "offline" and j.prompt_size and j.prompt_source == "dataset"}
     if not data or not need:
@@ -92,9 +81,8 @@ def data_identity(data: str | Path | None, jobs: Sequence[EvalJob]) -> str | Non
 
 def run_identity(checkpoint: str | Path, *, seed0: int, steps: int | None, policy: str, retrieval_lambda: float,
                  prompt_select: str, device: str, batch_tasks: int, data: str | None) -> dict[str, Any]:
-    """What, besides a job's own fields, decides its records: the checkpoint's weights, config and metadata (one
-    SHA-256 over the three files) and the run's settings. ``device`` "auto" counts as the device it picks;
-    ``data`` is the dataset prompts' ``data_identity``."""
+    """What, besides a job's own fields, decides its records: one SHA-256 over the checkpoint's weights, config
+    and metadata, and the run's settings (``device`` "auto" as the device it picks; ``data``: ``data_identity``)."""
     import torch
     from ..training.checkpoint import CONFIG_FILE, META_FILE, MODEL_FILE, resolve_checkpoint
     ck = resolve_checkpoint(checkpoint)
@@ -149,8 +137,7 @@ def run_batch_jobs(agent, jobs: Sequence[EvalJob], data: str | None, seed0: int 
         extra = {"mode": job.mode, "condition": job.label or job.mode}
         if job.mode == "offline" and job.prompt_size == 0:
             prompts.append({"observations": np.zeros((0, task.obs_dim), np.float32),
-                            "actions": np.zeros((0, task.action_dim), np.float32),
-                            "rewards": np.zeros(0, np.float32)})
+                            "actions": np.zeros((0, task.action_dim), np.float32), "rewards": np.zeros(0, np.float32)})
             extra.update(prompt_size=0, prompt_task="")
         elif job.mode == "offline":
             src = job.prompt_task or job.task
@@ -176,8 +163,6 @@ def run_job(agent, job: EvalJob, data: str | None, seed0: int = 0, plugins: tupl
 
 # ---------------------------------------------------------------------------------------- worker side
 _AGENT = None
-
-
 POLICIES = ("model", "retrieval")
 
 
@@ -211,32 +196,28 @@ def _cost(batch: list[EvalJob]) -> float:
 
 
 def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Path, *, workers: int = 1,
-             data: str | Path | None = None, device: str = "auto", seed0: int = 0,
-             plugins: tuple[str, ...] = (), progress: bool = True, steps: int | None = None,
-             batch_tasks: int = 16, shard: str | None = None, policy: str = "model",
-             retrieval_lambda: float = 0.0, prompt_select: str = "auto") -> dict[str, int]:
-    """Run every batch of ``jobs`` (see ``batch_jobs``) that has a job without a result file. ``shard``: K/N,
-    only the K-th of N slices of the batches. Returns {"done": jobs run, "skipped": jobs already done,
-    "batches": batches run}. ``steps``: Heun steps (None: the checkpoint's). ``policy``: ``model`` (the
-    checkpoint's FlowDPT) or ``retrieval`` (``RetrievalAgent``: nearest prompt state's action, no model; offline
-    jobs with a prompt only). ``retrieval_lambda`` > 0: the model's actions mixed with the nearest prompt
-    state's (``Agent``, REGENT's interpolation). ``prompt_select``: which transitions of a prompt longer than
-    the context the model sees (``Agent``: ``last`` or ``nearest``)."""
+             data: str | Path | None = None, device: str = "auto", seed0: int = 0, plugins: tuple[str, ...] = (),
+             progress: bool = True, steps: int | None = None, batch_tasks: int = 16, shard: str | None = None,
+             policy: str = "model", retrieval_lambda: float = 0.0, prompt_select: str = "auto") -> dict[str, int]:
+    """Run every batch of ``jobs`` with a job lacking a result file of this identity. ``shard``: K/N, the K-th of N
+    slices of the batches. ``steps``: Heun steps (None: the checkpoint's). ``policy``: ``model`` or ``retrieval``
+    (``RetrievalAgent``, offline jobs with a prompt only); ``retrieval_lambda``, ``prompt_select``: the ``Agent``'s.
+    Returns {"done": jobs run, "skipped": jobs already done, "batches": batches run, "identity"}."""
     from ..inference.agent import PROMPT_SELECTS
     if policy not in POLICIES:
         raise FlowDPTError(f"policy must be one of {', '.join(POLICIES)}, got {policy!r}")
     if prompt_select not in PROMPT_SELECTS:
         raise FlowDPTError(f"prompt_select must be one of {', '.join(PROMPT_SELECTS)}, got {prompt_select!r}")
-    if policy == "retrieval" and (retrieval_lambda or any(j.retrieval_lambda for j in jobs)):
-        lam = retrieval_lambda or next(j.retrieval_lambda for j in jobs if j.retrieval_lambda)
-        raise FlowDPTError(f"the retrieval policy plays the nearest prompt state's action alone; retrieval_lambda="
-                           f"{lam:g} mixes it into the model's: use policy 'model' with it")
-    acting = {"retrieval_lambda": retrieval_lambda, "prompt_select": prompt_select}
     if policy == "retrieval":
+        lam = retrieval_lambda or next((j.retrieval_lambda for j in jobs if j.retrieval_lambda), None)
+        if lam:
+            raise FlowDPTError(f"the retrieval policy plays the nearest prompt state's action alone; "
+                               f"retrieval_lambda={lam:g} mixes it into the model's: use policy 'model' with it")
         bad = [j.key for j in jobs if j.mode != "offline" or j.prompt_size == 0]
         if bad:
             raise FlowDPTError(f"the retrieval policy acts from a prompt: {len(bad)} job(s) are online or have an "
                                f"empty context (e.g. {bad[0]}); run it offline with a prompt size > 0")
+    acting = {"retrieval_lambda": retrieval_lambda, "prompt_select": prompt_select}
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     real_dirs(out_dir, out_dir / "jobs")
@@ -285,12 +266,11 @@ def run_jobs(checkpoint: str | Path, jobs: Sequence[EvalJob], out_dir: str | Pat
 
 
 def _run_pool(todo: list[list[EvalJob]], checkpoint: str, out_dir: str, data: str | None, device: str, seed0: int,
-              plugins: tuple[str, ...], workers: int, bar, steps: int | None = None,
-              restarts: int = 3, *, need: set[str], policy: str = "model",
-              acting: dict | None = None, identity: dict[str, Any]) -> dict[str, str]:
-    """Run the batches in spawned workers; returns {job key: error} for the jobs that failed. A batch that
-    raises is reported and the others go on. A worker that dies (a simulator's segfault) breaks the pool: a
-    new pool takes the batches that have a job without a result, up to ``restarts`` times."""
+              plugins: tuple[str, ...], workers: int, bar, steps: int | None = None, restarts: int = 3, *,
+              need: set[str], policy: str = "model", acting: dict | None = None, identity: dict[str, Any]
+              ) -> dict[str, str]:
+    """Run the batches in spawned workers; returns {job key: error} of the failed jobs. A worker that dies (a
+    simulator's segfault) breaks the pool: a new one takes the unfinished batches, up to ``restarts`` times."""
     from concurrent.futures.process import BrokenProcessPool
     failed: dict[str, str] = {}
     done = lambda b: all(_valid(job_path(out_dir, j), identity) for j in b)  # noqa: E731
@@ -347,10 +327,8 @@ def _valid(path: Path, identity: Mapping[str, Any] | None = None) -> bool:
 
 def load_records(out_dirs: str | Path | Iterable[str | Path], jobs: Sequence[EvalJob] | None = None,
                  identity: Mapping[str, Any] | None = None) -> list[dict]:
-    """Records of finished jobs, in job-key order (deterministic). With ``jobs``, every one must be present:
-    a missing job is an error naming it. Several directories merge the shards of a split evaluation. Records
-    of two identities (checkpoints or settings, ``run_identity``) are never merged: with ``identity`` only
-    its files count, without it the files read must share one."""
+    """Records of finished jobs in job-key order (with ``jobs``, all of them), merging the shards in several dirs.
+    Two identities never merge: with ``identity`` only its files count, without it all files read must share one."""
     dirs = [Path(out_dirs)] if isinstance(out_dirs, (str, Path)) else [Path(d) for d in out_dirs]
     files: dict[str, Path] = {}
     for d in dirs:

@@ -1,9 +1,6 @@
 """PNG plots of normalised IQM curves: vs episode (online, in-context improvement) and vs prompt size (offline).
-
-Drawn on a bare ``matplotlib.figure.Figure`` with an Agg canvas: no pyplot, so importing or calling this never
-selects or changes matplotlib's global backend and never opens a window, which matters when flowdpt is used
-inside a notebook or an application that has its own backend.
-"""
+Drawn on a bare ``Figure`` with an Agg canvas, no pyplot: matplotlib's global backend is never changed and no
+window opens, which matters inside a notebook or an application with its own backend."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -102,18 +99,12 @@ def plot_online(curves: Mapping[str, Curve], path: str | Path, title: str | None
                 xlabel: str = "Episode", ylabel: str | None = None, dpi: int = 120,
                 figsize: tuple[float, float] = (6.4, 4.2)) -> Path:
     """Normalised IQM vs episode with its CI band, one line per label; writes a PNG and returns its path.
-
-    ``curves`` is ``{label: {episode: IQMResult}}`` (``Aggregate.curve``, an ``Aggregate``, or the curve dicts of
-    a results.json all work).  Rising curves are the in-context improvement the online evaluation measures.
-    """
+    ``curves``: ``{label: {episode: IQMResult}}`` (or an ``Aggregate``, or a results.json's curve dicts)."""
     return _draw(curves, path, title=title, xlabel=xlabel, ylabel=ylabel, log2_x=False, dpi=dpi, figsize=figsize)
 
 
 def plot_offline(curves: Mapping[str, Curve], path: str | Path, title: str | None = "Offline (prompted) evaluation",
                  *, xlabel: str = "Prompt size (transitions)", ylabel: str | None = None, dpi: int = 120,
                  figsize: tuple[float, float] = (6.4, 4.2)) -> Path:
-    """Normalised IQM vs prompt size on a log2 x-axis (prompt sizes are usually powers of two); writes a PNG.
-
-    Same ``curves`` structure as :func:`plot_online`, keyed by prompt size.
-    """
+    """Normalised IQM vs prompt size (keys of ``curves``, as :func:`plot_online`) on a log2 axis; writes a PNG."""
     return _draw(curves, path, title=title, xlabel=xlabel, ylabel=ylabel, log2_x=True, dpi=dpi, figsize=figsize)

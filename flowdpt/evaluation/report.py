@@ -1,9 +1,6 @@
-"""The reproduction report: per suite and split, online (first and last episode) and offline IQM with 95 %
-stratified-bootstrap CIs, the context gain, the paper's numbers beside ours, and the figures. The headline is
-the model alone (the paper's agent); REGENT's action mix, where a suite runs one, is a column of its own.
-
-Everything is computed from ``results.json`` alone, so ``--stage report`` rebuilds it without rerunning.
-"""
+"""The reproduction report: per suite and split, online and offline IQM with 95 % CIs, the context gain, the
+paper's numbers and the figures; the model alone (the paper's agent), with REGENT's action mix in a column of its
+own. Computed from ``results.json`` alone, so ``--stage report`` rebuilds it without rerunning."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -15,8 +12,7 @@ from .scores import IQMResult, aggregate, iqm_ci, run_matrix, task_means
 
 # Vintix II on held-out tasks (the paper's appendix table "Vintix vs Vintix II", online / offline IQM)
 PAPER_TEST = {"citylearn": (0.78, 0.78), "controlgym": (0.99, 1.00), "industrial_benchmark": (0.98, 0.96),
-              "metaworld": (0.14, 0.69), "metadrive": (1.02, 1.02), "mujoco": (1.00, 1.00),
-              "sinergym": (0.86, 0.92)}
+              "metaworld": (0.14, 0.69), "metadrive": (1.02, 1.02), "mujoco": (1.00, 1.00), "sinergym": (0.86, 0.92)}
 # training tasks: the paper's single-vs-multi-domain table (multi-domain model, online / offline)
 PAPER_TRAIN = {"industrial_benchmark": (0.99, 1.02), "metaworld": (0.85, 1.00), "sinergym": (1.00, 0.99)}
 # Meta-World ML1 held-out goals, online (paper section 5)
@@ -60,13 +56,9 @@ def suite_mixes(res: Mapping[str, Any]) -> dict[str, float]:
 
 
 def model_alone_records(res: Mapping[str, Any]) -> tuple[list[dict], bool]:
-    """The records by condition as the report reads them, and whether ``res`` predates the model-alone jobs.
-
-    Since the mix has a column of its own, ``online``/``own``/``other`` are the model alone and ``mix`` is the
-    own prompt with the mix. An older results.json of a run that mixed has no ``mix`` record: its prompted
-    jobs ran with their suite's mix and its online jobs with the run's (the mix reads the growing context).
-    Those records are not the model alone: own prompts become the ``mix`` cells, the other prompts and the
-    mixed online episodes are left out, so their model-alone cells show as missing."""
+    """The records as the report reads them (all the model alone but ``mix``), and whether ``res`` predates the
+    model-alone jobs: then a mixed suite's own prompts become its ``mix`` cells, and its other prompts and (where
+    the run mixed) the online episodes are left out, so those model-alone cells show as missing."""
     recs = list(res["records"])
     mixes = suite_mixes(res)
     if any(r.get("condition") == "mix" for r in recs) or not any(mixes.values()):
@@ -83,10 +75,9 @@ def model_alone_records(res: Mapping[str, Any]) -> tuple[list[dict], bool]:
 
 
 def summarize_reproduction(res: Mapping[str, Any], seed: int = 0) -> dict[str, Any]:
-    """Per (suite, split) row, the model alone: online first/last episode, offline own prompt, other task's
-    prompt, empty context, context gain (per task: own - other, own - empty), with the IQM and its CI; and
-    the own prompt with the action mix (``offline_mix``, its ``mix_lambda``) where the suite ran one.
-    ``legacy``: the results predate the model-alone jobs (``model_alone_records``)."""
+    """Per (suite, split) row, the model alone's IQM + CI online (first/last episode) and offline (own prompt,
+    other task's, empty context), the context gain per task, and the own prompt with the action mix
+    (``offline_mix``, ``mix_lambda``) where the suite ran one. ``legacy``: see ``model_alone_records``."""
     recs, legacy = model_alone_records(res)
     mixes = suite_mixes(res)
     cells: dict[tuple[str, str], list[dict]] = {}
@@ -99,8 +90,7 @@ def summarize_reproduction(res: Mapping[str, Any], seed: int = 0) -> dict[str, A
         gains = context_gain_table(by["own"], rs)
         row: dict[str, Any] = {"suite": suite, "split": split, "tasks": len({r["task"] for r in rs})}
         if online:
-            last = max(r["episode"] for r in online)
-            row["online_episodes"] = last
+            row["online_episodes"] = last = max(r["episode"] for r in online)
             row["online_first"] = _iqm([r for r in online if r["episode"] == 1], seed)
             row["online_last"] = _iqm([r for r in online if r["episode"] == last], seed)
         row["offline"] = _iqm(by["own"], seed)
@@ -224,9 +214,8 @@ def _mix_sentence(lam: float, per_suite: str, legacy: bool = False) -> str:
         return ""
     return (" Every column but *own prompt + retrieval mix* is the model alone (the paper's agent). That column: "
             f"the own prompt, actions mixed with the nearest prompt state's, weight exp(−λ d / d_max), λ = {lam:g}"
-            + (f" ({per_suite})" if per_suite else "")
-            + "; a suite with λ = 0 runs no mix (`eval.retrieval_lambda`, `suites.<s>.retrieval_lambda`, REGENT's "
-            "interpolation)."
+            + (f" ({per_suite})" if per_suite else "") + "; a suite with λ = 0 runs no mix (`eval.retrieval_lambda`, "
+            "`suites.<s>.retrieval_lambda`, REGENT's interpolation)."
             + (" These results predate the model-alone jobs: their prompted jobs ran with the mix, and their online "
                "ones too where λ > 0 (the mix reads the growing context), so those model-alone cells are empty "
                "(–) and the own prompts fill the mix column; rerun the evaluate stage to fill them."

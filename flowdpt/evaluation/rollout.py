@@ -1,9 +1,6 @@
-"""Running an Agent in real environments: online (empty context that grows) and offline (fixed prompt).
-
-Each task runs ``seeds`` environments side by side through one batched Agent, and several tasks of one group
-can share that batch (one forward per step for all of them); an env that finishes its episodes drops out (its
-context stops growing), so contexts in a batch can differ in length.
-"""
+"""Running an Agent in real environments: online (empty context that grows) and offline (fixed prompt). Each
+task's ``seeds`` envs, and several tasks of one group, share one batched forward per step; an env that finishes
+its episodes drops out (its context stops growing), so contexts in a batch can differ in length."""
 from __future__ import annotations
 
 from functools import partial
@@ -23,9 +20,8 @@ def _make_task_env(task_name: str, seed: int, plugins: tuple[str, ...] = ()):
 
 
 class _ProcessEnvs:
-    """Each (task, seed) environment in its own process (gymnasium's AsyncVectorEnv, same-step autoreset), for
-    suites that allow one simulator per process (MetaDrive). Finished envs are stepped with a mid-box
-    action and ignored, since a vector env steps all of its members together."""
+    """Each (task, seed) env in its own process (AsyncVectorEnv), for suites of one simulator per process
+    (MetaDrive). A vector env steps all its members, so finished ones get a mid-box action, then ignored."""
 
     def __init__(self, pairs: Sequence[tuple[Task, int]], plugins: tuple[str, ...]):
         import gymnasium as gym
@@ -58,8 +54,7 @@ class _LocalEnvs:
         return np.stack([np.asarray(e.reset(seed=s)[0], np.float32) for e, s in zip(self.envs, self.seeds)])
 
     def step(self, acts: np.ndarray, active: np.ndarray, again: np.ndarray):
-        """``again``: envs to reset when their episode ends (not after their last one: a reset can cost
-        seconds, e.g. EnergyPlus)."""
+        """``again``: envs to reset at an episode end (not after the last: e.g. EnergyPlus resets take seconds)."""
         n = len(self.envs)
         obs = np.zeros((n, self.envs[0].observation_space.shape[0]), np.float32)
         rews, dones = np.zeros(n, np.float32), np.zeros(n, bool)
@@ -84,9 +79,8 @@ def run_episodes(agent, task: Task, episodes: int, seeds: int, prompt=None, seed
 
 def run_batch(agent, tasks: Sequence[Task], episodes: int, seeds: int, prompts: Sequence | None = None,
               seed0: int = 0, processes: bool | None = None, plugins: tuple[str, ...] = ()) -> list[np.ndarray]:
-    """``run_episodes`` for several tasks of one group at once: all their envs step together and the agent
-    runs one forward per step for all of them. Each task's envs, noise and returns are those it gets alone
-    (up to float rounding in the batched forward). Returns one (seeds, episodes) array per task."""
+    """``run_episodes`` for several tasks of one group, one forward per step for all: each task's envs, noise
+    and returns are those it gets alone (up to float rounding). Returns one (seeds, episodes) array per task."""
     if processes is None:
         processes = any(t.params.get("env_per_process") for t in tasks)
     pairs = [(t, seed0 + i) for t in tasks for i in range(seeds)]

@@ -1,17 +1,7 @@
-"""Normalised scores and their aggregation: IQM with a stratified-bootstrap confidence interval.
-
-The paper (section 4, "Metrics") scores every episode as
-``(raw - random) / (demonstrator - random)`` and aggregates with the interquartile mean (IQM), the mean of
-the middle 50 % of all run x task scores.  The IQM ignores the few tasks that fail or explode, yet uses half
-the data, so it moves less between seeds than the median and far less than the mean.
-
-The uncertainty around it comes from a *stratified* bootstrap: every task is a stratum, its runs (seeds) are
-resampled with replacement within that task only, and the IQM is recomputed over all resampled entries.
-Resampling whole tasks instead would mix the spread of task difficulty into a CI that is meant to describe
-how much the result depends on the seeds.
-
-Everything here is plain numpy / scipy so that ``flowdpt eval`` can load it without torch.
-"""
+"""Normalised scores (paper section 4) aggregated with the interquartile mean (IQM): it ignores the few tasks that
+fail or explode yet uses half the data, so it moves less between seeds than the median. Its bootstrap CI resamples
+runs within each task only: resampling tasks would mix task difficulty into a CI meant to show how much the seeds
+matter. Plain numpy / scipy, so ``flowdpt eval`` loads it without torch."""
 from __future__ import annotations
 
 import math
@@ -30,10 +20,9 @@ __all__ = ["ScoreError", "IQMResult", "TaskSummary", "Aggregate", "normalize", "
 # Fraction cut from each end for the IQM: 25 % low + 25 % high leaves the interquartile half.
 _IQM_CUT = 0.25
 
-# The bootstrap draws replicates in blocks of at most this many resampled entries (n_boot_block x n_scores),
-# so that 2000 replicates of a large evaluation do not need gigabytes.  The block size cannot change the
-# numbers: the uniforms are drawn from one generator in order, and Generator.random consumes exactly one
-# 64-bit word per double, so k blocks give the same stream as one big draw (tests pin this).
+# The bootstrap draws replicates in blocks of at most this many resampled entries, so 2000 replicates of a large
+# evaluation do not need gigabytes. Blocks cannot change the numbers: Generator.random takes one 64-bit word per
+# double, so k blocks give the same stream as one big draw (tests pin this).
 _MAX_BLOCK_ENTRIES = 1 << 22
 
 
@@ -43,11 +32,8 @@ class ScoreError(FlowDPTError, ValueError):
 
 @dataclass(frozen=True)
 class IQMResult:
-    """IQM of normalised scores with its bootstrap percentile CI [low, high].
-
-    ``n_runs`` is the number of runs (rows, e.g. seeds) that contributed at least one score and ``n_tasks`` the
-    number of tasks (columns) that did; both are reported so a reader can see how much data is behind a number.
-    """
+    """IQM of normalised scores with its bootstrap percentile CI [low, high]; ``n_runs`` (rows, e.g. seeds) and
+    ``n_tasks`` (columns) count those with at least one score, to show how much data is behind a number."""
 
     iqm: float
     low: float
@@ -86,15 +72,11 @@ def _check_anchor(name: str, value: Any) -> np.ndarray:
     return arr
 
 
-def normalize(raw: float | np.ndarray | Sequence[float],
-              random_score: float | np.ndarray,
+def normalize(raw: float | np.ndarray | Sequence[float], random_score: float | np.ndarray,
               demonstrator_score: float | np.ndarray) -> float | np.ndarray:
-    """``(raw - random) / (demonstrator - random)``: 0 is the random policy, 1 the demonstrator.
-
-    Works on scalars (returns a float) and arrays (returns an array; the anchors broadcast, e.g. one pair per
-    task column).  A NaN in ``raw`` stays NaN (a missing episode); bad anchors raise :class:`ScoreError`
-    naming both, because a silently infinite or NaN score would corrupt every aggregate it enters.
-    """
+    """``(raw - random) / (demonstrator - random)``: 0 is the random policy, 1 the demonstrator; a float for a
+    scalar, else an array (the anchors broadcast). A NaN in ``raw`` stays NaN (a missing episode); bad anchors
+    raise :class:`ScoreError`, because an infinite or NaN score would corrupt every aggregate."""
     r = _check_anchor("random_score", random_score)
     d = _check_anchor("demonstrator_score", demonstrator_score)
     span = d - r
@@ -110,12 +92,8 @@ def normalize(raw: float | np.ndarray | Sequence[float],
 
 
 def iqm(x: float | np.ndarray | Sequence[float]) -> float:
-    """Interquartile mean of all entries (any shape, flattened); NaN entries are missing and ignored.
-
-    Same cut as ``scipy.stats.trim_mean(x, 0.25)``: ``int(0.25 * n)`` entries are dropped from each end of the
-    sorted data (so for n = 8, entries 3..6 are kept).  Ignoring NaN keeps ``iqm(scores)`` equal to
-    ``iqm_ci(scores).iqm`` for a matrix with missing runs.
-    """
+    """Interquartile mean of all entries (flattened), ``scipy.stats.trim_mean(x, 0.25)``: for n = 8, entries 3..6
+    of the sorted data. NaN entries are missing and ignored, so ``iqm(m) == iqm_ci(m).iqm`` with missing runs."""
     a = np.asarray(x, dtype=float).ravel()
     a = a[~np.isnan(a)]
     if a.size == 0:
@@ -142,17 +120,11 @@ def _stratified_entries(scores: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
 
 def iqm_ci(scores: np.ndarray | Sequence[Sequence[float]], *, n_boot: int = 2000, ci: float = 0.95,
            seed: int = 0) -> IQMResult:
-    """IQM of a runs x tasks matrix with a stratified-bootstrap percentile CI.
-
-    ``scores[i, j]`` is run i (e.g. seed) on task j; NaN marks a missing run and is dropped within its column,
-    so tasks may have different numbers of runs.  Each bootstrap replicate resamples, for every task
-    separately, as many runs as that task has (with replacement, from that task's own runs) and takes the
-    IQM over all resampled entries; ``[low, high]`` are the ``(1 -+ ci) / 2`` percentiles of the replicates.
-    The same ``seed`` gives the same numbers bit for bit (``numpy.random.default_rng(seed)``, one stream).
-
-    With a single run per task the replicates all equal the point estimate and the CI has zero width: there
-    is no seed-to-seed spread to measure, which is the honest answer.
-    """
+    """IQM of a runs x tasks matrix with a stratified-bootstrap percentile CI. ``scores[i, j]`` is run i (e.g.
+    seed) on task j; NaN marks a missing run, so tasks may have different run counts. Each replicate resamples
+    every task's own runs (as many, with replacement) and takes the IQM over all entries; ``[low, high]`` are the
+    ``(1 -+ ci) / 2`` percentiles, bit for bit the same for one ``seed``. With one run per task the CI has zero
+    width: there is no seed-to-seed spread to measure."""
     m = np.asarray(scores, dtype=float)
     if m.ndim != 2:
         raise ScoreError(f"iqm_ci expects a 2-D runs x tasks array, got shape {m.shape}")
@@ -167,13 +139,9 @@ def iqm_ci(scores: np.ndarray | Sequence[Sequence[float]], *, n_boot: int = 2000
     values, entry_offset, entry_count, n_runs, n_tasks = _stratified_entries(m)
     point = float(stats.trim_mean(values, _IQM_CUT))
 
-    # Why not scipy.stats.bootstrap: it does resample each of several samples independently (which is a
-    # stratified bootstrap if every task is passed as its own sample), but it refuses any sample with fewer
-    # than two observations, and `flowdpt eval --seeds 1` or a task with one surviving run is exactly that.
-    # So the resample is written here, vectorised over replicates: one uniform per (replicate, entry) is
-    # mapped into the entry's own task, index = offset_j + floor(u * n_j), so a replicate can never move a run
-    # from one task to another and every task keeps its run count.  scipy still does the statistic
-    # (trim_mean along axis 1, the same definition as the point estimate).
+    # Not scipy.stats.bootstrap: it refuses samples of fewer than two observations (`--seeds 1`, or a task with
+    # one surviving run). One uniform per (replicate, entry) maps into the entry's own task,
+    # index = offset_j + floor(u * n_j), so every task keeps its runs and its run count.
     rng = np.random.default_rng(seed)
     n_entries = values.size
     block = max(1, _MAX_BLOCK_ENTRIES // n_entries)
@@ -285,11 +253,8 @@ def _plain(v: Any) -> Any:
 
 @dataclass(frozen=True)
 class Aggregate:
-    """What ``flowdpt eval`` reports: the IQM curve across tasks and runs, and per-task means.
-
-    ``curve`` maps each x value (episode, or prompt size) to the IQM + CI over the runs x tasks matrix at that
-    x; it is exactly the ``{episode: IQMResult}`` mapping the plot functions take.
-    """
+    """What ``flowdpt eval`` reports: ``curve``, per x value (episode or prompt size) the IQM + CI over the runs x
+    tasks matrix (the ``{x: IQMResult}`` mapping the plot functions take), and per-task means."""
 
     key: str
     x: str
@@ -301,27 +266,20 @@ class Aggregate:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able (lists of rows, Python scalars, NaN as None) for results.json."""
-        return {
-            "key": self.key, "x": self.x,
-            "bootstrap": {"n_boot": int(self.n_boot), "ci": float(self.ci), "seed": int(self.seed),
-                          "method": "stratified (runs resampled within each task), percentile"},
-            "curve": [{self.x: _plain(k), **v.to_dict()} for k, v in self.curve.items()],
-            "per_task": {t: s.to_dict(self.x) for t, s in self.per_task.items()},
-        }
+        return {"key": self.key, "x": self.x,
+                "bootstrap": {"n_boot": int(self.n_boot), "ci": float(self.ci), "seed": int(self.seed),
+                              "method": "stratified (runs resampled within each task), percentile"},
+                "curve": [{self.x: _plain(k), **v.to_dict()} for k, v in self.curve.items()],
+                "per_task": {t: s.to_dict(self.x) for t, s in self.per_task.items()}}
 
 
 def aggregate(records: Iterable[Mapping[str, Any]], key: str = "normalized", *, x: str = "episode",
               run: str = "seed", n_boot: int = 2000, ci: float = 0.95, seed: int = 0) -> Aggregate:
-    """Per-x IQM + CI across tasks and runs, and per-task means, from per-episode result dicts.
-
-    A record looks like ``{"task", "seed", "episode", "raw", "normalized", "split", "family"}``; ``key`` picks
-    the score, ``x`` the curve's axis (``"prompt_size"`` for offline evaluation) and ``run`` the field that
-    tells runs apart.  A missing (task, run, x) combination, or a ``None`` score, is treated as missing; a
-    duplicate is an error, because it usually means two evaluations were merged by mistake.
-
-    Every x value uses the same ``seed``, so adding an episode does not change the other episodes' CIs.
-    Filter or group records first (:func:`group_records`) to aggregate a split or a family alone.
-    """
+    """Per-x IQM + CI across tasks and runs, and per-task means, from per-episode result dicts such as
+    ``{"task", "seed", "episode", "raw", "normalized", "split", "family"}``; ``key`` picks the score, ``x`` the
+    curve's axis (``"prompt_size"`` offline) and ``run`` the field that tells runs apart. A missing (task, run, x)
+    or a ``None`` score is missing; a duplicate is an error (usually two evaluations merged by mistake). Every x
+    uses the same ``seed``, so adding an episode leaves the others' CIs alone."""
     table = _tabulate(records, key, x, run)
     try:
         xs = sorted(table.cells)
@@ -353,12 +311,8 @@ def iqm_episode_range(records: Iterable[Mapping[str, Any]], first: int, last: in
                       x: str = "episode", run: str = "seed", n_boot: int = 2000, ci: float = 0.95,
                       seed: int = 0) -> IQMResult:
     """IQM + CI of each run's mean score over episodes ``first..last`` (inclusive), e.g. episodes 8-10.
-
-    Each (task, run) is first averaged over the range, then the IQM is taken over the runs x tasks matrix of
-    those averages: the unit of the bootstrap stays one run, not one episode, so episodes of the same run are
-    never treated as independent samples.  A run that has some but not all episodes of the range is an error
-    (its average would cover different episodes from the others').
-    """
+    The bootstrap's unit stays one run, so episodes of one run are never independent samples. A run with some
+    but not all episodes of the range is an error (its average would cover other episodes than the others')."""
     if last < first:
         raise ScoreError(f"episode range {first}..{last} is empty (last < first)")
     table = _tabulate(records, key, x, run)
@@ -376,8 +330,7 @@ def iqm_episode_range(records: Iterable[Mapping[str, Any]], first: int, last: in
     if np.any(incomplete):
         i, j = map(int, np.argwhere(incomplete)[0])
         raise ScoreError(f"task {table.tasks[j]!r} {run}={table.runs[i]!r} has {int(seen[i, j])} of the "
-                         f"{len(wanted)} {x}s in {first}..{last} ({sorted(wanted)}); its mean would not be "
-                         f"comparable")
+                         f"{len(wanted)} {x}s in {first}..{last} ({sorted(wanted)}); its mean would not be comparable")
     means = np.where(seen > 0, sums / np.maximum(seen, 1), np.nan)
     return iqm_ci(means, n_boot=n_boot, ci=ci, seed=seed)
 
@@ -413,9 +366,8 @@ def run_matrix(records: Iterable[Mapping[str, Any]], key: str = "normalized") ->
 
 
 def beats(candidate: Mapping[str, float], baseline: Mapping[str, float], tie: float = 0.02) -> bool:
-    """Whether per-task mean scores ``candidate`` beat ``baseline`` (same tasks) by more than ``tie`` on the mean,
-    and not by one task's noise: either beyond chance task by task (paired t > 2), or no task worse by more
-    than ``tie``. The rule that picks a suite's action mix on its training tasks."""
+    """Whether per-task means ``candidate`` beat ``baseline`` by more than ``tie`` on the mean, and not by one task's
+    noise: paired t > 2, or no task worse by more than ``tie`` (how a suite's mix is picked on its training tasks)."""
     missing = sorted(set(baseline) ^ set(candidate))
     if missing:
         raise ValueError(f"candidate and baseline must score the same tasks; not in both: {missing[:3]}")

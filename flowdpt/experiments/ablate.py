@@ -1,25 +1,17 @@
-"""``flowdpt ablate head|ad``: an ablation as one command. Its arms are trained from one config, one step budget and
-one seed on the same data and differ in one field; they are evaluated alike on the family's held-out tasks
-(evaluation jobs under ``DIR/eval/<arm>``) and reported from the ablation's JSON alone, which ``--stage report``
-rebuilds without running anything. Stages (``stages.Runner``: rerun the command to resume a killed run):
-``collect`` (CND histories of every task of ``--family`` into ``DIR/data``), ``train`` (one run dir per arm,
-resumed from its latest checkpoint), ``evaluate``, and ``report``.
+"""``flowdpt ablate head|ad``: an ablation as one command (docs/ABLATIONS.md). The arms are trained from one config,
+step budget and seed on the same data and differ in one field; they are evaluated alike on the family's held-out
+tasks (``DIR/eval/<arm>``) and reported from the ablation's JSON alone (``--stage report`` rebuilds it). Stages
+(``stages.Runner``, resumable): collect (into ``DIR/data``), train (a run dir per arm), evaluate, report.
 
-``head``: the paper's action-head ablation on ``detour`` (the multimodal family), the flow head (rectified flow
-decoded with Heun) against a diagonal Gaussian trained by likelihood. Evaluated offline with a demonstrator
-prompt of a full context and, as the control that the prompt matters, an empty context; ``belief`` then samples
-each head's actions at the decision state (the start state, where the demonstrator's action is bimodal) of each
-held-out task, with no context and with the prompt. ``DIR/ablation.md`` and PNGs from ``DIR/ablation.json``. A
-command rather than an ``analyze`` analysis: that reads one trained checkpoint, this trains two. Its default
-budget (``HEAD_DEFAULTS``), sized for a 2-core CPU, is what the acceptance (``MARGIN``) was set against.
+``head`` (``detour``, the multimodal family): the flow head against a diagonal Gaussian, offline with a full-context
+demonstrator prompt and, as the control, an empty context; ``belief`` samples each head's actions at the start
+state, where the demonstrator's action is bimodal. A command, not an ``analyze`` analysis: it trains two
+checkpoints. Its default budget (``HEAD_DEFAULTS``, sized for a 2-core CPU) is what ``MARGIN`` was set against.
 
-``ad``: DPT against Algorithm Distillation (AD, Vintix I's model; model/ad.py) on ``point-goal``, ``model.layout``
-``paper`` against ``ad``, both with the flow head: DPT's query + context against AD's chronological stream.
-``--data DIR``: an existing dataset that holds the family, no collection. ``--dpt CKPT``: the DPT arm is that
-checkpoint and AD takes its training config (model, optimiser, batch, steps, seed, data). Evaluated online from
-an empty context and offline with a demonstrator prompt of a full context (for AD a prefix its own transitions
-are appended to: inference/ad.py). ``DIR/ad.md`` and ``DIR/ad_online.png`` from ``DIR/ad.json``.
-"""
+``ad`` (``point-goal``): DPT (``model.layout: paper``) against Algorithm Distillation (``ad``, Vintix I's model),
+both with the flow head, online from an empty context and offline with a full-context demonstrator prompt (for AD a
+prefix it appends its own transitions to). ``--data``: an existing dataset; ``--dpt``: the DPT arm is that
+checkpoint and AD takes its training config."""
 from __future__ import annotations
 
 import json
@@ -56,8 +48,7 @@ LATE = 3  # the headline online score: the mean of the last LATE episodes (8-10 
 
 
 class _Ablation:
-    """What both ablations do: a JSON of results (``name``) that the stages fill in, the family's held-out tasks,
-    a collect stage, one train and one evaluate stage per arm, and the runner."""
+    """What both ablations share: the results JSON the stages fill in, the held-out tasks, the stages, the runner."""
 
     def __init__(self, out: Path, name: str, family: str, seed: int, progress: bool,
                  derive: Callable[[dict], None] | None = None):
@@ -86,7 +77,6 @@ class _Ablation:
     def train(self, arm: str, cfg, data: dict[str, Any], entry: dict, what: str) -> Stage:
         """One arm's training, into ``cfg.out_dir``; its final checkpoint goes into ``entry``."""
         ck = final_checkpoint(cfg)
-
         def run() -> None:
             train(cfg, resume=True, progress=self.progress)
             entry["checkpoint"] = str(ck)
@@ -116,8 +106,7 @@ class _Ablation:
 
 
 def _arm_config(out: Path, arm: str, defaults: dict[str, Any], *, config: str | None, steps: int, seed: int):
-    """An arm's training config into ``out / arm``: ``config`` (a YAML path or a shipped name), or the demo's with
-    the ablation's model and batch size. The caller sets the field that tells the arms apart."""
+    """An arm's config into ``out / arm``: ``config``, else the demo's with the ablation's model and batch size."""
     cfg = TrainConfig.from_yaml(config or "demo")
     if config is None:
         for k, v in defaults["model"].items():
@@ -139,9 +128,13 @@ def _cell(d: dict | None) -> str:
     return "–" if not d else f"{d['iqm']:.2f} [{d['low']:.2f}, {d['high']:.2f}]"
 
 
-def _wall_time(out: Path) -> list[str]:
+def _write_md(out: Path, name: str, lines: list[str]) -> Path:
+    """The report ``out / name``: ``lines``, then the stages' wall time."""
     t = stage_seconds(out)
-    return ["Wall time: " + ", ".join(f"{k} {v:.0f} s" for k, v in t.items()) + ".", ""] if t else []
+    wall = ["Wall time: " + ", ".join(f"{k} {v:.0f} s" for k, v in t.items()) + ".", ""] if t else []
+    (out / name).write_text("\n".join(lines + wall))
+    print(f"report: {out / name}")
+    return out / name
 
 
 # --------------------------------------------------------------------------------------------------- head
@@ -153,17 +146,14 @@ def head_config(head: str, out: Path, *, config: str | None, steps: int, seed: i
 
 
 def _head_summary(records: list[dict], seed: int) -> dict[str, Any]:
-    out = {}
-    for cond in ("own", "empty"):
-        rs = [r for r in records if r.get("condition") == cond]
-        out[cond] = {"iqm": iqm_ci(run_matrix(rs), seed=seed).to_dict(), "per_task": task_means(rs)}
-    return {"offline": out}
+    by = {c: [r for r in records if r.get("condition") == c] for c in ("own", "empty")}
+    return {"offline": {c: {"iqm": iqm_ci(run_matrix(rs), seed=seed).to_dict(), "per_task": task_means(rs)}
+                        for c, rs in by.items()}}
 
 
 def decision_state_stats(actions: np.ndarray, params: dict[str, Any], start: Sequence[float],
                          step_size: float) -> dict[str, float]:
-    """Of actions sampled at the start state: the share whose step hits the obstacle, and the shares going
-    round its left and its right (the lateral sign relative to the start-obstacle direction)."""
+    """Of actions sampled at the start state: the shares whose step hits the obstacle, goes round its left, right."""
     a = np.clip(np.asarray(actions, np.float64).reshape(-1, 2), -1.0, 1.0)
     a = a / np.maximum(1.0, np.linalg.norm(a, axis=1, keepdims=True))
     p, c = np.asarray(start, np.float64), np.asarray(params["obstacle"], np.float64)
@@ -201,9 +191,7 @@ def _acceptance(res: dict[str, Any]) -> None:
 def run_head_ablation(family: str, out: str | Path, *, steps: int | None = None, seed: int = 0,
                       config: str | None = None, stages: Sequence[str] | None = None, workers: int = 1,
                       progress: bool = True, budget: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Run the stages (all by default) and return ``ablation.json``'s content; see the module docstring.
-    ``budget`` overrides entries of ``HEAD_DEFAULTS`` other than the model (collection episodes, evaluation
-    episodes and seeds, belief samples): the tests' micro runs."""
+    """Run the stages (default: all); ``ablation.json``'s content. ``budget``: overrides of ``HEAD_DEFAULTS``."""
     out = Path(out)
     if stages is not None and list(stages) == ["report"]:  # from the JSON alone, whatever the other flags say
         write_head_report(out)
@@ -254,8 +242,7 @@ def write_head_report(out: str | Path) -> Path:
         curves = {f"{h} head": {0: o["empty"]["iqm"], c["context_len"]: o["own"]["iqm"]} for h, o in offline.items()}
         plot_online(curves, out / "ablation_iqm.png", title=f"{c['family']}: held-out tasks, offline",
                     xlabel="context size k (a demonstrator prompt; 0: empty)")
-        lines += ["| head | demonstrator prompt (k = %d) | empty context (k = 0) |" % c["context_len"],
-                  "|---|---|---|"]
+        lines += ["| head | demonstrator prompt (k = %d) | empty context (k = 0) |" % c["context_len"], "|---|---|---|"]
         lines += [f"| {h} | {_cell(o['own']['iqm'])} | {_cell(o['empty']['iqm'])} |" for h, o in offline.items()]
         if a:
             lines += ["", f"Flow minus Gaussian, prompted: {a['difference']:+.2f} (acceptance: >= {a['margin']:+.2f}: "
@@ -282,14 +269,10 @@ def write_head_report(out: str | Path) -> Path:
                     m = [np.mean([r[x] for r in rows]) for x in ("hit_share", "left_share", "right_share", "entropy")]
                     lines.append(f"| {h} | {k} | " + " | ".join(f"{v:.2f}" for v in m) + " |")
         lines += ["", "![belief at the decision state](ablation_belief.png)", ""]
-    lines += _wall_time(out)
-    md = out / "ablation.md"
-    md.write_text("\n".join(lines))
     if a:
         print(f"prompted IQM: flow {a['flow_iqm']:.3f}, gaussian {a['gaussian_iqm']:.3f}, difference "
               f"{a['difference']:+.3f} (margin {a['margin']:+.2f}: {'passed' if a['passed'] else 'not met'})")
-    print(f"report: {md}")
-    return md
+    return _write_md(out, "ablation.md", lines)
 
 
 def _belief_plot(res: dict[str, Any], path: Path) -> None:
@@ -331,13 +314,12 @@ def _belief_plot(res: dict[str, Any], path: Path) -> None:
 # ----------------------------------------------------------------------------------------------------- ad
 def ad_arm_config(arm: str, out: Path, *, family: str, data: Path, config: str | None, steps: int | None, seed: int,
                   base: dict[str, Any] | None = None):
-    """The training config of one arm: the same for both but for ``model.layout`` and the run directory.
-    ``base``: a DPT checkpoint's training config for AD to copy (``--dpt``)."""
+    """One arm's config, differing only in ``model.layout`` and run dir; ``base``: a DPT config to copy (--dpt)."""
     if base is None:
         cfg = _arm_config(out, arm, AD_DEFAULTS, config=config, steps=steps or AD_DEFAULTS["steps"], seed=seed)
         cfg.data.tasks, cfg.data.root = f"{family}/*", str(data)
     else:
-        cfg = TrainConfig.from_dict({k: v for k, v in base.items() if k not in ("model_type", "checksums")})
+        cfg = TrainConfig.from_dict(base)
         cfg.model.groups = {}
         cfg.data.distinct_queries, cfg.data.independent_query = False, 0.0  # DPT query options
         cfg.steps, cfg.out_dir = steps or cfg.steps, str(out / arm)
@@ -364,9 +346,7 @@ def run_ad_ablation(out: str | Path, *, family: str = "point-goal", dpt: str | N
                     steps: int | None = None, seed: int = 0, config: str | None = None,
                     stages: Sequence[str] | None = None, workers: int = 1, progress: bool = True,
                     budget: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Run the stages (all by default) and return ``ad.json``'s content; see the module docstring. ``budget``
-    overrides entries of ``AD_DEFAULTS`` other than the model (collection and evaluation sizes): the tests'
-    micro runs."""
+    """Run the stages (default: all); ``ad.json``'s content. ``budget``: overrides of ``AD_DEFAULTS``."""
     out = Path(out)
     if stages is not None and list(stages) == ["report"]:  # from the JSON alone, whatever the other flags say
         write_ad_report(out)
@@ -375,7 +355,7 @@ def run_ad_ablation(out: str | Path, *, family: str = "point-goal", dpt: str | N
     base = None
     if dpt:
         dpt = str(resolve_checkpoint(dpt))
-        base = read_checkpoint_info(dpt)[0]
+        base = {k: v for k, v in read_checkpoint_info(dpt)[0].items() if k not in ("model_type", "checksums")}
         if (base.get("model") or {}).get("layout") == "ad":
             raise FlowDPTError(f"--dpt {dpt}: that is an AD checkpoint (model.layout: ad); give a DPT one")
         if config:
@@ -390,7 +370,7 @@ def run_ad_ablation(out: str | Path, *, family: str = "point-goal", dpt: str | N
                         "budget": {k: v for k, v in budget.items() if k != "model"},
                         "train": {a: c.to_dict() for a, c in cfgs.items()}}
     if base is not None:
-        ab.res["config"]["train"]["dpt"] = {k: v for k, v in base.items() if k not in ("model_type", "checksums")}
+        ab.res["config"]["train"]["dpt"] = base
     arms = ab.res.setdefault("arms", {a: {} for a in ARMS})
     source = {"data": str(root)} if data or base else ab.collect(family, root, budget["collect_episodes"])
     checkpoints, inputs = {}, {}
@@ -455,8 +435,4 @@ def write_ad_report(out: str | Path) -> Path:
                 f"{arms[a]['online']['per_task'].get(t, float('nan')):.2f} / "
                 f"{arms[a]['offline']['per_task'].get(t, float('nan')):.2f}" for a in ARMS) + " |")
         lines.append("")
-    lines += _wall_time(out)
-    md = out / "ad.md"
-    md.write_text("\n".join(lines))
-    print(f"report: {md}")
-    return md
+    return _write_md(out, "ad.md", lines)

@@ -1,12 +1,7 @@
-"""``flowdpt demo``: the whole pipeline on the built-in families, on a CPU, with in-context RL measured.
-
-1. Collect CND histories for every ``point-goal`` and ``linear-lqr`` task (train and held-out).
-2. Train the ``tiny`` FlowDPT on the training tasks only.
-3. Evaluate on the held-out tasks: online from an empty context over 10 episodes, offline with a
-   demonstrator prompt, offline with a prompt from a *different* task, and offline with no context at all (the
-   model must read its context: both controls should score far below the right prompt).
-4. Print the table, write results.json and plots, and exit non-zero if a threshold is missed.
-"""
+"""``flowdpt demo``: the whole pipeline on a CPU, with in-context RL measured. Collect CND histories of every
+``point-goal`` and ``linear-lqr`` task, train the ``tiny`` FlowDPT on the training tasks, evaluate the held-out
+tasks online from an empty context and offline with a demonstrator prompt, another task's prompt and no context
+(both controls should score far below the right prompt); exit non-zero if a threshold is missed."""
 from __future__ import annotations
 
 import json
@@ -26,17 +21,15 @@ from .stages import Runner, Stage, collect_families, evaluate, final_checkpoint,
 FAMILIES = ("point-goal", "linear-lqr")
 THRESHOLDS = {"online_late": 0.8, "online_gain": 0.2, "offline": 0.7, "wrong_prompt_drop": 0.5,
               "context_gain_where_context_free_fails": 0.5}
-# linear-lqr needs its context to act at all (B's direction decides the sign and axis of control): a policy of
-# the query alone scores about random on its held-out systems. The demo reports on how many it is at or below
-# random, and checks that the right prompt beats an empty context by a margin there.
+# linear-lqr needs its context to act at all (B's direction decides the sign and axis of control): the query alone
+# scores about random on its held-out systems, so the demo checks that the right prompt beats an empty context there.
 NEEDS_CONTEXT = "linear-lqr"
 CONDITIONS = {"online": "online", "own": "offline", "other": "offline_wrong_prompt", "empty": "offline_no_context"}
 
 
 def run_demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | None = None, seed: int = 0,
              layout: str = "paper") -> int:
-    """Collect, train, evaluate and report (``stages.Runner``: a rerun resumes a killed demo); 1 when a
-    threshold is missed (not with ``quick``)."""
+    """Collect, train, evaluate and report (resumable); 1 when a threshold is missed (not with ``quick``)."""
     out = Path(out)
     episodes = 60 if quick else 200
     cfg = TrainConfig.from_yaml("demo")

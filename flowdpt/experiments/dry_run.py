@@ -17,15 +17,12 @@ def model_params(recipe: Recipe, groups: dict[str, list[int]]) -> int:
 
 
 def plan(recipe: Recipe) -> dict[str, Any]:
-    """Tasks, episodes, transitions (an upper bound: episodes may end early), model size, steps and the
-    expected wall time of each stage from the recipe's measured costs."""
-    rows, groups, suites = [], {}, []
-    collect_s = 0.0
+    """Tasks, episodes, transitions (an upper bound), model size, steps and each stage's expected wall time."""
+    rows, groups, suites, collect_s = [], {}, [], 0.0
     for s, b in recipe.suites.items():
         why = missing_package(s, b)
         tr, te = suite_tasks(s, b, "train"), suite_tasks(s, b, "test")
-        for t in tr + te:
-            groups[t.group] = [t.obs_dim, t.action_dim]
+        groups.update({t.group: [t.obs_dim, t.action_dim] for t in tr + te})
         trans = sum(b.train_episodes * (t.episode_length or 1000) for t in tr) + \
             sum(b.test_episodes * (t.episode_length or 1000) for t in te)
         scoring = sum(2 * b.score_episodes * (t.episode_length or 1000) for t in tr + te)
@@ -78,7 +75,6 @@ def print_plan(p: dict[str, Any]) -> None:
           + (f" ({p['mix_jobs']} of them the own prompt with the mix, the rest the model alone)"
              if p.get("mix_jobs") else ""))
     e = p["expected_s"]
-    total = sum(e.values())
     print(f"expected on {p['device']}: collect {e['collect'] / 60:.0f} min, train {e['train'] / 60:.0f} min, "
-          f"evaluate {e['evaluate'] / 60:.0f} min; total {total / 3600:.1f} h"
+          f"evaluate {e['evaluate'] / 60:.0f} min; total {sum(e.values()) / 3600:.1f} h"
           + (f"; training {p['train_gpu_hours']:,.0f} GPU-hours" if "train_gpu_hours" in p else ""))

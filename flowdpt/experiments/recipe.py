@@ -1,9 +1,6 @@
-"""Reproduction recipes: which suites, how much data, which model, how long, and how it is evaluated.
-
-A recipe is a typed dataclass loaded from YAML (``flowdpt/configs/recipes/<name>.yaml`` or a path). Every
-field has a default that works, so a user's recipe only names what it changes, and ``base: <recipe>`` starts
-it from another recipe (shipped name or path), merged key by key (``dry_run.plan`` says what one would do).
-"""
+"""Reproduction recipes: which suites, how much data, which model, how long, and how it is evaluated. A recipe
+is a typed dataclass loaded from YAML (``configs/recipes/<name>.yaml`` or a path) whose every field has a working
+default, so a recipe names only what it changes; ``base: <recipe>`` starts it from another, merged key by key."""
 from __future__ import annotations
 
 import copy
@@ -18,9 +15,8 @@ from ..training.config import TrainConfig, parse_yaml
 
 @dataclass
 class SuiteBudget:
-    """One environment suite's share of the recipe. ``tasks`` are globs; train and test tasks come from the
-    catalog's split. Test tasks are collected too (few episodes): their random/demonstrator anchors and the
-    demonstrator prompt of offline evaluation come from that history."""
+    """One suite's share of the recipe; train and test tasks come from the catalog's split. Test tasks are
+    collected too (few episodes): their score anchors and offline demonstrator prompt come from that history."""
 
     tasks: str = ""                    # comma-separated globs; "" means "<suite>/*"
     # CND episodes per training task's history; 44, not 20, for a suite no recipe names: on a plugin family
@@ -124,9 +120,8 @@ class Recipe:
         return out
 
     def only_suites(self, names: str | Iterable[str]) -> "Recipe":
-        """A copy that runs only ``names`` (a list or comma-separated), in that order. A suite this recipe does
-        not name gets the default ``SuiteBudget()``: a user's own family takes a shipped recipe's training and
-        evaluation settings without its suites."""
+        """A copy that runs only ``names`` (a list or comma-separated), in that order; a suite it does not name
+        gets ``SuiteBudget()`` (a user's family takes a shipped recipe's training and evaluation settings)."""
         if isinstance(names, str):
             names = names.split(",")
         names = list(dict.fromkeys(n.strip() for n in names if n.strip()))
@@ -161,8 +156,7 @@ class Recipe:
 
 
 def _read_raw(name_or_path: str | Path, chain: tuple[str, ...] = ()) -> dict[str, Any]:
-    """A recipe file's mapping with its ``base`` (a shipped name, or a path relative to the file) merged under
-    it: mappings merge key by key, anything else in the file replaces the base's value."""
+    """A recipe file's mapping merged key by key over its ``base`` (a shipped name, or a path relative to it)."""
     p = Path(name_or_path)
     if p.is_file():
         text, key = p.read_text(), str(p.resolve())

@@ -1,11 +1,7 @@
-"""``flowdpt reproduce``: collect -> train -> evaluate -> report for one recipe, resumable stage by stage
-(``experiments.stages.Runner``); the report is rebuilt from results.json alone. A suite whose package is not
-installed is skipped with one line.
-
-A rerun into the same folder with another recipe compares each stage's inputs with those its outputs were
-made with (``stages.json``): changed collection settings are refused (collecting again would discard
-histories), a changed training starts afresh, a changed evaluation drops results.json and reruns.
-"""
+"""``flowdpt reproduce``: collect -> train -> evaluate -> report for one recipe, resumable stage by stage; the report
+is rebuilt from results.json alone; a suite whose package is missing is skipped. A rerun with another recipe
+compares each stage's inputs with those recorded: changed data settings are refused (collecting again would
+discard histories), a changed training starts afresh, a changed evaluation drops results.json and reruns."""
 from __future__ import annotations
 
 import copy
@@ -45,11 +41,8 @@ def suite_tasks(suite: str, budget: SuiteBudget, split: str) -> list[Task]:
 
 
 def missing_package(suite: str, budget: SuiteBudget) -> str | None:
-    """The missing Python package that keeps ``suite`` from running here, or None when it can run.
-
-    A suite without an entry in ``SUITE_PACKAGES`` needs the package of its own name, unless runnable tasks
-    are registered for it (a plugin family through ``register_family``): they brought their code along.
-    """
+    """The missing package that keeps ``suite`` from running here, or None. A suite not in ``SUITE_PACKAGES``
+    needs the package of its name, unless runnable tasks are registered for it (a plugin family's)."""
     pkg = SUITE_PACKAGES.get(suite, suite)
     if suite not in SUITE_PACKAGES:
         try:
@@ -65,8 +58,7 @@ def missing_package(suite: str, budget: SuiteBudget) -> str | None:
 
 
 def evenly_spaced(tasks: Sequence[Task], k: int) -> list[Task]:
-    """Up to ``k`` tasks of each domain, spread over its sorted list (all of them for k <= 0), so a suite with
-    two domains (Meta-World's ML45 classes and ML1 goals) keeps both."""
+    """Up to ``k`` tasks of each domain (so Meta-World keeps ML45 and ML1), spread by name; all for k <= 0."""
     out = []
     for dom in sorted({t.domain for t in tasks}):
         ts = sorted((t for t in tasks if t.domain == dom), key=lambda t: t.name)
@@ -83,12 +75,10 @@ def suite_mix(recipe: Recipe, suite: str) -> float:
 
 
 def eval_jobs(recipe: Recipe, suites: Sequence[str], prompt_size: int) -> list[EvalJob]:
-    """The recipe's evaluation: training tasks online + offline, held-out tasks offline (own prompt, another
-    task's prompt and an empty context, for the context gain) and online. A suite's ``prompt_size`` overrides
-    ``prompt_size`` for its tasks. Every job is the model alone (the paper's agent); a suite whose action mix
-    (``suite_mix``) is > 0 also runs its own-prompt jobs with the mix, as the ``mix`` condition. The model-alone
-    jobs carry λ 0 where the recipe or the suite sets a λ (the run's agent acts with the recipe's, and online
-    the mix would read the growing context); where neither does, they carry None, with the keys they had."""
+    """The recipe's evaluation: training tasks online + offline, held-out tasks offline (own prompt; for the
+    context gain another task's and an empty one) and online. Every job is the model alone, plus the own-prompt
+    jobs with the mix (``mix``) where ``suite_mix`` > 0; model-alone jobs carry λ 0 where a λ is set (the run's
+    agent acts with the recipe's, and online the mix would read the growing context), else None."""
     jobs: list[EvalJob] = []
     gain = ("other", "empty") if recipe.eval.context_gain else ()
     for s in suites:
@@ -107,10 +97,8 @@ def eval_jobs(recipe: Recipe, suites: Sequence[str], prompt_size: int) -> list[E
 
 
 # ------------------------------------------------------------------------------------- what a rerun redoes
-# Each stage's outputs are made from some of the recipe's fields: collection from the suites' data budgets and
-# the collect seed; training from those and the train section; evaluation from those, the eval section and the
-# suites' evaluation fields. Fields that change no number (worker counts, logging, measured costs, the recipe's
-# name) are left out.
+# The recipe's fields each stage's outputs are made from (each stage's include the previous stage's); fields that
+# change no number (worker counts, logging, measured costs, the recipe's name) are left out.
 DATA_FIELDS = ("tasks", "train_episodes", "test_episodes", "score_episodes")
 EVAL_FIELDS = ("eval_seeds", "online_episodes", "offline_episodes", "eval_train_tasks", "eval_test_tasks",
                "online_test", "prompt_size", "retrieval_lambda")
@@ -120,8 +108,7 @@ TRAIN_IGNORED = {"out_dir", "data.root", "data.tasks", "threads", "tensorboard",
 
 
 def stage_inputs(recipe: Recipe, suites: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """{stage: {recipe field: value}} for ``suites`` (the recipe's suites that run here). A stage's inputs
-    include those of the stages before it: new data means a new training, a new checkpoint a new evaluation."""
+    """{stage: {recipe field: value}} for ``suites``, each stage's including the previous one's (new data: new run)."""
     collect: dict[str, Any] = {"collect.seed": recipe.collect.seed}
     evaluate: dict[str, Any] = {}
     for s in suites:
@@ -134,8 +121,7 @@ def stage_inputs(recipe: Recipe, suites: Sequence[str]) -> dict[str, dict[str, A
 
 
 def legacy_record(out: Path) -> dict[str, dict[str, Any]] | None:
-    """The record of a folder from before ``stages.json``, which holds recipe.json only: every stage was made
-    from it, with its suites that run here."""
+    """The record of a folder from before ``stages.json`` (recipe.json only): every stage made from it."""
     path = out / "recipe.json"
     if (out / RECORD).exists() or not path.exists():
         return None
@@ -148,8 +134,7 @@ def legacy_record(out: Path) -> dict[str, dict[str, Any]] | None:
 
 
 def refuse_data_changes(out: Path, recorded: dict[str, Any] | None, current: dict[str, dict]) -> None:
-    """Refuses (one line) a change to data already collected: a budget of a suite in both recipes, or the
-    seed. A suite added or dropped changes no history on disk."""
+    """Refuses a change to collected data: a budget of a suite in both recipes, or the seed (one line)."""
     if not recorded or "collect" not in recorded:
         return
     old, new = recorded["collect"], current["collect"]
@@ -268,8 +253,7 @@ class Reproduction:
                             context_curves=self.context_curves())
 
     def context_curves(self, last_rows: int = 20) -> dict[str, dict[str, float]]:
-        """Per suite, the training loss at each context-size bucket relative to the query-only loss, averaged
-        over the groups of the suite and the last ``last_rows`` log rows of training (metrics.jsonl)."""
+        """Per suite, the training loss per context bucket over the query-only loss (last ``last_rows`` logs)."""
         path = self.run_dir / "metrics.jsonl"
         if not path.exists():
             return {}

@@ -1,12 +1,8 @@
-"""The experiments' one stage runner, and what the experiments share.
-
-Before a stage runs, ``stages.json`` records the inputs its outputs are made from; once it finishes, a done
-marker with their fingerprint. A rerun skips a done stage whose inputs match (while its outputs are there) and
-runs an unfinished one again, which resumes from what it finds (complete tasks, the last checkpoint, finished
-evaluation jobs). A stage whose inputs changed follows its own rule: its stale outputs are dropped and it reruns,
-or, with no rule, the run is refused with the changed fields. A stage without inputs (the report) runs every
-time, from the JSON results alone. ``timings.json`` keeps each stage's wall time, summed over runs, while it runs.
-"""
+"""The experiments' one stage runner, and what the experiments share. ``stages.json`` records the inputs a stage's
+outputs are made from before it runs, and their fingerprint once it finishes. A rerun skips a done stage whose
+inputs match (while its outputs exist) and reruns an unfinished one, which resumes from what it finds; a stage
+whose inputs changed has its stale outputs dropped and reruns, or, with no rule for that, the run is refused. A
+stage without inputs (the report) always runs. ``timings.json`` keeps each stage's wall time, summed over runs."""
 from __future__ import annotations
 
 import hashlib
@@ -27,8 +23,7 @@ TIMINGS = "timings.json"  # per stage: wall seconds over every run
 
 @dataclass
 class Stage:
-    """One step of an experiment. ``--stage`` selects by ``kind``, the name's first word, so the arms of an
-    ablation are stages of their own ("train flow", "train gaussian") of one kind."""
+    """One step of an experiment. ``--stage`` selects by ``kind``, the name's first word ("train flow")."""
     name: str
     run: Callable[[], Any]                  # resumes from what it finds; returns False when not finished (a shard)
     inputs: dict[str, Any] | None = None    # what its outputs are made from (with what it reads); None: always runs
@@ -52,10 +47,8 @@ def fingerprint(inputs: dict[str, Any]) -> str:
 
 
 def flat(prefix: str, d: Any, ignored: Collection[str] = ()) -> dict[str, Any]:
-    """The leaves of ``d`` as ``{prefix.key.subkey: value}``, so a change names its field; ``ignored``: dotted
-    keys below ``prefix`` left out."""
+    """The leaves of ``d`` as ``{prefix.key.subkey: value}`` (a change names its field) but the ``ignored`` keys."""
     out: dict[str, Any] = {}
-
     def walk(rel: str, v: Any) -> None:
         if isinstance(v, dict) and v:
             for k, x in v.items():
@@ -74,8 +67,7 @@ def differences(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
 
 def plan_reruns(out: Path, recorded: dict[str, Any] | None, current: dict[str, dict], requested: Sequence[str],
                 order: Sequence[str], noun: str = "recipe") -> dict[str, list[str]]:
-    """{stale stage: its changed fields} among ``requested`` (a stage never recorded made nothing, so it is not
-    stale); refuses (one line) a requested stage whose inputs come from a stale stage that is not requested."""
+    """{stale stage: changed fields} among ``requested``; refuses one whose inputs come from a stale unrequested one."""
     recorded = recorded or {}
     stale = {s: differences(recorded[s], current[s]) for s in order
              if s in recorded and s in current and recorded[s] != current[s]}
@@ -89,9 +81,8 @@ def plan_reruns(out: Path, recorded: dict[str, Any] | None, current: dict[str, d
 
 
 class Runner:
-    """Runs the stages asked for, in order (see the module docstring). ``noun``: where the inputs come from, in
-    messages; ``record``: the folder's record when it has no ``stages.json`` (a folder from before it);
-    ``every``: seconds between two writes of a running stage's time."""
+    """Runs the stages asked for, in order. ``noun``: where inputs come from (messages); ``record``: the record
+    of a folder without ``stages.json``; ``every``: seconds between writes of a running stage's time."""
 
     def __init__(self, out: str | Path, stages: Sequence[Stage], *, noun: str = "command",
                  record: dict[str, Any] | None = None, every: float = 15.0):
@@ -112,15 +103,14 @@ class Runner:
         self.started = False
 
     def plan(self, kinds: Sequence[str] | None = None) -> dict[str, list[str]]:
-        """Reads only, so every DDP rank agrees: picks the stages of ``kinds`` (all when None) and returns {stale
-        one: its changed fields}; refuses (one line) an unknown kind and a change no stage rule can redo."""
+        """Reads only, so every DDP rank agrees: picks the stages of ``kinds`` (None: all); returns {stale one: its
+        changed fields}; refuses (one line) an unknown kind and a change no stage rule can redo."""
         known = list(dict.fromkeys(s.kind for s in self.stages))
         bad = [k for k in kinds or () if k not in known]
         if bad:
             raise FlowDPTError(f"unknown stage(s) {bad}; expected some of {', '.join(known)}")
         self.requested = [s.name for s in self.stages if kinds is None or s.kind in kinds]
-        self.stale = plan_reruns(self.out, self.recorded, self.current, self.requested, list(self.by_name),
-                                 self.noun)
+        self.stale = plan_reruns(self.out, self.recorded, self.current, self.requested, list(self.by_name), self.noun)
         for name, diffs in self.stale.items():
             if self.by_name[name].redo is None:
                 raise FlowDPTError(f"{self.out}: the {self.noun}'s {name} inputs changed since that stage ran "
@@ -135,8 +125,7 @@ class Runner:
                 and all(Path(p).exists() for p in st.outputs))
 
     def start(self) -> None:
-        """Drop what changed inputs make stale, then record the inputs of the stages about to run: in this order,
-        a kill in between leaves the change for the next run to find."""
+        """Drop what changed inputs make stale, then record the new inputs (a kill in between: the next run redoes)."""
         if self.stale:
             fields = sorted({f.split(":")[0] for d in self.stale.values() for f in d})
             redo = [f"{s} {self.by_name[s].redone}" for s in self.stale]
@@ -194,7 +183,6 @@ class Runner:
 def heartbeat(beat: Callable[[float], None], every: float) -> Iterator[Callable[[], float]]:
     """Calls ``beat(seconds so far)`` every ``every`` seconds while the block runs; gives the elapsed time."""
     t0, stop = time.perf_counter(), threading.Event()
-
     def loop() -> None:
         while not stop.wait(every):
             beat(time.perf_counter() - t0)
@@ -211,8 +199,7 @@ def heartbeat(beat: Callable[[float], None], every: float) -> Iterator[Callable[
 def stage_seconds(out: Path) -> dict[str, float]:
     """Wall seconds per stage over every run, but the report's: the report shows them and cannot know its own."""
     path = out / TIMINGS
-    return {k: v for k, v in (json.loads(path.read_text())["stages"] if path.exists() else {}).items()
-            if k != "report"}
+    return {k: v for k, v in (json.loads(path.read_text())["stages"] if path.exists() else {}).items() if k != "report"}
 
 
 def collect_families(families: Sequence[str], root: Path, episodes: int, seed: int,

@@ -1,9 +1,7 @@
 """``Agent``: a trained FlowDPT acting in environments, online (context grows FIFO from empty) or offline
-(a fixed prompt). Every transition is recorded whole: the reward of an episode's last step reaches the
-context too, unlike the reference, which drops it at the reset. What a layout keeps between actions (the
-cached layout's keys and values, AD's stream) is its inference state (``model.new_state``); the agent keeps
-the prompt pool and the FIFO context and calls that state's ``prompt``, ``act`` and ``observe``.
-"""
+(a fixed prompt). Every transition is recorded whole: an episode's last reward reaches the context too, unlike
+the reference, which drops it at the reset. What a layout keeps between actions (cached keys and values, AD's
+stream) is its ``model.new_state``; the agent keeps the prompt pool and the FIFO context and calls that state."""
 from __future__ import annotations
 
 import difflib
@@ -55,35 +53,27 @@ def trained_nearest(config: Mapping[str, Any], domain: str | None) -> bool:
 
 
 def nearest_groups(config: Mapping[str, Any], metadata: Mapping[str, Mapping[str, Any]]) -> set[str]:
-    """The groups with a training task that had retrieved contexts: what ``prompt_select="auto"`` reads the
-    nearest prompt transitions for. By group, because the encoders and the head are the group's: Meta-World's
-    held-out ML1 goals are a domain of their own with no training task, in groups trained on ML45 classes."""
+    """The groups with a training task that had retrieved contexts (``prompt_select="auto"`` reads the nearest
+    there). By group, as the encoders and head are: Meta-World's ML1 goals have no training task, ML45 has."""
     return {m["group_name"] for m in metadata.values()
             if m.get("split") == "train" and trained_nearest(config, m.get("domain"))}
 
 
 class Agent:
-    """A checkpoint acting. ``retrieval_lambda`` > 0 mixes in the action of the prompt state nearest the
-    query, as REGENT does (Sridhar et al. 2024): ``w * a_nearest + (1 - w) * a_model`` with
-    ``w = exp(-lambda * d / d_max)``, d the nearest prompt state's distance and d_max the farthest one's
-    (normalised observations). Near a prompt state the prompt's action dominates; far from all, the model's.
+    """A checkpoint acting. ``retrieval_lambda`` > 0 mixes in the action of the prompt state nearest the query,
+    as REGENT does (Sridhar et al. 2024): ``w * a_nearest + (1 - w) * a_model``, ``w = exp(-lambda * d / d_max)``,
+    d and d_max the nearest and farthest prompt states' distances (normalised observations). An offline prompt is
+    kept whole (the pool the retrieval searches); of one longer than the context the model sees (``prompt_select``)
+    its last ``context_len`` (``last``, a training window's span), at every step the ``context_len`` nearest the
+    observation (``nearest``, REGENT's retrieved context), or ``auto``: each group as it was trained."""
 
-    An offline prompt is kept whole (the pool the retrieval searches); ``prompt_select`` says which of its
-    transitions the model sees when it is longer than the context: ``last``, its last ``context_len`` (a
-    training window's span), or ``nearest``, at every step the ``context_len`` prompt transitions nearest the
-    current observation (REGENT's retrieved context; train with ``data.nearest_windows``), or ``auto`` (the
-    default), ``nearest`` for the groups whose training had retrieved contexts and ``last`` elsewhere, as
-    each was trained. Online, the context is the pool and never outgrows the model."""
-
-    def __init__(self, model, config: dict[str, Any], metadata: dict[str, dict[str, Any]],
-                 device: torch.device, seed: int = 0, steps: int | None = None, retrieval_lambda: float = 0.0,
-                 prompt_select: str = "auto"):
+    def __init__(self, model, config: dict[str, Any], metadata: dict[str, dict[str, Any]], device: torch.device,
+                 seed: int = 0, steps: int | None = None, retrieval_lambda: float = 0.0, prompt_select: str = "auto"):
         if retrieval_lambda < 0:
             raise ConfigError(f"retrieval_lambda must be >= 0 (0: the model alone), got {retrieval_lambda}")
         if prompt_select not in PROMPT_SELECTS:
             raise ConfigError(f"prompt_select must be one of {', '.join(PROMPT_SELECTS)}, got {prompt_select!r}")
-        self.retrieval_lambda = float(retrieval_lambda)
-        self.prompt_select = prompt_select
+        self.retrieval_lambda, self.prompt_select = float(retrieval_lambda), prompt_select
         self.model, self.config, self.metadata, self.device = model, config, metadata, device
         self.context_len = int(model.cfg.context_len) if model is not None else int(config["model"]["context_len"])
         self.steps = steps or (model.cfg.flow_steps if model is not None else 0)
@@ -122,9 +112,8 @@ class Agent:
     def add_task(self, task_name: str, group: str, *, obs_mean: Sequence[float] | None = None,
                  obs_std: Sequence[float] | None = None, reward_scale: float = 1.0,
                  random_score: float | None = None, demonstrator_score: float | None = None) -> None:
-        """Let the agent act on a task the checkpoint has never seen, of a group it knows (a user's new env
-        of the group's shape; the authors' ``add_task``). Its observation statistics, or else the group's,
-        pooled over the group's training tasks. The scores are only needed to normalise evaluation."""
+        """Let the agent act on a new task of a group it knows (the authors' ``add_task``), with its observation
+        statistics or else the group's training tasks' pooled. The scores only normalise evaluation."""
         if task_name in self.metadata:
             raise ConfigError(f"task {task_name!r} is already in this checkpoint")
         members = [m for m in self.metadata.values() if m["group_name"] == group]
@@ -150,18 +139,12 @@ class Agent:
 
     def reset(self, task_name: str | Sequence[str], prompt: Mapping[str, np.ndarray] | tuple | Sequence | None = None,
               num_envs: int = 1, seeds: Sequence[int] | None = None) -> None:
-        """Start ``num_envs`` fresh contexts for ``task_name``. ``prompt``: None (online), a mapping with
-        raw ``observations``, ``actions``, ``rewards`` arrays, or ``(dataset_dir, count)`` for the last
-        ``count`` transitions of the task's history there (offline: the context never changes).
-
-        An AD agent (``layout: ad``) encodes the prompt once as the start of its stream and then appends its
-        own transitions after it (``ADState`` in model/ad.py); a prompt mapping may carry ``step_nums`` (0 at
-        an episode's first step) for its episode starts.
-
-        ``task_name`` may be a list of tasks of one group: then ``num_envs`` contexts per task run through one
-        forward per step (rows task-major: task k's env j is row k * num_envs + j), ``prompt`` is None or one
-        prompt per task, and ``seeds`` has one entry per row. Each row is normalised with its own task's
-        statistics and draws its own noise, so a row acts as it would alone."""
+        """Start ``num_envs`` fresh contexts for ``task_name``. ``prompt``: None (online), a mapping of raw
+        ``observations``, ``actions``, ``rewards`` (optional ``step_nums``, 0 at an episode's first step, for an AD
+        stream), or ``(dataset_dir, count)``: the task's last ``count`` transitions there. Offline, only an AD agent
+        adds to its context. ``task_name`` may be a list of tasks of one group: ``num_envs`` rows per task (task k's
+        env j is row k * num_envs + j) share one forward per step, ``prompt`` is None or one per task, ``seeds`` has
+        one entry per row; each row has its own task's statistics and noise, so it acts as it would alone."""
         names = [task_name] if isinstance(task_name, str) else list(task_name)
         if not names:
             raise ConfigError("reset needs at least one task")
@@ -172,14 +155,9 @@ class Agent:
         groups = sorted({m["group_name"] for m in metas})
         if len(groups) > 1:
             raise ConfigError(f"tasks batched in one reset must share a group; got groups {groups}")
-        if isinstance(task_name, str):
-            prompts = [prompt]
-        elif prompt is None:
-            prompts = [None] * len(names)
-        else:
-            prompts = list(prompt)
-            if len(prompts) != len(names):
-                raise ConfigError(f"{len(prompts)} prompts for {len(names)} tasks; give one per task or None")
+        prompts = [prompt] * len(names) if isinstance(task_name, str) or prompt is None else list(prompt)
+        if len(prompts) != len(names):
+            raise ConfigError(f"{len(prompts)} prompts for {len(names)} tasks; give one per task or None")
         if any(p is None for p in prompts) and any(p is not None for p in prompts):
             raise ConfigError("batched tasks must all be online (prompt None) or all offline")
         per = int(num_envs)
@@ -193,11 +171,7 @@ class Agent:
         self.reward_scale = np.repeat(np.array([float(x.get("reward_scale", 1.0)) for x in metas], np.float32), per)
         E, L = self.num_envs, self.context_len
         self.offline = prompts[0] is not None
-        ps = []
-        for name, pr in zip(names, prompts):
-            self.task = name  # _prompt reads the task's history and names it in its errors
-            ps.append(None if pr is None else self._prompt(pr))
-        self.task = names[0]
+        ps = [None if pr is None else self._prompt(pr, name) for name, pr in zip(names, prompts)]
         # the prompts, kept whole: the pool that the retrieval searches and the model's context comes from
         P = max([L] + [len(p["rewards"]) for p in ps if p is not None])
         self.retrieving = self.selects_nearest(self.group) and P > L  # the context chosen anew at every act
@@ -240,25 +214,26 @@ class Agent:
         self.generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
         self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
-    def _prompt(self, prompt) -> dict[str, np.ndarray]:
+    def _prompt(self, prompt, task: str) -> dict[str, np.ndarray]:
+        """``task``'s prompt: its history's end for ``(dataset_dir, count)``, else the mapping checked, as float32."""
         if isinstance(prompt, tuple):
             from ..data.prompts import prompt_from_dataset
             root, count = prompt
-            return prompt_from_dataset(root, self.task, int(count))
+            return prompt_from_dataset(root, task, int(count))
         p = {k: np.asarray(prompt[k], np.float32) for k in ("observations", "actions", "rewards")}
         p["rewards"] = p["rewards"].reshape(-1)
         n = len(p["rewards"])
         if p["observations"].shape != (n, self.obs_dim) or p["actions"].shape != (n, self.act_dim):
-            raise ConfigError(f"prompt for {self.task!r}: expected observations ({n}, {self.obs_dim}) and actions "
+            raise ConfigError(f"prompt for {task!r}: expected observations ({n}, {self.obs_dim}) and actions "
                               f"({n}, {self.act_dim}), got {p['observations'].shape} and {p['actions'].shape}")
         if "step_nums" in prompt:
             p["step_nums"] = np.asarray(prompt["step_nums"], np.float32).reshape(-1)
             if len(p["step_nums"]) != n:
-                raise ConfigError(f"prompt for {self.task!r}: step_nums has {len(p['step_nums'])} entries for "
+                raise ConfigError(f"prompt for {task!r}: step_nums has {len(p['step_nums'])} entries for "
                                   f"{n} transitions")
         for k, v in p.items():
             if not np.all(np.isfinite(v)):
-                raise ConfigError(f"prompt for {self.task!r}: {k} holds NaN or inf")
+                raise ConfigError(f"prompt for {task!r}: {k} holds NaN or inf")
         return p
 
     def _norm(self, obs: np.ndarray) -> np.ndarray:
@@ -266,11 +241,8 @@ class Agent:
 
     def act(self, observations: np.ndarray, active: np.ndarray | None = None,
             noise: np.ndarray | None = None) -> np.ndarray:
-        """Actions for the current observations, shape (num_envs, act_dim), or (act_dim,) for one 1-D
-        observation. ``active`` (bool, num_envs) limits the step to some envs; the others keep their
-        context unchanged and get NaN actions. ``noise`` (num_envs, act_dim): the flow's starting points,
-        instead of drawing them from the envs' generators (for analyses that compare conditions on the same
-        draws)."""
+        """Actions (num_envs, act_dim), or (act_dim,) for one 1-D observation; envs not ``active`` keep their context
+        and get NaN. ``noise`` (num_envs, act_dim): the flow's start, to compare conditions on the same draws."""
         if self.task is None:
             raise FlowDPTError("call agent.reset(task_name) before agent.act")
         obs = np.asarray(observations, np.float32)
@@ -295,9 +267,8 @@ class Agent:
         return out[0] if single else out
 
     def _retrieve(self, rows: np.ndarray, d: np.ndarray) -> None:
-        """Fill the context of ``rows`` with the ``context_len`` pool transitions nearest their observations
-        (``d``: the rows' ``square_distances`` to the pool), nearest first (prompt_select ``nearest``; a pool
-        shorter than the context fills its first slots)."""
+        """Fill the context of ``rows`` with the ``context_len`` pool transitions nearest their observations,
+        nearest first (``d``: the rows' ``square_distances`` to the pool)."""
         L = self.context_len
         near = np.argpartition(d, L - 1, axis=1)[:, :L]
         near = np.take_along_axis(near, np.argsort(np.take_along_axis(d, near, 1), 1, kind="stable"), 1)
@@ -331,10 +302,8 @@ class Agent:
         return out
 
     def observe(self, rewards, dones=None) -> None:
-        """Record the transition (observation, action, reward) of the last ``act`` for each active env.
-        In-context RL keeps the context across episodes, so an episode end changes nothing here, except for
-        an AD agent, whose next token is padded after an episode end (``dones``; None: no episode ended). An
-        AD agent appends offline too (``reset``)."""
+        """Record the transition of the last ``act`` for each active env. The context is kept across episodes;
+        only an AD agent (which appends offline too) pads its next token after an episode end (``dones``)."""
         if self._pending is None:
             raise FlowDPTError("agent.observe must follow agent.act")
         qn, a, mask = self._pending

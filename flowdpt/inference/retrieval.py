@@ -1,11 +1,6 @@
-"""``RetrievalAgent``: Retrieve and Play, the no-learning baseline of REGENT (Sridhar et al. 2024). Each step
-it plays the action of the context transition whose (normalised) observation is nearest the current one.
-
-It measures what copying from a demonstrator prompt can do on a task, with no model: if it scores well where
-the trained model does not, the model is not reading a prompt that holds the answer; if it fails too, the
-prompt does not show enough of the task. It keeps its context as ``Agent`` does (same normalisation, same
-calls), and needs a context to act on: offline with a prompt.
-"""
+"""``RetrievalAgent``: Retrieve and Play, REGENT's no-learning baseline (Sridhar et al. 2024): each step, the
+action of the prompt transition nearest the observation. Scoring well where the model does not means the model
+is not reading a prompt that holds the answer; failing too, that the prompt does not show enough of the task."""
 from __future__ import annotations
 
 from pathlib import Path

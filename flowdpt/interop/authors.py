@@ -1,16 +1,10 @@
 """Convert checkpoints between the authors' release (``model.pth``, ``config.json``, ``metadata.json``;
-REFERENCE.md §2.5, §8) and flowdpt's (``model.safetensors``, ``config.json``, ``metadata.json``).
-
-The two models are the same network (REFERENCE.md §1.5 and §8 against model/flowdpt.py: the same modules under
-the same names, the same norm placement, activations, eps, QK-norm, Fourier time embedding and Heun grid), so
-the mapping renames nothing but group segments: ``<prefix>.<their group>.<rest>`` <-> ``<prefix>.<module_key(our
-group)>.<rest>``. Their two leftover V1 tensors (``encoder.prev_acs_padding``, ``encoder.prev_rew_padding``)
-have no place in our model: they are reported and kept beside the checkpoint (``authors_unused.safetensors``)
-so that converting back gives the authors' file bit for bit.
-
-Every check fails with one FlowDPTError naming the file and the key or field: a pickle holding anything but
-tensors is refused by ``torch.load(weights_only=True)``, never executed.
-"""
+REFERENCE.md §2.5, §8) and flowdpt's (``model.safetensors``, ``config.json``, ``metadata.json``). The two are
+the same network (REFERENCE.md §1.5, §8), so only group segments are renamed: ``<prefix>.<their group>.<rest>``
+<-> ``<prefix>.<module_key(our group)>.<rest>``. Their two leftover V1 tensors (``UNUSED_KEYS``) are kept in
+``authors_unused.safetensors`` so that converting back gives their file bit for bit. Every check fails with
+one FlowDPTError naming the file and the key or field; a pickle holding anything but tensors is refused by
+``torch.load(weights_only=True)``, never executed."""
 from __future__ import annotations
 
 import json
@@ -29,6 +23,7 @@ from ..model import ModelConfig
 from ..model.flowdpt import FlowDPT, module_key
 
 AUTHORS_MODEL, AUTHORS_CONFIG, AUTHORS_META = "model.pth", "config.json", "metadata.json"
+_LAYOUT = f"the authors' checkpoint directory holds {AUTHORS_MODEL}, {AUTHORS_CONFIG} and {AUTHORS_META}"
 UNUSED_FILE = "authors_unused.safetensors"
 UNUSED_KEYS = ("encoder.prev_acs_padding", "encoder.prev_rew_padding")
 # state-dict keys with a group segment: <prefix>.<group>.<rest>; ModuleDict keys never hold a '.'
@@ -51,7 +46,6 @@ CONTEXT_OFFSET = 1
 @dataclass
 class ConversionReport:
     """What a conversion did: the names it mapped, the tensors it could not place, and notes."""
-
     out: Path
     tasks: dict[str, str] = field(default_factory=dict)    # their task name -> ours
     groups: dict[str, str] = field(default_factory=dict)   # their group name -> ours
@@ -70,14 +64,12 @@ class ConversionReport:
         return out
 
 
-# ------------------------------------------------------------------------------------------ reading theirs
 def load_authors_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     """Their ``model.pth`` as a flat {name: tensor} dict. ``weights_only=True``: a pickle that would build
     any other object (or run code) is refused; a file that holds more than a state dict is an error."""
     path = Path(path)
     if not path.is_file():
-        raise FlowDPTError(f"{path}: missing (the authors' checkpoint directory holds {AUTHORS_MODEL}, "
-                           f"{AUTHORS_CONFIG} and {AUTHORS_META})")
+        raise FlowDPTError(f"{path}: missing ({_LAYOUT})")
     from ..training.checkpoint import require_safe_torch
     require_safe_torch(path)
     try:
@@ -98,25 +90,20 @@ def load_authors_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
 
 def _read_json(path: Path) -> Any:
     if not path.is_file():
-        raise FlowDPTError(f"{path}: missing (the authors' checkpoint directory holds {AUTHORS_MODEL}, "
-                           f"{AUTHORS_CONFIG} and {AUTHORS_META})")
+        raise FlowDPTError(f"{path}: missing ({_LAYOUT})")
     try:
         return json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, ValueError) as e:
         raise FlowDPTError(f"{path}: not a readable JSON file ({type(e).__name__}: {str(e)[:120]})") from None
 
 
-def _flat_config(cfg: Any, where: Path) -> dict[str, Any]:
-    """Their config.json is ``asdict(TrainConfig)``: flat or with nested sections (pyrallis); fields are
-    looked up at the top level first, then one level down."""
+def _model_config(cfg: Any, where: Path) -> dict[str, Any]:
+    """Our model's fields from their config.json, ``asdict(TrainConfig)``: flat or with nested sections
+    (pyrallis); fields are looked up at the top level first, then one level down."""
     if not isinstance(cfg, dict):
         raise FlowDPTError(f"{where}: expected a JSON object")
     flat = {k: x for v in cfg.values() if isinstance(v, dict) for k, x in v.items()}
     flat.update({k: v for k, v in cfg.items() if not isinstance(v, dict)})
-    return flat
-
-
-def _model_config(flat: dict[str, Any], where: Path) -> dict[str, Any]:
     out = {}
     for theirs, ours in _CONFIG_FIELDS.items():
         if theirs not in flat:
@@ -140,37 +127,39 @@ def _model_config(flat: dict[str, Any], where: Path) -> dict[str, Any]:
 def _check_config_against_weights(mc: dict[str, Any], sd: dict[str, torch.Tensor], where: Path, pth: Path) -> None:
     """A config.json that describes another model than model.pth holds: one error naming the field and the
     tensor that contradicts it (before any key-by-key comparison, which would only list symptoms)."""
-    def bad(field_: str, key: str, shape: Any) -> FlowDPTError:
-        return FlowDPTError(f"{where}: {_THEIRS[field_]} = {mc[field_]} does not match the weights: {pth.name} has "
-                            f"{key!r} of shape {tuple(shape)}")
+    def bad(field_: str, what: str) -> FlowDPTError:
+        return FlowDPTError(f"{where}: {_THEIRS[field_]} = {mc[field_]} does not match the weights: {what}")
+
+    def shape(key: str) -> str:
+        return f"{pth.name} has {key!r} of shape {tuple(sd[key].shape)}"
+
+    def has(key: str) -> str:
+        return f"{pth.name} {'has' if key in sd else 'has no'} {key!r}"
     if "encoder.bos" in sd and sd["encoder.bos"].shape[-1] != mc["d_model"]:
-        raise bad("d_model", "encoder.bos", sd["encoder.bos"].shape)
+        raise bad("d_model", shape("encoder.bos"))
     fc = "transformer.blocks.0.mlp.fc.weight"
     if fc in sd and sd[fc].shape[0] != mc["d_ff"]:
-        raise bad("d_ff", fc, sd[fc].shape)
+        raise bad("d_ff", shape(fc))
     for k, v in sd.items():
         m = _GROUPED.match(k)
         if m and m.group(3) == "layers.0.weight":
             f_ = {"encoder.obs_encoders": "obs_emb", "encoder.acs_encoders": "act_emb",
                   "encoder.rews_encoders": "rew_emb"}[m.group(1)]
             if v.shape[0] != mc[f_]:
-                raise bad(f_, k, v.shape)
+                raise bad(f_, shape(k))
     blocks = {int(k.split(".")[2]) for k in sd if k.startswith("transformer.blocks.") and k.endswith(".norm1.weight")}
     if blocks and (max(blocks) + 1 != mc["n_layers"]):
         k = f"transformer.blocks.{max(blocks)}.norm1.weight"
-        raise FlowDPTError(f"{where}: transformer_depth = {mc['n_layers']} does not match the weights: "
-                           f"{pth.name} has blocks 0..{max(blocks)} ({k!r})")
+        raise bad("n_layers", f"{pth.name} has blocks 0..{max(blocks)} ({k!r})")
     qn = "transformer.blocks.0.attention.q_norm.weight"
     if (qn in sd) != bool(mc["qk_norm"]):
-        raise FlowDPTError(f"{where}: normalize_qk = {mc['qk_norm']} does not match the weights: {pth.name} "
-                           f"{'has' if qn in sd else 'has no'} {qn!r}")
+        raise bad("qk_norm", has(qn))
     if qn in sd and sd[qn].shape[0] * mc["n_heads"] != mc["d_model"]:
-        raise FlowDPTError(f"{where}: transformer_heads = {mc['n_heads']} does not match the weights: {qn!r} "
-                           f"has shape {tuple(sd[qn].shape)} (head dim x heads must be hidden_dim {mc['d_model']})")
+        raise bad("n_heads", f"{qn!r} has shape {tuple(sd[qn].shape)} (head dim x heads must be hidden_dim "
+                             f"{mc['d_model']})")
     ib = "transformer.blocks.0.attention.in_proj.bias"
     if (ib in sd) != bool(mc["bias"]) and "transformer.blocks.0.attention.in_proj.weight" in sd:
-        raise FlowDPTError(f"{where}: bias = {mc['bias']} does not match the weights: {pth.name} "
-                           f"{'has' if ib in sd else 'has no'} {ib!r}")
+        raise bad("bias", has(ib))
 
 
 def _task_dims(meta: Any, where: Path) -> dict[str, tuple[str, int, int]]:
@@ -193,11 +182,9 @@ def _task_dims(meta: Any, where: Path) -> dict[str, tuple[str, int, int]]:
     return out
 
 
-# ----------------------------------------------------------------------------------- names onto the catalog
-def _catalog_names(meta: dict, dims: dict[str, tuple[str, int, int]], notes: list[str]):
-    """Their task names onto catalog names (their bare and v2 Meta-World names are catalog aliases), and
-    their groups onto the catalog's where every task of the group maps onto one catalog group, of the same
-    widths, that no other of their groups claims; everything else keeps the authors' name."""
+def _catalog_names(dims: dict[str, tuple[str, int, int]], notes: list[str]):
+    """Their task names onto catalog names (their bare and v2 Meta-World names are aliases), their groups onto the
+    catalog group all their tasks map onto, of the same widths and claimed by no other; the rest keep their names."""
     from ..data.catalog import catalog_task
     cat, claims = {}, {}
     for t, (g, o, a) in dims.items():
@@ -213,13 +200,11 @@ def _catalog_names(meta: dict, dims: dict[str, tuple[str, int, int]], notes: lis
     keys: dict[str, list[str]] = {}
     for g, ours in groups.items():
         keys.setdefault(module_key(ours), []).append(g)
-    for k, gs in keys.items():
-        if len(gs) > 1:
-            for g in gs:
-                if groups[g] != g:
-                    notes.append(f"group {g!r}: catalog group {groups[g]!r} is shared with another of the "
-                                 f"authors' groups; kept under the authors' name")
-                groups[g] = g
+    for g in [g for gs in keys.values() if len(gs) > 1 for g in gs]:
+        if groups[g] != g:
+            notes.append(f"group {g!r}: catalog group {groups[g]!r} is shared with another of the authors' "
+                         f"groups; kept under the authors' name")
+        groups[g] = g
     seen = {}
     for g, ours in groups.items():
         if seen.setdefault(module_key(ours), g) != g:
@@ -241,7 +226,6 @@ def _segment_of(group: str, present: set[str]) -> str:
     return group if group in present or module_key(group) not in present else module_key(group)
 
 
-# ---------------------------------------------------------------------------------------------- from theirs
 def refuse_foreign_dir(out: Path, ignore: tuple[str, ...] = ()) -> None:
     """The output of a conversion replaces ``out`` as a whole: refuse one that holds anything (or is not a
     folder, or is a link) rather than delete a folder this conversion did not create."""
@@ -275,11 +259,11 @@ def _from_authors(src: Path, out: Path) -> ConversionReport:
     pth, cpath, mpath = src / AUTHORS_MODEL, src / AUTHORS_CONFIG, src / AUTHORS_META
     raw_cfg, meta = _read_json(cpath), _read_json(mpath)
     sd = load_authors_state_dict(pth)
-    mc = _model_config(_flat_config(raw_cfg, cpath), cpath)
+    mc = _model_config(raw_cfg, cpath)
     _check_config_against_weights(mc, sd, cpath, pth)
     dims = _task_dims(meta, mpath)
     notes: list[str] = []
-    task_map, group_map, cat = _catalog_names(meta, dims, notes)
+    task_map, group_map, cat = _catalog_names(dims, notes)
     gdims = {g: (o, a) for g, o, a in dims.values()}
     try:
         cfg = ModelConfig(**mc, groups={group_map[g]: [o, a] for g, (o, a) in gdims.items()})
@@ -297,15 +281,13 @@ def _from_authors(src: Path, out: Path) -> ConversionReport:
     for k, v in sd.items():
         if k in unused:
             continue
-        m = _GROUPED.match(k)
+        m, ours = _GROUPED.match(k), k
         if m:
             g = seg2group.get(m.group(2))
             if g is None:
                 raise FlowDPTError(f"{pth}: unknown key {k!r}: group {m.group(2)!r} is not a group_name in "
                                    f"{AUTHORS_META} ({', '.join(sorted(gdims))})")
             ours = f"{m.group(1)}.{module_key(group_map[g])}.{m.group(3)}"
-        else:
-            ours = k
         if ours not in want:
             raise FlowDPTError(f"{pth}: unknown key {k!r} (no tensor of that name in the model that "
                                f"{AUTHORS_CONFIG} describes)")
@@ -326,8 +308,7 @@ def _from_authors(src: Path, out: Path) -> ConversionReport:
         raise FlowDPTError(f"{pth}: missing key {back[0]!r}{more}")
     notes += [f"{k}: not in {AUTHORS_MODEL} (nothing to keep)" for k in UNUSED_KEYS if k not in sd]
 
-    # metadata: their fields, our names, their statistics and scale; scores from theirs or the catalog's copy
-    # of their table
+    # metadata: their fields under our names; scores from theirs or from the catalog's copy of their table
     metadata = {}
     for t, m in meta.items():
         g, o, a = dims[t]
@@ -366,15 +347,13 @@ def _from_authors(src: Path, out: Path) -> ConversionReport:
 
     model.load_state_dict(mapped, assign=True)  # the loaded tensors themselves: no second copy
     config = {"model": cfg.to_dict(), "converted_from": {
-        "format": "authors", "source": str(src), "config": raw_cfg,
-        "groups": {group_map[g]: g for g in gdims}, "tasks": {task_map[t]: t for t in meta},
-        "segments": segments}}
+        "format": "authors", "source": str(src), "config": raw_cfg, "groups": {group_map[g]: g for g in gdims},
+        "tasks": {task_map[t]: t for t in meta}, "segments": segments}}
     # the extra tensors go into the same folder before its rename: a kill never leaves a checkpoint without them
     save_checkpoint(out, model, config, metadata, extra={UNUSED_FILE: unused} if unused else None, latest=False)
     return ConversionReport(out=out, tasks=task_map, groups=group_map, unused=sorted(unused), notes=notes)
 
 
-# ------------------------------------------------------------------------------------------------ to theirs
 def _authors_config(cfg: ModelConfig, base: dict[str, Any] | None) -> dict[str, Any]:
     """Their config.json: the original one where the checkpoint came from theirs (its sizes checked against
     ours), else a flat one with their field names and values (REFERENCE.md §1.2)."""
@@ -422,9 +401,8 @@ def to_authors(ckpt: str | Path, out: str | Path) -> ConversionReport:
         keep = m.get("authors_fields")
         mm = {k: v for k, v in m.items() if (k in keep if keep is not None else
                                              k not in ("authors_fields", "authors_task_name", "authors_group_name"))}
-        mm["group_name"] = theirs[m["group_name"]]
-        for k in ("observation_shape", "action_dim", "obs_mean", "obs_std", "reward_scale"):
-            mm[k] = m[k]
+        mm.update(group_name=theirs[m["group_name"]],
+                  **{k: m[k] for k in ("observation_shape", "action_dim", "obs_mean", "obs_std", "reward_scale")})
         mm.setdefault("action_type", "continuous")
         if name in meta:
             raise FlowDPTError(f"{ck}: tasks {t!r} and another map onto the authors' name {name!r}")

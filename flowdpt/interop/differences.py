@@ -1,7 +1,6 @@
-"""Where flowdpt's environments differ from the ones the authors' checkpoint was trained on, per domain
-(from REFERENCE.md §4 and docs/domains/*.md). ``flowdpt eval`` prints one line per task of a converted
-checkpoint from this table: the weights convert exactly, but an env that shows the model other numbers than
-its training data did is a different task to it. docs/INTEROP.md has the same table in full."""
+"""Where flowdpt's environments differ from those the authors' checkpoint was trained on, per domain (REFERENCE.md
+§4, docs/domains/*.md; in full in docs/INTEROP.md). ``flowdpt eval`` prints a converted checkpoint's line per
+task: the weights convert exactly, but an env that shows the model other numbers is a different task to it."""
 from __future__ import annotations
 
 from typing import Any, Mapping
@@ -29,15 +28,12 @@ DOMAIN_DIFFERENCES: dict[str, str] = {
 
 
 def layout_warning(task: str, meta: Mapping[str, Any]) -> str | None:
-    """The one-line warning for evaluating ``task`` of a converted checkpoint, or None where the domain is
-    not one of the authors' (e.g. flowdpt's built-in families)."""
+    """The warning for ``task`` of a converted checkpoint; None for a domain not the authors' (built-in families)."""
     domain = meta.get("domain")
     if domain not in DOMAIN_DIFFERENCES:
-        from ..errors import UnknownTaskError
-        from ..tasks import get_task
-        try:
-            domain = get_task(task).domain
-        except UnknownTaskError:  # no warning here; the evaluation names the task
+        from ..data.catalog import catalog_task
+        if (cat := catalog_task(task)) is None:  # no warning here; the evaluation names the task
             return None
+        domain = cat.domain
     text = DOMAIN_DIFFERENCES.get(domain)
     return f"{task}: the authors' weights, flowdpt's {domain} env: {text}" if text else None

@@ -1,6 +1,5 @@
-"""FlowDPT: encoders, transformer backbone, flow-matching heads and the Heun decoder, in two layouts: the
-paper's (flowdpt.py) and the cached-context one (cached.py); and the Algorithm Distillation baseline on the
-same modules (ad.py). Each layout is a class that owns its training data, its loss and its inference state."""
+"""The models on one set of modules: FlowDPT in the paper's layout (flowdpt.py) and the cached one (cached.py), and
+the AD baseline (ad.py); each layout is a class that owns its training data, its loss and its inference state."""
 from .ad import ADModel
 from .cached import CachedFlowDPT
 from .config import PRESETS, ModelConfig, preset

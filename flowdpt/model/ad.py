@@ -1,24 +1,15 @@
-"""ADModel, top to bottom: the Algorithm Distillation baseline (``layout: ad``), Vintix I's model (REFERENCE.md
-§5) built from flowdpt's modules.
+"""ADModel, top to bottom: the Algorithm Distillation baseline (``layout: ad``), Vintix I's model (REFERENCE.md §5).
 
-A learning history is read in order, one token per step t:
+A learning history is read in order, token_t = cat(obs_emb(o_t), act_emb(a_{t-1}), rew_emb(r_{t-1})); at an
+episode's first step (step_num == 0) the previous action and reward belong to another episode, so their embeddings
+are learned padding (Vintix I's rule). Each position predicts the action taken, a_t: no query, no relabelling.
 
-    token_t = cat(obs_emb(o_t), act_emb(a_{t-1}), rew_emb(r_{t-1}))
-
-At an episode's first step (step_num == 0) the previous action and reward belong to another episode, so their
-embeddings are replaced by learned padding vectors (Vintix I's rule). The causal transformer predicts the
-action the history actually took, a_t, at every position: no query token, no demonstrator relabelling.
-
-Positions enter as ALiBi biases (Vintix I's choice), -slope_h * (i - j) added to the attention logits. Each
-token attends to itself and the ``context_len - 1`` tokens before it. A training window holds exactly
-``context_len`` tokens, so there this is the plain causal mask; online, the KV cache keeps the last
-``context_len`` tokens of the stream, which is the same banded mask over the whole stream. ALiBi depends on
-distances only, so the cache is a ring buffer that stores each slot's step index and never rolls. As in
-Vintix I's rolling cache, a deep layer's keys still carry what slid out of the window below it.
-
-Encoders, blocks' weights and heads are the DPT model's modules (same names): the comparison with DPT isolates
-the sequence (chronological stream vs query + context), not the parts.
-"""
+Positions enter as ALiBi biases (Vintix I's), -slope_h * (i - j) on the logits; each token attends to itself and
+the ``context_len - 1`` tokens before it: in a training window (``context_len`` tokens) the plain causal mask,
+online the same banded mask over the stream. ALiBi depends on distances only, so the KV cache is a ring buffer
+that stores each slot's step index and never rolls (a deep layer's keys still carry what slid out below it, as
+in Vintix I's rolling cache). The modules are the DPT model's (same names): the comparison with DPT isolates
+the sequence (chronological stream vs query + context), not the parts."""
 from __future__ import annotations
 
 import math
@@ -33,7 +24,7 @@ from torch.utils.data import Dataset
 from ..data.windows import ADDataset, collate_windows
 from ..errors import ConfigError
 from .config import ModelConfig
-from .flowdpt import Block, ContextState, Encoder, GroupedModel, loss_outputs, module_key, tensor
+from .flowdpt import Block, ContextState, Encoder, GroupedModel, loss_outputs, module_key
 
 
 # ------------------------------------------------------------------------------------------------ ALiBi
@@ -52,8 +43,8 @@ def alibi_slopes(n_heads: int) -> torch.Tensor:
 
 def alibi_bias(slopes: torch.Tensor, q_step: torch.Tensor, k_step: torch.Tensor, window: int,
                k_valid: torch.Tensor | None = None) -> torch.Tensor:
-    """Additive attention bias (B, H, n, m) for queries at steps q_step (B, n) over keys at k_step (B, m):
-    -slope * distance where 0 <= distance < window (and the key slot is valid), -inf elsewhere."""
+    """Bias (B, H, n, m) of queries at q_step (B, n) over keys at k_step (B, m): -slope * distance where
+    0 <= distance < window (and the key is valid), -inf elsewhere."""
     dist = q_step[:, :, None] - k_step[:, None, :]  # (B, n, m)
     ok = (dist >= 0) & (dist < window)
     if k_valid is not None:
@@ -73,8 +64,7 @@ def block_step(block: Block, x: torch.Tensor, bias: torch.Tensor,
 
 # ---------------------------------------------------------------------------------------------- tokens
 class ADEncoder(Encoder):
-    """The DPT model's per-group encoders, with learned padding for the previous action's and reward's
-    embeddings at episode starts in place of BOS (a stream has no query to set apart)."""
+    """The DPT encoders, with learned padding of the previous action and reward at episode starts, and no BOS."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__(cfg)
@@ -84,8 +74,7 @@ class ADEncoder(Encoder):
 
     def tokens(self, group: str, obs: torch.Tensor, prev_act: torch.Tensor, prev_rew: torch.Tensor,
                episode_start: torch.Tensor) -> torch.Tensor:
-        """(B, T, d) from obs (B, T, o), the previous step's action (B, T, a) and reward (B, T), and the
-        episode-start flags (B, T) that swap the last two for the padding."""
+        """(B, T, d) from obs, the previous action and reward, and the episode-start flags that pad the latter."""
         k = module_key(group)
         start = episode_start.bool().unsqueeze(-1)
         o = self.obs_encoders[k](obs)
@@ -97,9 +86,8 @@ class ADEncoder(Encoder):
 # ---------------------------------------------------------------------------------------------- cache
 @dataclass
 class ADCache:
-    """Per-block keys and values of the last ``context_len`` tokens of each row's stream, in a ring: the
-    token of step s lives in slot s % context_len, and ``slot_step`` says which step each slot holds (-1:
-    empty), which is all ALiBi needs."""
+    """Per-block keys and values of each row's last ``context_len`` tokens, in a ring: step s lives in slot
+    s % context_len, and ``slot_step`` says which step each slot holds (-1: empty), all ALiBi needs."""
 
     keys: list[torch.Tensor]    # per block: (B, H, L, hd)
     values: list[torch.Tensor]
@@ -125,7 +113,6 @@ class ADModel(GroupedModel):
     layout = "ad"
     reads_nearest_prompt = False  # a prompt is a chronological stream, never reordered
     has_query = False  # a window of the stream: no context to swap for another task's
-
     encoder_class = ADEncoder
 
     def __init__(self, cfg: ModelConfig):
@@ -137,12 +124,6 @@ class ADModel(GroupedModel):
         if self._slopes is None or self._slopes.device != device:
             self._slopes = alibi_slopes(self.cfg.n_heads).to(device)
         return self._slopes
-
-    def num_params(self, exclude_groups: bool = False) -> int:
-        if exclude_groups:
-            pads = self.encoder.act_pad.numel() + self.encoder.rew_pad.numel()
-            return sum(p.numel() for p in self.transformer.parameters()) + pads
-        return sum(p.numel() for p in self.parameters())
 
     @classmethod
     def training_data(cls, cfg: ModelConfig, data: Any, **common: Any) -> tuple[Dataset, Callable]:
@@ -169,30 +150,25 @@ class ADModel(GroupedModel):
         return self.transformer.ln_f(x)
 
     def hidden(self, batch: Sequence) -> torch.Tensor:
-        """Hidden states (B, T, d) of a batch of WindowBatch-like groups: each group's rows through its own
-        encoders, the blocks once over the whole batch (rows keep the batch's group order)."""
+        """Hidden states (B, T, d): each group's rows (WindowBatch-likes) through its encoders, then the blocks."""
         return self._stream(torch.cat([self.encoder.tokens(g.group, g.observations, g.prev_actions, g.prev_rewards,
                                                            g.episode_start) for g in batch], dim=0))
 
     def loss(self, batch: Sequence) -> dict[str, torch.Tensor]:
-        """Training loss: the head's loss for the taken action at every position, averaged over positions,
-        then samples. ``loss_query_only`` is position 0's (a token that sees nothing before it), ``loss_last``
-        the last position's (a full context), as in the DPT layouts."""
+        """Training loss: the head's loss for the taken action at every position (0: a token that sees nothing)."""
         h = self.hidden(batch)
         losses, start = [], 0
         for g in batch:
             n = len(g)
             losses.append(self.head[g.group].loss(h[start:start + n], g.target_actions.to(h.dtype)))  # (n, T)
             start += n
-        per_pos = torch.cat(losses, dim=0)
-        return loss_outputs(per_pos)
+        return loss_outputs(torch.cat(losses, dim=0))
 
     @torch.no_grad()
     def act(self, group: str, obs: torch.Tensor, prev_act: torch.Tensor, prev_rew: torch.Tensor,
             episode_start: torch.Tensor, noise: torch.Tensor | None = None,
             generator: torch.Generator | None = None, steps: int | None = None) -> torch.Tensor:
-        """Actions (B, a) at the last step of whole streams (B, T, ...), recomputing everything: what the
-        cache must equal. Streams longer than context_len see it through the banded mask."""
+        """Actions (B, a) at the last step of whole streams, recomputed (what the cache must equal)."""
         h = self._stream(self.encoder.tokens(group, obs, prev_act, prev_rew, episode_start))[:, -1]
         return self.head[group].sample(h, steps or self.cfg.flow_steps, noise=noise, generator=generator)
 
@@ -211,11 +187,9 @@ class ADModel(GroupedModel):
 
     def _extend(self, cache: ADCache, rows: torch.Tensor | None,
                 x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor], list[torch.Tensor]]:
-        """n new tokens x (R, n, d) of the cache rows ``rows`` (None: every row) through every block, over
-        the kept tokens and each other; nothing is written. Returns (hidden (R, n, d), keys, values)."""
+        """(hidden, keys, values) of n new tokens x (R, n, d) of cache rows ``rows``, over the kept ones; no write."""
         pick = (lambda t: t) if rows is None else (lambda t: t[rows])  # noqa: E731
-        n = x.shape[1]
-        q_step = pick(cache.written)[:, None] + torch.arange(n, device=x.device)[None]
+        q_step = pick(cache.written)[:, None] + torch.arange(x.shape[1], device=x.device)[None]
         kept = pick(cache.slot_step)
         k_step = torch.cat([kept, q_step], dim=1)
         valid = torch.cat([kept >= 0, torch.ones_like(q_step, dtype=torch.bool)], dim=1)
@@ -230,8 +204,7 @@ class ADModel(GroupedModel):
 
     @torch.no_grad()
     def commit(self, cache: ADCache, token: PendingToken | tuple) -> None:
-        """Write n <= context_len tokens' keys and values (per block (R, H, n, hd)) into their rows' next
-        slots, overwriting the oldest: one token per block per step, nothing rolled or recomputed."""
+        """Write n <= context_len tokens' keys and values into their rows' next slots, over the oldest."""
         rows, ks, vs = (token.rows, token.keys, token.values) if isinstance(token, PendingToken) else token
         if rows is None:
             rows = torch.arange(cache.written.shape[0], device=cache.written.device)
@@ -249,8 +222,7 @@ class ADModel(GroupedModel):
     @torch.no_grad()
     def append(self, cache: ADCache, group: str, rows: torch.Tensor, obs: torch.Tensor, prev_act: torch.Tensor,
                prev_rew: torch.Tensor, episode_start: torch.Tensor) -> None:
-        """Encode a stretch of n tokens per row (a prompt) into the cache rows ``rows``, in chunks of at most
-        context_len tokens (a chunk's tokens see the kept ones and each other, as in the stream)."""
+        """Encode n tokens per row (a prompt) into the cache rows ``rows``, in chunks of at most context_len."""
         x = self.encoder.tokens(group, obs, prev_act, prev_rew, episode_start)
         for i in range(0, x.shape[1], self.cfg.context_len):
             _, ks, vs = self._extend(cache, rows, x[:, i:i + self.cfg.context_len])
@@ -261,8 +233,7 @@ class ADModel(GroupedModel):
                    prev_act: torch.Tensor, prev_rew: torch.Tensor, episode_start: torch.Tensor,
                    noise: torch.Tensor | None = None, generator: torch.Generator | None = None,
                    steps: int | None = None) -> tuple[torch.Tensor, PendingToken]:
-        """Actions (R, a) for the next token of the cache rows ``rows`` (None: every row), from the token's
-        inputs (R, ...): one token per block over the kept ones. The token is returned, not written:
+        """Actions (R, a) for the next token of the cache rows ``rows`` (None: all), and the token, not written:
         ``commit`` it once its step is taken, so acting again before that (resampling) changes nothing."""
         x = self.encoder.tokens(group, obs[:, None], prev_act[:, None], prev_rew[:, None], episode_start[:, None])
         h, ks, vs = self._extend(cache, rows, x)
@@ -271,23 +242,14 @@ class ADModel(GroupedModel):
 
 
 class ADState(ContextState):
-    """The AD agent's inference state: each env row is one chronological stream kept as the model's KV cache,
-    so an online step costs one token per block over at most ``context_len`` kept tokens, whatever the step
-    count. ``act`` builds the step's token (the observation, the previous action and reward, or the padding at
-    an episode's first step), attends with it and holds its keys and values; ``observe`` writes them and notes
-    the action, reward and whether the episode ended. So acting twice before observing (resampling one state,
-    as the belief analysis does) changes nothing.
+    """The AD agent's inference state: each env row is one chronological stream kept as the KV cache (a step is
+    one token per block over at most ``context_len`` kept ones). ``act`` attends with the step's token and holds
+    its keys and values, ``observe`` writes them: acting twice before observing (resampling) changes nothing.
+    Offline, the prompt is encoded once as a prefix and the agent's own transitions are appended after it, as in
+    Vintix I (REFERENCE.md §5.3): an AD model has no query slot, only a stream to continue. The prompt's first
+    token, tokens whose ``step_nums`` is 0 and the first own token after a reset or prompt get the padding."""
 
-    Offline, the prompt is encoded once as a chronological prefix and, as in Vintix I (REFERENCE.md §5.3), the
-    agent's own transitions are then appended after it, sliding the prompt out of the window as they come: an
-    AD model has no query slot that could act from a fixed context, only a stream to continue. An offline job
-    with an empty prompt is therefore the online one. The prompt's first token, whose previous step is
-    unknown, and any token whose ``step_nums`` entry is 0 get the padding; a prompt without ``step_nums`` has
-    no episode starts but its first. After a reset or a prompt the env starts an episode, so the first own
-    token is padded too. The agent's own context stays the prompt (``context_grows`` False): the stream is
-    here."""
-
-    context_grows = False
+    context_grows = False  # the agent's own context stays the prompt: the stream is here
 
     def __init__(self, model: ADModel, group: str, rows: int, act_dim: int, device: torch.device):
         super().__init__(model, group, device)
@@ -297,15 +259,9 @@ class ADState(ContextState):
         self.start = np.ones(rows, bool)  # the next token is an episode's first
         self._pending: PendingToken | None = None
 
-    def _t(self, a: np.ndarray) -> torch.Tensor:
-        return tensor(a, self.device)
-
-    def prompt(self, rows: np.ndarray, obs: np.ndarray, act: np.ndarray, rew: np.ndarray,
-               starts: np.ndarray) -> None:
-        """Encode prompts of one length n for ``rows``: normalised obs (R, n, o), actions (R, n, a), scaled
-        rewards (R, n), episode starts (R, n) (the first always counts as one)."""
-        prev_act = np.concatenate([np.zeros_like(act[:, :1]), act[:, :-1]], axis=1)
-        prev_rew = np.concatenate([np.zeros_like(rew[:, :1]), rew[:, :-1]], axis=1)
+    def prompt(self, rows: np.ndarray, obs: np.ndarray, act: np.ndarray, rew: np.ndarray, starts: np.ndarray) -> None:
+        """Encode prompts of one length for ``rows``: obs, actions, rewards, episode starts (the first always one)."""
+        prev_act, prev_rew = (np.concatenate([np.zeros_like(x[:, :1]), x[:, :-1]], axis=1) for x in (act, rew))
         starts = starts.copy()
         starts[:, 0] = True
         t = self._t
@@ -322,8 +278,7 @@ class ADState(ContextState):
 
     def observe(self, mask: np.ndarray, query: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
                 dones: np.ndarray, grows: bool) -> None:
-        """Write the acted tokens of the rows in ``mask`` and note their action, scaled reward and episode
-        end (offline too: the stream continues after its prompt)."""
+        """Write the acted tokens of the rows in ``mask``; note their action, scaled reward and episode end."""
         if self._pending is not None and mask.any():
             self.model.commit(self.cache, self._pending)
         self._pending = None

@@ -1,17 +1,13 @@
-"""CachedFlowDPT, top to bottom: the cached-context layout (``layout: cached``), beyond the paper.
+"""CachedFlowDPT, top to bottom: the cached-context layout (``layout: cached``), beyond the paper. In the paper's
+layout every context token attends to the query, so nothing can be kept between actions. Here context tokens (and
+BOS) attend to themselves only; query tokens attend to BOS, a prefix of the context and themselves. A context
+token's keys and values then depend on its own transition alone: computed once when it arrives, and kept. With no
+positional encoding the query's attention is a function of the set, so the online FIFO drop of the oldest
+transition is an overwrite of its slot.
 
-In the paper's layout the query comes first and every context token attends to it, so nothing can be kept
-between actions. Here context tokens (and BOS) attend to themselves only, and query tokens attend to BOS,
-to a prefix of the context and to themselves. A context token's keys and values then depend on its own
-transition alone: they are computed once, when the transition arrives, and kept. With no positional encoding
-and a shuffled context, the query's attention over the kept tokens is a function of the set, so the online
-FIFO drop of the oldest transition is an overwrite of its slot, with nothing to recompute.
-
-Training puts ``cached_queries`` copies of the query after the context, copy j seeing the first k_j context
-tokens (k_j evenly spaced over 0..L, 0 and L included), and applies the flow loss at each copy: the paper's
-loss at every prefix, sampled. Encoders, blocks' weights and heads are the paper model's modules (same names),
-so the two layouts differ only in who attends to whom.
-"""
+Training puts ``cached_queries`` query copies after the context, copy j seeing the first k_j context tokens (k_j
+evenly spaced over 0..L, ends included): the paper's loss at every prefix, sampled. The modules are the paper
+model's (same names): the layouts differ only in who attends to whom."""
 from __future__ import annotations
 
 from typing import Any, Sequence
@@ -21,8 +17,7 @@ import torch
 
 from ..errors import ConfigError
 from .config import ModelConfig
-from .flowdpt import (Block, ContextState, Encoder, GroupedModel, _norm, loss_outputs, module_key,
-                      tensor)
+from .flowdpt import Block, ContextState, Encoder, GroupedModel, _norm, loss_outputs, module_key
 
 
 class CachedEncoder(Encoder):
@@ -40,8 +35,7 @@ class CachedEncoder(Encoder):
 
 
 def context_step(block: Block, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One block for context tokens (B, n, d), each attending to itself alone: its attention output is its
-    own value. Returns (next x, keys, values) of this block, the keys and values being what queries read."""
+    """(next x, keys, values) of one block for context tokens, each attending to itself alone (output: its value)."""
     _, k, v = block.qkv(x)
     return block.finish(x, v), k, v
 
@@ -59,18 +53,16 @@ def query_step(block: Block, x: torch.Tensor, ck: torch.Tensor, cv: torch.Tensor
 
 def decode_step(block: Block, x: torch.Tensor, keys: torch.Tensor, vals: torch.Tensor,
                 mask: torch.Tensor | None) -> torch.Tensor:
-    """One block for one query token per row (B, 1, d) at inference, over a cache's keys and values whose
-    last slot is scratch: the query's own key and value go there, so no concatenation of the cache is made.
-    ``mask`` (B, 1, 1, slots) or None when every slot is visible."""
+    """One block for one query token per row (B, 1, d) over a cache whose last slot is scratch: the query's own
+    key and value go there, so the cache is not concatenated. ``mask``: None when every slot is visible."""
     q, k, v = block.qkv(x)
     keys[:, :, -1:], vals[:, :, -1:] = k, v
     return block.finish(x, block.attend(q, keys, vals, mask))
 
 
 class ContextCache:
-    """Per-block keys and values of BOS, up to ``context_len`` context slots and one scratch slot, for one
-    group's rows. Slot 0 is BOS; a row's transitions fill slots 1..L and then overwrite the oldest (FIFO);
-    slot L + 1 holds the acting query's own key and value (``decode_step``)."""
+    """Per-block keys and values of one group's rows: slot 0 is BOS, a row's transitions fill slots 1..L and
+    then overwrite the oldest (FIFO), slot L + 1 is the acting query's own (``decode_step``)."""
 
     def __init__(self, keys: list[torch.Tensor], values: list[torch.Tensor], context_len: int):
         self.keys, self.values = keys, values          # per block: (B, H, 2 + L, hd)
@@ -80,8 +72,7 @@ class ContextCache:
         self.written = torch.zeros(B, dtype=torch.long, device=keys[0].device)  # transitions ever written
 
     def mask(self, rows: torch.Tensor | None = None) -> torch.Tensor | None:
-        """(R, 1, 1, 2 + L) attention mask of the rows (None: all): BOS, the filled slots and the scratch
-        slot. None when every slot of every row is filled, so attention runs without a mask."""
+        """(R, 1, 1, 2 + L) mask of the rows (None: all): BOS, the filled slots and scratch; None if all filled."""
         filled = self.filled if rows is None else self.filled[rows]
         if filled.device.type != "meta" and bool((filled == self.context_len).all()):  # (meta: FLOP counting)
             return None
@@ -116,14 +107,12 @@ class CachedFlowDPT(GroupedModel):
         """Queries (B, m, d) through every block over BOS + context tokens ctx (B, n, d): hidden (B, m, d)."""
         x = torch.cat([self.encoder.bos.to(ctx.dtype).expand(ctx.shape[0], 1, -1), ctx], dim=1)
         for b in self.transformer.blocks:
-            x_next, k, v = context_step(b, x)
+            x, k, v = context_step(b, x)
             q = query_step(b, q, k, v, visible)
-            x = x_next
         return self.transformer.ln_f(q)
 
     def loss(self, batch: Sequence) -> dict[str, torch.Tensor]:
-        """Training loss: the head's loss at every query copy (a prefix of the context each), averaged over
-        copies and samples. ``per_position`` is (B, L + 1) with NaN at the prefixes no copy saw."""
+        """Training loss: the head's loss at every query copy (a context prefix each); NaN at prefixes no copy saw."""
         L = batch[0].context_observations.shape[1]
         ks = self.prefixes(L).to(batch[0].query_observation.device)
         slots = torch.arange(1 + L, device=ks.device)
@@ -149,8 +138,7 @@ class CachedFlowDPT(GroupedModel):
     # ------------------------------------------------------------------------------------------ inference
     def new_state(self, group: str, rows: int, act_dim: int, device: torch.device,
                   recompute: bool = False) -> ContextState:
-        """The kept keys and values of every row's context, or, where the agent rewrites the context at every
-        action (``recompute``), the paper layout's state over this model's ``act``."""
+        """Each row's kept keys and values, or with ``recompute`` the paper layout's state over ``act``."""
         return ContextState(self, group, device) if recompute else CachedState(self, group, rows, device)
 
     @torch.no_grad()
@@ -168,9 +156,7 @@ class CachedFlowDPT(GroupedModel):
     @torch.no_grad()
     def append(self, cache: ContextCache, group: str, rows: torch.Tensor, obs: torch.Tensor, act: torch.Tensor,
                rew: torch.Tensor) -> None:
-        """Write n transitions per row (obs (R, n, o), act (R, n, a), rew (R, n)) for the cache rows ``rows``
-        (R,), each into its next slot: the oldest once the row holds ``context_len`` (FIFO). One token per
-        transition per block; nothing else is recomputed."""
+        """Write n transitions per row of the cache rows ``rows`` into their next slots (FIFO), nothing recomputed."""
         n = obs.shape[1]
         if n == 0:
             return
@@ -188,8 +174,7 @@ class CachedFlowDPT(GroupedModel):
     def act_cached(self, group: str, cache: ContextCache, rows: torch.Tensor | None, query_obs: torch.Tensor,
                    noise: torch.Tensor | None = None, generator: torch.Generator | None = None,
                    steps: int | None = None) -> torch.Tensor:
-        """Actions (R, a) for the cache rows ``rows`` (None: every row, with no gather of the cache): one
-        query token per block over the kept context."""
+        """Actions (R, a) of the cache rows ``rows`` (None: all, no gather): one query token per block."""
         q = self.encoder.query(group, query_obs).unsqueeze(1).to(cache.keys[0].dtype)
         pick = (lambda t: t) if rows is None else (lambda t: t[rows])  # noqa: E731
         mask = cache.mask(rows)  # once for every block
@@ -202,8 +187,7 @@ class CachedFlowDPT(GroupedModel):
     def act(self, group: str, query_obs: torch.Tensor, ctx_obs: torch.Tensor, ctx_act: torch.Tensor,
             ctx_rew: torch.Tensor, ctx_len: torch.Tensor | None = None, noise: torch.Tensor | None = None,
             generator: torch.Generator | None = None, steps: int | None = None) -> torch.Tensor:
-        """Actions from right-padded contexts, recomputing everything: what acting from a context rewritten at
-        every action (a retrieved one) needs, and what the cache must equal."""
+        """Actions from right-padded contexts, recomputed: for retrieved contexts, and what the cache must equal."""
         B, L = ctx_obs.shape[:2]
         if ctx_len is None:
             ctx_len = torch.full((B,), L, dtype=torch.long, device=query_obs.device)
@@ -216,9 +200,7 @@ class CachedFlowDPT(GroupedModel):
 
 
 class CachedState(ContextState):
-    """The cached layout's inference state: each row's context as kept keys and values (``ContextCache``). A
-    prompt is encoded once at the reset; online, each new transition is one token per block, written over its
-    row's oldest slot once the row is full."""
+    """The cached layout's inference state: the rows' ``ContextCache``, a new transition one token per block."""
 
     def __init__(self, model: CachedFlowDPT, group: str, rows: int, device: torch.device):
         super().__init__(model, group, device)
@@ -226,18 +208,17 @@ class CachedState(ContextState):
         self.cache = model.new_cache(rows, device, torch.bfloat16 if device.type == "cuda" else torch.float32)
 
     def _write(self, rows: np.ndarray, obs: np.ndarray, act: np.ndarray, rew: np.ndarray) -> None:
-        t = lambda a: tensor(a, self.device)  # noqa: E731
+        t = self._t
         self.model.append(self.cache, self.group, t(rows), t(obs), t(act), t(rew))
 
-    def prompt(self, rows: np.ndarray, obs: np.ndarray, act: np.ndarray, rew: np.ndarray,
-               starts: np.ndarray) -> None:
+    def prompt(self, rows: np.ndarray, obs: np.ndarray, act: np.ndarray, rew: np.ndarray, starts: np.ndarray) -> None:
         self._write(rows, obs, act, rew)
 
     def act(self, rows: np.ndarray, query: np.ndarray, context: tuple[np.ndarray, ...], noise: torch.Tensor,
             steps: int) -> torch.Tensor:
         every = len(rows) == self.rows  # then no gather of the cache
-        return self.model.act_cached(self.group, self.cache, None if every else tensor(rows, self.device),
-                                     tensor(query, self.device), noise=noise, steps=steps)
+        return self.model.act_cached(self.group, self.cache, None if every else self._t(rows), self._t(query),
+                                     noise=noise, steps=steps)
 
     def observe(self, mask: np.ndarray, query: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
                 dones: np.ndarray, grows: bool) -> None:

@@ -21,8 +21,7 @@ class ModelConfig:
     bias: bool = True               # biases in the transformer's Linear layers
     dropout: float = 0.0            # attention, residual and MLP dropout while training
     head: str = "flow"              # "flow" (rectified flow, the paper) or "gaussian" (the ablation)
-    layout: str = "paper"           # "paper" (query first, nothing cached), "cached" (model/cached.py) or "ad"
-                                    # (the Algorithm Distillation baseline, model/ad.py)
+    layout: str = "paper"           # "paper", "cached" (model/cached.py) or "ad" (the AD baseline, model/ad.py)
     cached_queries: int = 32        # layout cached: query copies per training sequence (context prefixes)
     flow_steps: int = 32            # Heun steps M at inference
     fourier_min: float = 1.0        # lowest initial frequency of the flow time embedding
@@ -51,8 +50,7 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
+        unknown = set(d) - {f.name for f in fields(cls)}
         if unknown:
             raise ConfigError(f"unknown model config field(s): {sorted(unknown)}")
         return cls(**d)

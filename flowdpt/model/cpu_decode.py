@@ -1,12 +1,8 @@
-"""The flow head's Heun decode compiled for the CPU with numba.
-
-Hand-written because a library is slower here: an evaluation of the velocity field is four small matmuls, and
-a decode makes 2 x M of them in sequence (M = 32). At one or a few rows, torch's per-op dispatch (~3.5 us an
-addmm) or NumPy's (~1.5 us an op) costs more than the arithmetic: a tiny-preset action's decode took 1.0 ms in
-torch and 0.9 ms in NumPy, and 0.17 ms here (one thread). The loop is
-the same as ``FlowHead.sample``'s torch path, which tests compare it with (and which GPUs and autograd use).
-numba is imported on the first decode, never with flowdpt; without it the torch path runs.
-"""
+"""The flow head's Heun decode compiled for the CPU with numba, hand-written because a library is slower here: a
+decode is 2 x M (M = 32) evaluations of four small matmuls in sequence, and at a few rows torch's per-op dispatch
+(~3.5 us an addmm) or NumPy's (~1.5 us) costs more than the arithmetic: a tiny-preset decode took 1.0 ms in torch,
+0.9 ms in NumPy, 0.17 ms here (one thread). The loop is ``FlowHead.sample``'s torch path (which tests compare it
+with); numba is imported on the first decode, never with flowdpt, and without it the torch path runs."""
 from __future__ import annotations
 
 from typing import Callable
@@ -22,8 +18,7 @@ _tried = False
 
 
 def kernel() -> Callable | None:
-    """The compiled Heun loop, or None where numba cannot be imported. Compiled once per process (its
-    on-disk cache makes later processes load it in well under a second)."""
+    """The compiled Heun loop (once per process; its disk cache loads in under a second), or None without numba."""
     global _kernel, _tried
     if _tried:
         return _kernel
@@ -63,9 +58,8 @@ def contiguous(a: np.ndarray) -> np.ndarray:
 
 
 def heun_flow(x0: np.ndarray, fixed: np.ndarray, weights: list[np.ndarray], slope: float, steps: int) -> np.ndarray:
-    """Actions (N, a) from noise x0 (N, a): ``fixed`` (steps + 1, N, d) is what the first layer gets from h and
-    t, ``weights`` are (noise_emb W^T, b, first's x-slice W^T, mid W^T, b, last W^T, b), float32, each
-    ``contiguous``."""
+    """Actions (N, a) from noise x0: ``fixed`` (steps + 1, N, d), the first layer's part from h and t; ``weights``
+    (noise_emb W^T, b, first's x-slice W^T, mid W^T, b, last W^T, b), float32, each ``contiguous``."""
     k = kernel()
     if k is None:
         raise RuntimeError("numba is not installed: the CPU decode kernel is unavailable")

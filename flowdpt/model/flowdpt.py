@@ -2,8 +2,7 @@
 flow-matching head. Module and parameter names follow the authors' checkpoint layout (REFERENCE.md §8).
 
 Sequence for one sample: [BOS, query, context_1 .. context_L], token = cat(obs_emb, act_emb, rew_emb), the
-query token = cat(obs_emb(query), 0). Every position after BOS predicts the query's demonstrator action.
-"""
+query token = cat(obs_emb(query), 0). Every position after BOS predicts the query's demonstrator action."""
 from __future__ import annotations
 
 import math
@@ -27,6 +26,12 @@ def module_key(group: str) -> str:
     return group.replace(".", "_")
 
 
+def _norm(m: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """A LayerNorm (or Identity) as one functional call: on a CPU, at one query token, the module call's
+    overhead costs more than the op, and a block makes a dozen of them."""
+    return F.layer_norm(x, m.normalized_shape, m.weight, m.bias, m.eps) if isinstance(m, nn.LayerNorm) else x
+
+
 # --------------------------------------------------------------------------------------------- encoders
 class MLPEncoder(nn.Module):
     """Linear -> LeakyReLU -> LayerNorm -> Linear -> LeakyReLU -> LayerNorm."""
@@ -37,13 +42,10 @@ class MLPEncoder(nn.Module):
                                     nn.Linear(d_out, d_out), nn.LeakyReLU(), nn.LayerNorm(d_out))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # the Sequential's layers as functional calls: same result, and at one row (acting) the six module
-        # calls cost more than their ops
+        # the Sequential's layers as functional calls: at one row (acting) six module calls cost more than the ops
         l0, act, n0, l1, _, n1 = self.layers
-        x = F.layer_norm(F.leaky_relu(F.linear(x, l0.weight, l0.bias), act.negative_slope), n0.normalized_shape,
-                         n0.weight, n0.bias, n0.eps)
-        return F.layer_norm(F.leaky_relu(F.linear(x, l1.weight, l1.bias), act.negative_slope), n1.normalized_shape,
-                            n1.weight, n1.bias, n1.eps)
+        x = _norm(n0, F.leaky_relu(F.linear(x, l0.weight, l0.bias), act.negative_slope))
+        return _norm(n1, F.leaky_relu(F.linear(x, l1.weight, l1.bias), act.negative_slope))
 
 
 class RewardEncoder(nn.Module):
@@ -61,9 +63,7 @@ class Encoder(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
-        self.obs_encoders = nn.ModuleDict()
-        self.acs_encoders = nn.ModuleDict()
-        self.rews_encoders = nn.ModuleDict()
+        self.obs_encoders, self.acs_encoders, self.rews_encoders = nn.ModuleDict(), nn.ModuleDict(), nn.ModuleDict()
         self.bos = nn.Parameter(torch.randn(1, cfg.d_model))
         for g, (obs_dim, act_dim) in cfg.groups.items():
             self.add_group(g, obs_dim, act_dim)
@@ -84,18 +84,11 @@ class Encoder(nn.Module):
         q = torch.cat([obs[:, :1], obs.new_zeros(B, 1, self.cfg.act_emb + self.cfg.rew_emb)], dim=-1)
         parts = [self.bos.to(q.dtype).expand(B, 1, -1), q]
         if L:
-            ctx = torch.cat([obs[:, 1:], self.acs_encoders[k](ctx_act), self.rews_encoders[k](ctx_rew)], dim=-1)
-            parts.append(ctx)
+            parts.append(torch.cat([obs[:, 1:], self.acs_encoders[k](ctx_act), self.rews_encoders[k](ctx_rew)], -1))
         return torch.cat(parts, dim=1)
 
 
 # ------------------------------------------------------------------------------------------ transformer
-def _norm(m: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """A LayerNorm (or Identity) as one functional call: on a CPU, at one query token, the module call's
-    overhead costs more than the op, and a block makes a dozen of them."""
-    return F.layer_norm(x, m.normalized_shape, m.weight, m.bias, m.eps) if isinstance(m, nn.LayerNorm) else x
-
-
 class CausalSelfAttention(nn.Module):
     """The projections of one block's attention; who attends to whom is the layout's (``Block.attend``)."""
 
@@ -136,9 +129,8 @@ class MLP(nn.Module):
 
 
 class Block(nn.Module):
-    """Pre-LN block: x + Attn(LN1(x)), then x + MLP(LN2(x)). Every layout runs it as ``qkv`` (the keys and
-    values a layout may keep), ``attend`` (its own mask) and ``finish``; ``forward`` is the paper's causal
-    pass."""
+    """Pre-LN block: x + Attn(LN1(x)), then x + MLP(LN2(x)). Every layout runs it as ``qkv`` (what a layout may
+    keep), ``attend`` (its own mask) and ``finish``; ``forward`` is the paper's causal pass."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -154,8 +146,7 @@ class Block(nn.Module):
 
     def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None = None,
                causal: bool = False) -> torch.Tensor:
-        """SDPA with the block's attention dropout while training; ``mask``: True (or an additive bias) where
-        a query may read a key."""
+        """SDPA, with dropout while training; ``mask``: True (or an additive bias) where a query reads a key."""
         p = self.attention.dropout if self.training else 0.0
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal, dropout_p=p)
 
@@ -199,8 +190,7 @@ class Transformer(nn.Module):
             nn.init.normal_(b.mlp.proj.weight, 0.0, 1.0 / math.sqrt(cfg.d_model) / cfg.n_layers)
 
     def forward(self, x: torch.Tensor, last_idx: torch.Tensor | None = None) -> torch.Tensor:
-        """Hidden states (B, T, d); with ``last_idx`` only the rows at last_idx (B, 1, d), computed in the
-        final block alone (every earlier block must still run in full)."""
+        """Hidden states (B, T, d); with ``last_idx`` only the rows at last_idx (B, 1, d), in the final block."""
         n = len(self.blocks)
         for i, b in enumerate(self.blocks):
             x = b(x, last_idx if i == n - 1 else None)
@@ -248,18 +238,14 @@ class FlowHead(nn.Module):
 
     def sample(self, h: torch.Tensor, steps: int, noise: torch.Tensor | None = None,
                generator: torch.Generator | None = None) -> torch.Tensor:
-        """Actions for h (N, d): Heun from x0 ~ N(0, I) (or the given ``noise``) over ``steps`` steps, on
-        ``velocity`` with what is fixed during one decode computed once. The first layer acts on
-        LeakyReLU(cat(hc, noise_emb(x), fourier(t))), which is a sum of three slices of its weight: the hc
-        slice is computed once per action, the time slice once for the steps + 1 grid times, and only the x
-        slice at each of the 2 x steps evaluations (what makes a decode a few small matmuls per evaluation,
-        on a CPU where per-op overhead, not FLOPs, is the cost)."""
+        """Actions for h (N, d): Heun from x0 ~ N(0, I) (or ``noise``). The first layer's weight splits in three
+        slices: the hc one applied once per action, the time one once per grid time, the x one at each of the 2 x
+        steps evaluations (a few small matmuls each: on a CPU, per-op overhead, not FLOPs, is the cost)."""
         hc = self.trans_emb(h)
         x0 = noise if noise is not None else torch.randn(h.shape[0], self.act_dim, device=h.device,
                                                            dtype=h.dtype, generator=generator)
         relu, first, mid, last = self.layers[0], self.layers[1], self.layers[3], self.layers[5]
-        d = hc.shape[-1]
-        w = first.weight
+        d, w = hc.shape[-1], first.weight
         ts = torch.tensor(grid(steps), device=h.device, dtype=hc.dtype)[:, None]
         t_part = F.linear(relu(self.time_emb(ts)), w[:, 2 * d:])  # (steps + 1, d)
         fixed = F.linear(relu(hc), w[:, :d], first.bias)[None] + t_part[:, None]  # (steps + 1, N, d)
@@ -269,18 +255,15 @@ class FlowHead(nn.Module):
 
 def heun_flow(x0: torch.Tensor, fixed: torch.Tensor, ws: Sequence[torch.Tensor], slope: float,
               steps: int) -> torch.Tensor:
-    """``FlowHead.sample``'s Heun loop: v(x, k) = last(lrelu(mid(lrelu(x-part(lrelu(noise_emb(x))) +
-    fixed[k])))). At a few float32 rows on a CPU without autograd the loop runs compiled (model/cpu_decode.py),
-    elsewhere (GPUs, training, many rows) as torch ops."""
+    """``FlowHead.sample``'s Heun loop, v(x, k) = last(lrelu(mid(lrelu(x-part(lrelu(noise_emb(x))) + fixed[k]))));
+    compiled (cpu_decode.py) at a few float32 rows on a CPU without autograd, else torch ops."""
     if fixed.device.type == "cpu" and fixed.dtype == torch.float32 and not torch.is_grad_enabled() \
             and fixed.shape[1] <= cpu_decode.MAX_ROWS and cpu_decode.kernel() is not None:
         weights = [cpu_decode.contiguous(t.detach().numpy().T) for t in ws]
         return torch.from_numpy(cpu_decode.heun_flow(x0.float().numpy(), fixed.numpy(), weights, slope, steps))
     per_time = fixed.unbind(0)
     w_x, b_x, w_xt, w_mid, b_mid, w_last, b_last = (t if t.dim() == 1 else t.t() for t in ws)
-    # one fused op per layer (addmm with the bias, LeakyReLU in place): what an evaluation costs at a few
-    # rows is the number of ops it makes
-
+    # one fused op per layer (addmm with the bias, LeakyReLU in place): at a few rows the cost is the op count
     def field(x: torch.Tensor, k: int) -> torch.Tensor:
         u = F.leaky_relu_(torch.addmm(b_x, x, w_x), slope)
         u = F.leaky_relu_(torch.addmm(per_time[k], u, w_xt), slope)
@@ -334,10 +317,9 @@ class Head(nn.Module):
 # ------------------------------------------------------------------------------------------------ model
 def loss_outputs(per_pos: torch.Tensor, positions: torch.Tensor | None = None,
                  width: int = 0) -> dict[str, torch.Tensor]:
-    """A training forward's outputs from the loss at every trained position (N, P): the loss to optimise (the
-    mean), and, detached for the logs, the first position's (the query alone), the last's (the full context),
-    per sample and per position (the context-use curve). ``positions`` (P,): the context sizes the columns
-    stand for when only some were trained; ``per_position`` is then (N, width) with NaN elsewhere."""
+    """A training forward's outputs from the loss at every trained position (N, P): the mean to optimise and,
+    detached for the logs, the first position's (query alone), the last's, per sample and per position (the
+    context-use curve; with ``positions``, the context sizes of the columns, (N, width) with NaN elsewhere)."""
     per_position = per_pos.detach()
     if positions is not None:
         per_position = per_pos.new_full((per_pos.shape[0], width), float("nan"))
@@ -348,11 +330,9 @@ def loss_outputs(per_pos: torch.Tensor, positions: torch.Tensor | None = None,
 
 
 class GroupedModel(nn.Module):
-    """What every layout shares: per-group encoders and heads around one transformer, and one interface.
-
-    Training: ``training_data`` (the layout's dataset and collate function), ``tokens_per_sequence``, and
-    ``loss(batch)``, which ``forward`` is (so DDP wraps it). Acting: ``new_state`` returns the layout's
-    inference state, whose ``prompt``, ``act`` and ``observe`` the agent calls."""
+    """What every layout shares: per-group encoders and heads around one transformer, and one interface. Training:
+    ``training_data`` (dataset and collate function), ``tokens_per_sequence``, ``loss(batch)`` (``forward``, so DDP
+    wraps it). Acting: ``new_state``, the inference state whose ``prompt``, ``act`` and ``observe`` the agent calls."""
 
     encoder_class: type[Encoder] = Encoder  # how the layout turns transitions into tokens
     reads_nearest_prompt = True  # the agent may show it the prompt transitions nearest each observation
@@ -398,22 +378,22 @@ class GroupedModel(nn.Module):
     def loss(self, batch: Sequence) -> dict[str, torch.Tensor]:
         raise NotImplementedError
 
-    # ------------------------------------------------------------------------------------------- groups
     def add_group(self, group: str, obs_dim: int, act_dim: int) -> None:
         self.cfg.groups[group] = [obs_dim, act_dim]
         self.encoder.add_group(group, obs_dim, act_dim)
         self.head.add_group(group, act_dim)
 
     def num_params(self, exclude_groups: bool = False) -> int:
+        """``exclude_groups``: the transformer and the encoder's own parameters (BOS, or AD's padding) only."""
         if exclude_groups:
-            return sum(p.numel() for p in self.transformer.parameters()) + self.encoder.bos.numel()
+            own = self.encoder.parameters(recurse=False)
+            return sum(p.numel() for p in self.transformer.parameters()) + sum(p.numel() for p in own)
         return sum(p.numel() for p in self.parameters())
 
     # ------------------------------------------------------------------------------------------ acting
     def new_state(self, group: str, rows: int, act_dim: int, device: torch.device,
                   recompute: bool = False) -> "ContextState":
-        """The inference state of ``rows`` env rows of one group. ``recompute``: the agent rewrites the
-        context at every action (a retrieved context), so nothing may be kept between actions."""
+        """The state of ``rows`` env rows of one group; ``recompute``: the context is rewritten at every action."""
         return ContextState(self, group, device)
 
 
@@ -421,16 +401,14 @@ class FlowDPT(GroupedModel):
     layout = "paper"
 
     def hidden(self, batch: Sequence, last_idx: torch.Tensor | None = None) -> torch.Tensor:
-        """Encode each group's rows with its own encoders, run the transformer once over the whole batch.
-        ``batch`` is a list of GroupBatch-like objects; rows keep the batch's group order."""
+        """Each group's rows (GroupBatch-likes) through its encoders, then the transformer once over the batch."""
         tokens = torch.cat([self.encoder(g.group, g.query_observation, g.context_observations,
                                          g.context_actions, g.context_rewards) for g in batch], dim=0)
         return self.transformer(tokens, last_idx)
 
     def loss(self, batch: Sequence) -> dict[str, torch.Tensor]:
-        """Training loss: the head's loss at every position after BOS (query and each context prefix),
-        averaged over positions, then over samples (a mean, not the authors' sum, so the learning rate does
-        not scale with the batch size). Also the loss at the query-only position and the last position."""
+        """Training loss: the head's loss at every position after BOS, averaged over positions, then samples (a
+        mean, not the authors' sum, so the learning rate does not scale with the batch size)."""
         h = self.hidden(batch)[:, 1:]  # drop BOS: (B, L + 1, d)
         losses, start = [], 0
         for g in batch:
@@ -445,59 +423,50 @@ class FlowDPT(GroupedModel):
     def act(self, group: str, query_obs: torch.Tensor, ctx_obs: torch.Tensor, ctx_act: torch.Tensor,
             ctx_rew: torch.Tensor, ctx_len: torch.Tensor | None = None, noise: torch.Tensor | None = None,
             generator: torch.Generator | None = None, steps: int | None = None) -> torch.Tensor:
-        """Actions (B, a) for one group's rows. Contexts are right-padded to a common length; ``ctx_len`` (B,)
-        gives each row's true length. Only the last real position of each row is decoded."""
+        """Actions (B, a) for one group's rows, decoded at each row's last real position: contexts are
+        right-padded (safe under the causal mask) and ``ctx_len`` (B,) gives each row's true length."""
         B, L = ctx_obs.shape[:2]
         if ctx_len is None:
             ctx_len = torch.full((B,), L, dtype=torch.long, device=query_obs.device)
-        tokens = self.encoder(group, query_obs, ctx_obs, ctx_act, ctx_rew)
-        # Right padding is safe under the causal mask: real tokens never attend to the pads after them.
-        h = self.transformer(tokens, last_idx=ctx_len + 1)[:, 0]
+        h = self.transformer(self.encoder(group, query_obs, ctx_obs, ctx_act, ctx_rew), last_idx=ctx_len + 1)[:, 0]
         return self.head[group].sample(h, steps or self.cfg.flow_steps, noise=noise, generator=generator)
 
     @torch.no_grad()
     def act_all_positions(self, group: str, query_obs, ctx_obs, ctx_act, ctx_rew, steps: int | None = None,
                           generator: torch.Generator | None = None) -> torch.Tensor:
-        """The authors' decode: the ODE at every position, then keep the last. Kept for benchmarks and to
-        check that decoding only the last position gives the same action."""
-        tokens = self.encoder(group, query_obs, ctx_obs, ctx_act, ctx_rew)
-        h = self.transformer(tokens)[:, 1:]
+        """The authors' decode, the ODE at every position (benchmarks, and a check of decoding the last alone)."""
+        h = self.transformer(self.encoder(group, query_obs, ctx_obs, ctx_act, ctx_rew))[:, 1:]
         B, T, d = h.shape
         out = self.head[group].sample(h.reshape(B * T, d), steps or self.cfg.flow_steps, generator=generator)
         return out.view(B, T, -1)
 
 
 # ------------------------------------------------------------------------------------------- inference
-def tensor(a: np.ndarray, device: torch.device) -> torch.Tensor:
-    return torch.from_numpy(np.ascontiguousarray(a)).to(device)
-
-
 class ContextState:
-    """The paper layout's inference state: nothing is kept, since every context token attends to the query;
-    each action reads the agent's context (right-padded arrays) anew. The agent calls, for every layout:
-
+    """The paper layout's inference state: nothing is kept (every context token attends to the query), each
+    action reads the agent's context (right-padded arrays) anew. The agent calls, for every layout:
     - ``prompt(rows, obs, act, rew, starts)``: the offline prompts of one length, written once at a reset;
     - ``act(rows, query, context, noise, steps)``: actions (R, a) of the env rows ``rows`` at normalised
       queries (R, o), ``context`` being the agent's (obs, act, rew, length) arrays over every row;
     - ``observe(mask, query, actions, rewards, dones, grows)``: the step's transitions (all rows, scaled
-      rewards) once the agent has pushed them into its own context, where ``grows`` (online).
+      rewards), once the agent has pushed them into its own context where ``grows`` (online)."""
 
-    ``context_grows``: whether the agent keeps its FIFO context for this state to read."""
-
-    context_grows = True
+    context_grows = True  # the agent keeps its FIFO context for this state to read
 
     def __init__(self, model: GroupedModel, group: str, device: torch.device):
         self.model, self.group, self.device = model, group, device
 
-    def prompt(self, rows: np.ndarray, obs: np.ndarray, act: np.ndarray, rew: np.ndarray,
-               starts: np.ndarray) -> None:
+    def _t(self, a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a)).to(self.device)
+
+    def prompt(self, rows: np.ndarray, obs: np.ndarray, act: np.ndarray, rew: np.ndarray, starts: np.ndarray) -> None:
         pass
 
     def act(self, rows: np.ndarray, query: np.ndarray, context: tuple[np.ndarray, ...], noise: torch.Tensor,
             steps: int) -> torch.Tensor:
         obs, act, rew, length = context
         n = int(length[rows].max())
-        t = lambda a: tensor(a, self.device)  # noqa: E731
+        t = self._t
         return self.model.act(self.group, t(query), t(obs[rows, :n]), t(act[rows, :n]), t(rew[rows, :n]),
                               ctx_len=t(length[rows]), noise=noise, steps=steps)
 

@@ -18,9 +18,7 @@ def grid(steps: int, t0: float = 0.0, t1: float = 1.0) -> list[float]:
 
 def heun(field: Field, x0: torch.Tensor, steps: int = 32, t0: float = 0.0, t1: float = 1.0,
          grid_index: bool = False) -> torch.Tensor:
-    """Integrate dx/dt = field(x, t) from t0 to t1 with ``steps`` uniform Heun steps (2 evaluations each).
-    ``grid_index``: call field(x, k) with the index k of the time ``grid(steps, t0, t1)[k]`` instead, for
-    fields that precompute what depends on t alone."""
+    """Integrate dx/dt = field(x, t) in ``steps`` Heun steps; ``grid_index``: field(x, k) for t-precomputing fields."""
     if steps < 1:
         raise ConfigError(f"steps must be >= 1, got {steps}")
     x = x0

@@ -1,12 +1,10 @@
-"""A trained policy's deterministic actor, evaluated in numpy.
+"""A trained demonstrator's deterministic actor, exported as plain arrays and evaluated in numpy, so that collecting
+data or scoring a task never needs SB3 or a torch forward pass per step.
 
-Trained demonstrators (``flowdpt.demonstrators``: SB3 SAC/PPO, Kinetix's PPO in JAX) are exported as plain arrays
-so that collecting data or scoring a task never needs SB3 or a torch forward pass per step. File format (npz):
-``n_layers``, ``w{i}``/``b{i}``; ``activation`` (``relu`` | ``tanh``, between layers); ``squash`` (``tanh``: SAC's
-tanh-Gaussian mean, rescaled to the action box; ``clip``: PPO's Gaussian mean, clipped to the box);
+npz format: ``n_layers``, ``w{i}``/``b{i}``; ``activation`` (``relu`` | ``tanh``, between layers); ``squash``
+(``tanh``: SAC's tanh-Gaussian mean, rescaled to the action box; ``clip``: PPO's Gaussian mean, clipped to it);
 ``action_low``/``action_high``; optional ``obs_mean``/``obs_var``/``clip_obs`` (VecNormalize statistics) and any
-provenance fields (``env_id``, ``algo``, ``trained_steps``, ``seed``, ``eval_return``).
-"""
+provenance fields (``env_id``, ``algo``, ``trained_steps``, ``seed``, ``eval_return``)."""
 from __future__ import annotations
 
 from pathlib import Path

@@ -12,13 +12,9 @@ from ..errors import FlowDPTError, MissingExtraError
 
 
 class Demonstrator(Protocol):
-    """Maps the current observation to the demonstrator's action.
-
-    A demonstrator is built per environment (``make_demonstrator(task, env)``) so that it may read privileged
-    state from the environment (a hidden goal, the true state): DPT's demonstrator is allowed to see the task.
-    ``reset()`` is called after every ``env.reset``; a class that subclasses this protocol explicitly inherits
-    a no-op one.
-    """
+    """Maps the current observation to the demonstrator's action. Built per environment so that it may read
+    privileged state (a hidden goal, the true state): DPT's demonstrator may see the task. ``reset()`` is called
+    after every ``env.reset``; a class that subclasses this protocol explicitly inherits a no-op one."""
 
     def __call__(self, observation: np.ndarray) -> np.ndarray: ...
 
@@ -97,13 +93,10 @@ class Episode(NamedTuple):
     info: dict
 
 
-def policy_episodes(env: gym.Env, policy: Callable[[np.ndarray], Any], episodes: int,
-                    seed: int) -> list[Episode]:
-    """Run ``policy`` (observation -> action) for ``episodes`` episodes, reset with seeds seed, seed+1, ...
-
-    ``policy.reset()`` is called before each episode where it exists (scripted demonstrators keep phase state).
-    (The agent's batched evaluation is ``flowdpt.evaluation.rollout.run_episodes``.)
-    """
+def policy_episodes(env: gym.Env, policy: Callable[[np.ndarray], Any], episodes: int, seed: int) -> list[Episode]:
+    """Run ``policy`` (observation -> action) for ``episodes`` episodes, reset with seeds seed, seed+1, ...,
+    calling ``policy.reset()`` before each where it exists. (The agent's batched evaluation is
+    ``flowdpt.evaluation.rollout.run_episodes``.)"""
     out = []
     for k in range(episodes):
         obs, _ = env.reset(seed=seed + k)

@@ -1,26 +1,13 @@
 """``detour``: a 2-D point mass must go round an obstacle to a hidden goal: the multimodal built-in family.
 
-Every episode starts at the centre of the arena. The goal lies on a ring, in a direction that differs per task
-and is hidden from the agent; a round obstacle sits right in front of the start, on the line to the goal. The
-demonstrator goes round it on the left or on the right, two mirror-image detours of the same length: on the
-axis (within ``AXIS_BAND`` of the start-goal line, in front of the obstacle) it forks at ``FORK_DEG`` either side
-of the obstacle's direction, the side a coin tossed per episode; off the axis it keeps to the side it is on,
-on the tangent of the obstacle grown by ``CLEARANCE``, then straight to the goal. So at the start state the
-demonstrator's action has two modes, ``2 * FORK_DEG`` apart, and their mean points into the obstacle: a
-unimodal head that averages them (a Gaussian fitted by likelihood puts its mean there and spreads over both)
-walks into it, unless its noise happens to land it far enough to one side. Hitting the obstacle
-ends the episode, forfeiting the reward still to come. Once the agent has stepped to one side its own state
-says which detour it is on, and the demonstrator's action is unimodal again: the multimodality is at the
-decision state, which is why the obstacle is close to the start (a first step that does not commit hits it).
-
-- Observation: the position (x, y) in [-1, 1]^2; the goal and the obstacle are not observed, so the prompt
-  (where the demonstrator's paths go and where the reward is) is what tells a task from another.
-- Action: a displacement in [-1, 1]^2, its norm clipped to 1, times ``STEP_SIZE``.
-- Reward: ``max(0, 1 - distance to goal / RING_RADIUS)`` after each step (0 at the start, 1 on the goal);
-  an episode ends after ``EPISODE_LENGTH`` steps, or at once on a step whose segment touches the obstacle.
-- Tasks: goal directions on a regular grid of ``N_TRAIN`` angles for training; held-out directions lie
-  half-way between two training ones (like ``point-goal``), ``N_TEST`` of them spread round the ring.
-"""
+Episodes start at the centre; the goal lies on a ring, in a direction per task, and a round obstacle sits right in
+front of the start. The demonstrator goes round it on the left or the right (mirror-image detours of one length):
+on the start-goal axis it forks at ``FORK_DEG`` either side, the side a coin tossed per episode; off the axis it
+keeps to its side. So at the start its action has two modes whose mean points into the obstacle: a unimodal head
+that averages them walks into it, and hitting the obstacle ends the episode. Once a step has gone to one side the
+state says which detour is taken: the multimodality is at the decision state, which is why the obstacle is close
+to the start (a first step that does not commit hits it). The agent observes its position only (the prompt tells
+tasks apart); reward: ``max(0, 1 - distance to goal / RING_RADIUS)``."""
 from __future__ import annotations
 
 import math
@@ -54,22 +41,16 @@ def segment_hits_disk(p: np.ndarray, q: np.ndarray, center: np.ndarray, radius: 
 
 
 class DetourSeeker:
-    """Goes to a goal round a disk, on one side: the shortest path's tangent rule on a disk of ``radius``
-    (the obstacle plus a margin), then straight to the goal and stop on it.
-
-    The side is a coin tossed at every ``reset`` (from ``rng_fn()``, the environment's generator, so an episode's
-    side follows from its reset seed) and used while the position is within ``axis_band`` of the obstacle-goal
-    axis, where both detours are (nearly) equally long; further off the axis the side is the one the position is
-    on. So the action is bimodal on the axis only, and a state off it tells which detour is being taken.
-    """
+    """Goes round a disk of ``radius`` (the obstacle plus a margin) on one side, along its tangent, then straight
+    to the goal. The side is a coin tossed at every ``reset`` from ``rng_fn()`` (the env's generator, so it follows
+    from the reset seed), used within ``axis_band`` of the axis, where both detours are about equally long."""
 
     def __init__(self, goal: np.ndarray, center: np.ndarray, radius: float, step_size: float, *,
                  axis_band: float, fork_angle: float, rng_fn: Callable[[], np.random.Generator]):
         self.goal, self.center = np.asarray(goal, np.float64), np.asarray(center, np.float64)
         self.radius, self.step_size, self.axis_band, self.rng_fn = float(radius), float(step_size), axis_band, rng_fn
         self.fork_angle = float(fork_angle)
-        u = self.goal - self.center
-        u = u / np.linalg.norm(u)
+        u = (self.goal - self.center) / np.linalg.norm(self.goal - self.center)
         self.normal = np.array([-u[1], u[0]])  # the left of the axis, seen from the obstacle towards the goal
         self.side = 1
 
@@ -139,9 +120,7 @@ def geometry(angle_deg: float) -> tuple[list[float], list[float]]:
     """Goal and obstacle centre of the task whose goal lies at ``angle_deg`` on the ring."""
     u = np.array([math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))])
     start = np.asarray(START)
-    goal = start + RING_RADIUS * u
-    obstacle = start + (OBSTACLE_RADIUS + OBSTACLE_GAP) * u
-    return goal.tolist(), obstacle.tolist()
+    return (start + RING_RADIUS * u).tolist(), (start + (OBSTACLE_RADIUS + OBSTACLE_GAP) * u).tolist()
 
 
 def _make_env(task: Task, seed: int | None) -> gym.Env:
@@ -156,18 +135,17 @@ def _make_demonstrator(task: Task, env: gym.Env) -> DetourSeeker:
                         axis_band=AXIS_BAND, fork_angle=math.radians(FORK_DEG), rng_fn=lambda: base.np_random)
 
 
+def _task(split: str, deg: float) -> Task:
+    goal, obstacle = geometry(deg)
+    return Task(name=f"detour/angle-{deg:05.1f}", domain="detour", group="detour", split=split, obs_dim=2,
+                action_dim=2, episode_length=EPISODE_LENGTH, reward_scale=1.0, episode_sparsity=1.0,
+                params={"goal": goal, "obstacle": obstacle, "angle_deg": deg, "obstacle_radius": OBSTACLE_RADIUS,
+                        "step_size": STEP_SIZE})
+
+
 def _tasks() -> list[Task]:
     train, test = ring_split(N_TRAIN, N_TEST)
-    out = []
-    for split, angles in (("train", train), ("test", test)):
-        for deg in angles:
-            goal, obstacle = geometry(deg)
-            out.append(Task(
-                name=f"detour/angle-{deg:05.1f}", domain="detour", group="detour", split=split,
-                obs_dim=2, action_dim=2, episode_length=EPISODE_LENGTH, reward_scale=1.0, episode_sparsity=1.0,
-                params={"goal": goal, "obstacle": obstacle, "angle_deg": deg, "obstacle_radius": OBSTACLE_RADIUS,
-                        "step_size": STEP_SIZE}))
-    return out
+    return [_task(split, deg) for split, angles in (("train", train), ("test", test)) for deg in angles]
 
 
 register_family("detour", _tasks(), _make_env, _make_demonstrator)

@@ -1,11 +1,8 @@
 """``linear-lqr``: x' = A x + B u with a hidden (A, B) per task and an LQR demonstrator.
 
-A is a rotation by a random angle in [-0.5, 0.5] rad scaled to a spectral radius in [1.02, 1.1]: every system
-is open-loop unstable, so doing nothing scores no better than random actions. B is a random direction in the
-plane, so the sign and axis of the control differ between tasks: no single feedback law is good on all of
-them, and the right gain must be read from the context. Reward is minus the quadratic cost of the next state
-and action; the state is clipped to [-5, 5].
-"""
+A is a rotation scaled to a spectral radius in [1.02, 1.1]: open-loop unstable, so doing nothing scores no better
+than random actions. B is a random direction, so the sign and axis of the control differ between tasks: no single
+feedback law is good on all of them, and the gain must be read from the context. Reward: minus the quadratic cost."""
 from __future__ import annotations
 
 from typing import Callable
@@ -38,8 +35,7 @@ def system(index: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 class LinearLQREnv(gym.Env):
-    def __init__(self, A, B, *, episode_length: int = EPISODE_LENGTH, r_cost: float = R_COST,
-                 seed: int | None = None):
+    def __init__(self, A, B, *, episode_length: int = EPISODE_LENGTH, r_cost: float = R_COST, seed: int | None = None):
         self.A, self.B = np.asarray(A, np.float64), np.asarray(B, np.float64)
         self.episode_length, self.r_cost = episode_length, r_cost
         n, m = self.B.shape

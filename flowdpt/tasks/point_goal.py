@@ -1,12 +1,9 @@
 """``point-goal``: a 2-D point mass looking for a hidden goal on a ring.
 
-The agent sees only its position, and every episode starts at a random place in the arena, so the goal is at
-a different distance and direction each time. The reward is minus the distance to the goal, capped at
-``reward_radius``: away from the goal every step looks the same, so the goal must be searched for, and one
-short episode covers only part of the ring. Remembering where the reward was, across episodes, is what
-pays: in-context RL.
-Training goals sit on a regular grid of angles; held-out goals lie half-way between two training goals.
-"""
+The agent sees only its position and starts each episode at a random place. The reward is minus the distance to
+the goal, capped at ``reward_radius``: away from the goal every step looks the same, so the goal must be searched
+for, and one short episode covers only part of the ring. Remembering where the reward was, across episodes, is
+what pays: in-context RL. Held-out goals lie half-way between two training goals."""
 from __future__ import annotations
 
 import math
@@ -56,10 +53,7 @@ class PointGoalEnv(gym.Env):
 
 
 class GoalSeeker(Demonstrator):
-    """Heads straight for a goal it is told about, at full speed, and stops on it.
-
-    ``goal_fn`` reads the (privileged) goal from the environment each call, so one seeker serves every reset.
-    """
+    """Heads straight for the goal and stops on it; ``goal_fn`` reads it from the env, so one serves every reset."""
 
     def __init__(self, goal_fn: Callable[[], np.ndarray], step_size: float):
         self.goal_fn, self.step_size = goal_fn, float(step_size)
@@ -85,17 +79,12 @@ def _make_demonstrator(task: Task, env: gym.Env) -> GoalSeeker:
 
 def _tasks() -> list[Task]:
     train, test = ring_split(N_TRAIN, N_TEST)
-    out = []
-    for split, angles in (("train", train), ("test", test)):
-        for deg in angles:
-            rad = math.radians(deg)
-            out.append(Task(
-                name=f"point-goal/angle-{deg:05.1f}", domain="point-goal", group="point-goal", split=split,
-                obs_dim=2, action_dim=2, episode_length=EPISODE_LENGTH, reward_scale=1.0 / REWARD_RADIUS,
-                episode_sparsity=1.0,
-                params={"goal": [RING_RADIUS * math.cos(rad), RING_RADIUS * math.sin(rad)], "angle_deg": deg,
-                        "step_size": STEP_SIZE, "reward_radius": REWARD_RADIUS}))
-    return out
+    return [Task(name=f"point-goal/angle-{deg:05.1f}", domain="point-goal", group="point-goal", split=split,
+                 obs_dim=2, action_dim=2, episode_length=EPISODE_LENGTH, reward_scale=1.0 / REWARD_RADIUS,
+                 episode_sparsity=1.0,
+                 params={"goal": [RING_RADIUS * math.cos(math.radians(deg)), RING_RADIUS * math.sin(math.radians(deg))],
+                         "angle_deg": deg, "step_size": STEP_SIZE, "reward_radius": REWARD_RADIUS})
+            for split, angles in (("train", train), ("test", test)) for deg in angles]
 
 
 register_family("point-goal", _tasks(), _make_env, _make_demonstrator)

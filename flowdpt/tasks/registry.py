@@ -16,14 +16,11 @@ from typing import Any, Iterable, Mapping
 from ..errors import FlowDPTError, UnknownTaskError
 from .base import DemonstratorFactory, EnvFactory, Task
 
-# Modules that register families when imported. They must stay cheap to import: a suite's own package is
-# imported only when one of its environments is made.
+# Modules that register families when imported (cheap to import: a suite's package waits for its first env).
 BUILTIN_FAMILY_MODULES = ["flowdpt.tasks.point_goal", "flowdpt.tasks.linear_lqr", "flowdpt.tasks.detour"]
 # Suite adapters, imported when present (each registers with replace=True over the authors' metadata rows).
-DOMAIN_MODULES = ["flowdpt.tasks.domains.metaworld", "flowdpt.tasks.domains.controlgym",
-                  "flowdpt.tasks.domains.citylearn", "flowdpt.tasks.domains.industrial_benchmark",
-                  "flowdpt.tasks.domains.mujoco", "flowdpt.tasks.domains.metadrive",
-                  "flowdpt.tasks.domains.sinergym", "flowdpt.tasks.domains.kinetix"]
+DOMAIN_MODULES = [f"flowdpt.tasks.domains.{m}" for m in ("metaworld", "controlgym", "citylearn", "industrial_benchmark",
+                                                          "mujoco", "metadrive", "sinergym", "kinetix")]
 # pip extra that brings each of the reference's suites (None: no pip route exists).
 REFERENCE_EXTRAS = {"mujoco": "mujoco", "metaworld": "metaworld", "industrial_benchmark": "ib",
                     "citylearn": "citylearn", "controlgym": "controlgym", "metadrive": "metadrive",
@@ -38,33 +35,26 @@ _loaded = False
 def register_family(name: str, tasks: Iterable[Task | Mapping[str, Any]], make_env: EnvFactory | None = None,
                     make_demonstrator: DemonstratorFactory | None = None, *, extra: str | None = None,
                     replace: bool = False) -> list[Task]:
-    """Register a task family: its tasks, an env factory ``(task, seed) -> gym.Env`` and a demonstrator
-    factory ``(task, env) -> Demonstrator``. Task names get the ``<name>/`` prefix if they lack it.
-
-    ``replace=True`` lets a family take over names that exist already (a domain adapter replacing the
-    metadata-only rows of the authors' table); otherwise a clash is an error, so plugins never shadow
-    each other silently.
-    """
+    """Register a task family: its tasks, an env factory ``(task, seed) -> gym.Env`` and a demonstrator factory
+    ``(task, env) -> Demonstrator``; task names get the ``<name>/`` prefix if they lack it. ``replace=True`` lets a
+    family take over existing names (an adapter replacing the authors' metadata-only rows); otherwise a clash is
+    an error, so plugins never shadow each other silently."""
     _ensure_loaded()
     return _register(name, tasks, make_env, make_demonstrator, extra=extra, replace=replace)
 
 
 def reference_task(name: str) -> Task | None:
-    """The task registered under the full name ``name`` right now, or ``None`` (no aliases, never raises).
-
-    Until a suite adapter replaces it this is the authors'-table row, so an adapter building its own rows
-    calls this to carry the authors' values (``reward_scale``, ``episode_sparsity``, ``.reference``) over.
-    """
+    """The task registered under the full name ``name`` right now, or ``None`` (no aliases, never raises): until an
+    adapter replaces it, the authors'-table row, whose values (``reward_scale``, ``episode_sparsity``,
+    ``.reference``) an adapter building its own rows carries over."""
     _ensure_loaded()
     return _TASKS.get(name)
 
 
 def unregister(names: Iterable[str]) -> list[Task]:
-    """Remove the tasks with these full names (their family entries and the aliases that lead to them) and
-    return them, in the order given: for an adapter whose tasks take over rows under a *new* name, which
-    ``register_family(replace=True)`` does not replace. An unknown name is an error naming it, and then
-    nothing is removed. A family left with no tasks stays in :func:`families`, empty.
-    """
+    """Remove the tasks with these full names (and their family entries and aliases) and return them, in the order
+    given: for an adapter whose tasks take over rows under a *new* name, which ``register_family(replace=True)``
+    does not replace. An unknown name is an error, and then nothing is removed; a family left empty stays."""
     _ensure_loaded()
     names = list(dict.fromkeys(names))
     missing = [n for n in names if n not in _TASKS]

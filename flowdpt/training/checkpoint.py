@@ -1,12 +1,7 @@
-"""Checkpoints: a directory with model.safetensors, config.json, metadata.json and training_state.pt.
-
-Written into a unique temp folder, fsynced and renamed, so a crash or a power loss never leaves a half checkpoint
-under the real name; ``latest`` is a small file naming the newest complete one, a folder directly inside the
-checkpoints folder. config.json records the SHA-256 of the weights, the training state, metadata.json and its
-own settings (all but that record); every reader requires and checks them, and checks what it loads (keys,
-shapes, dtypes, finite values, metadata fields), so that a damaged checkpoint is one error naming the file,
-never a traceback or a model that silently computes with wrong weights.
-"""
+"""Checkpoints: a directory with model.safetensors, config.json, metadata.json and training_state.pt, written into
+a temp folder, fsynced and renamed, so a crash never leaves a half checkpoint under the real name; ``latest`` names
+the newest complete one. config.json records the SHA-256 of the other files and of its own settings; every reader
+checks them and what it loads: a damaged checkpoint is one error naming the file, never a model with wrong weights."""
 from __future__ import annotations
 
 import hashlib
@@ -26,16 +21,15 @@ from ..data.format import file_sha256
 from ..errors import FlowDPTError, describe, first_line
 from ..model import ModelConfig, build_model
 
-MODEL_FILE, CONFIG_FILE, META_FILE, STATE_FILE = "model.safetensors", "config.json", "metadata.json", \
-    "training_state.pt"
+MODEL_FILE, CONFIG_FILE = "model.safetensors", "config.json"
+META_FILE, STATE_FILE = "metadata.json", "training_state.pt"
 
 
 def save_checkpoint(path: str | Path, model: torch.nn.Module, config: dict[str, Any], metadata: dict[str, Any],
                     state: dict[str, Any] | None = None, *, extra: dict[str, dict[str, torch.Tensor]] | None = None,
                     latest: bool = True) -> Path:
-    """Save atomically (the module docstring); a failed save leaves the checkpoints already there untouched.
-    ``extra``: more safetensors files (name -> tensors) in the folder. ``latest``: point the parent's ``latest``
-    file at this checkpoint (a training run's checkpoints folder; not a converted checkpoint)."""
+    """Save atomically; a failed save leaves the checkpoints already there untouched. ``extra``: more safetensors
+    files (name -> tensors). ``latest``: point the parent's ``latest`` at it (not for a converted checkpoint)."""
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -87,8 +81,7 @@ def _step_dirs(ckdir: Path) -> list[Path]:
 
 
 def latest_child(ckdir: Path) -> Path:
-    """The folder ``ckdir/latest`` names, which must be a plain name of a folder directly inside ``ckdir``:
-    a downloaded run whose ``latest`` says ``../..`` or links elsewhere must not load another directory."""
+    """The folder ``ckdir/latest`` names, directly inside ``ckdir`` (a downloaded run's ``../..`` must not load)."""
     f = ckdir / "latest"
     if f.is_symlink() or not f.is_file():
         raise FlowDPTError(f"{f}: must be a regular file holding a checkpoint folder's name, not a symbolic link "
@@ -121,8 +114,7 @@ def settings_sha256(config: dict[str, Any]) -> str:
 
 
 def write_config(ck: Path, config: dict[str, Any]) -> None:
-    """Write ``ck``/config.json: ``config``'s settings and the record of their checksum and of the other files
-    as they are in ``ck`` now (weights, training state where there is one, metadata.json)."""
+    """Write ``ck``/config.json: ``config``'s settings and the checksums of them and of the files in ``ck`` now."""
     settings = {k: v for k, v in config.items() if k != "checksums"}
     sums = {f: file_sha256(ck / f) for f in (MODEL_FILE, STATE_FILE, META_FILE) if (ck / f).exists()}
     sums[CONFIG_FILE] = settings_sha256(settings)
@@ -130,8 +122,7 @@ def write_config(ck: Path, config: dict[str, Any]) -> None:
 
 
 def verify_settings(ck: Path, config: Any) -> None:
-    """config.json must carry the checksums of its settings, metadata.json and the weights: deleting the
-    record, or a key of it, is refused like a changed file, never taken as "nothing to check"."""
+    """config.json must carry the checksums of its settings, metadata.json and weights (none: refused as changed)."""
     where = ck / CONFIG_FILE
     sums = config.get("checksums") if isinstance(config, dict) else None
     need = (CONFIG_FILE, META_FILE, MODEL_FILE)
@@ -178,8 +169,7 @@ def model_cfg(config: Any, where: Path) -> ModelConfig:
 
 
 def verify_file(ck: Path, name: str, config: dict[str, Any]) -> None:
-    """Compare a checkpoint file with the SHA-256 config.json recorded for it (required: one missing is an
-    error like a changed file)."""
+    """Compare a checkpoint file with the SHA-256 config.json recorded for it (required: none is an error)."""
     want = config["checksums"].get(name) if isinstance(config.get("checksums"), dict) else None
     p = ck / name
     if not p.is_file():
@@ -193,8 +183,7 @@ def verify_file(ck: Path, name: str, config: dict[str, Any]) -> None:
 
 
 def load_weights(ck: Path, model: torch.nn.Module, config: dict[str, Any], device: str | torch.device = "cpu") -> None:
-    """Load ck/model.safetensors into ``model`` after checking its checksum, and that it holds exactly the
-    model's tensors, each of the model's shape and dtype and finite."""
+    """Load ck/model.safetensors into ``model``, checked: checksum, exactly its tensors, shapes, dtypes, finite."""
     p = ck / MODEL_FILE
     verify_file(ck, MODEL_FILE, config)
     try:
@@ -217,40 +206,39 @@ def load_weights(ck: Path, model: torch.nn.Module, config: dict[str, Any], devic
 
 
 def check_metadata(metadata: Any, mcfg: ModelConfig, where: Path) -> None:
-    """Each task's metadata names a group of the model and carries observation statistics of its width:
-    what Agent.reset reads, checked by Agent.load so that a damaged file fails there, naming itself."""
+    """Each task's metadata names a model group, with observation statistics of its width (Agent.reset's input):
+    Agent.load checks it, so that a damaged file fails there, naming itself."""
     if not isinstance(metadata, dict) or not metadata:
         raise FlowDPTError(f"{where}: expected a non-empty object {{task name: {{metadata}}}}")
     for task, m in metadata.items():
+        at = f"{where}: task {task!r}:"
         if not isinstance(m, dict):
-            raise FlowDPTError(f"{where}: task {task!r}: metadata is not an object")
+            raise FlowDPTError(f"{at} metadata is not an object")
         g = m.get("group_name")
         if not isinstance(g, str) or g not in mcfg.groups:
-            raise FlowDPTError(f"{where}: task {task!r}: group_name {g!r} is not a group of the model "
-                               f"({', '.join(sorted(mcfg.groups))})")
+            raise FlowDPTError(f"{at} group_name {g!r} is not a group of the model ({', '.join(sorted(mcfg.groups))})")
         obs_dim, act_dim = mcfg.groups[g]
         shape = m.get("observation_shape")
         if not isinstance(shape, dict) or shape.get("proprio") != [obs_dim]:
-            raise FlowDPTError(f"{where}: task {task!r}: observation_shape must be {{'proprio': [{obs_dim}]}} "
-                               f"(group {g!r}), got {m.get('observation_shape')!r}")
+            raise FlowDPTError(f"{at} observation_shape must be {{'proprio': [{obs_dim}]}} (group {g!r}), got "
+                               f"{shape!r}")
         if m.get("action_dim") != act_dim:
-            raise FlowDPTError(f"{where}: task {task!r}: action_dim must be {act_dim} (group {g!r}), got "
-                               f"{m.get('action_dim')!r}")
+            raise FlowDPTError(f"{at} action_dim must be {act_dim} (group {g!r}), got {m.get('action_dim')!r}")
         for k in ("obs_mean", "obs_std"):
             v = m.get(k)
             ok = isinstance(v, list) and len(v) == obs_dim and all(
                 isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v)
             if not ok or (k == "obs_std" and min(v) < 0):
-                raise FlowDPTError(f"{where}: task {task!r}: {k} must be {obs_dim} finite numbers"
-                                   f"{' >= 0' if k == 'obs_std' else ''}, got {json.dumps(v)[:60]}")
+                raise FlowDPTError(f"{at} {k} must be {obs_dim} finite numbers{' >= 0' if k == 'obs_std' else ''}, "
+                                   f"got {json.dumps(v)[:60]}")
         for k in ("reward_scale", "random_score", "demonstrator_score"):
             v = m.get(k)
             if v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v)):
-                raise FlowDPTError(f"{where}: task {task!r}: {k} must be a finite number, got {json.dumps(v)[:40]}")
+                raise FlowDPTError(f"{at} {k} must be a finite number, got {json.dumps(v)[:40]}")
         lo, hi = m.get("random_score"), m.get("demonstrator_score")
         if lo is not None and lo == hi:
-            raise FlowDPTError(f"{where}: task {task!r}: random_score and demonstrator_score are both {lo}; "
-                               f"normalised scores divide by their difference")
+            raise FlowDPTError(f"{at} random_score and demonstrator_score are both {lo}; normalised scores divide "
+                               f"by their difference")
 
 
 def build_checked(config: dict[str, Any], where: Path) -> torch.nn.Module:
@@ -272,8 +260,7 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
 
 
 def require_safe_torch(path: str | Path) -> None:
-    """``torch.load(weights_only=True)`` could be made to run code before torch 2.6 (CVE-2025-32434): refuse to
-    read a pickle-based file with an older torch rather than trust it."""
+    """Refuse a pickle file under torch < 2.6, whose weights_only load could run code (CVE-2025-32434)."""
     major, minor = (int("".join(c for c in x if c.isdigit()) or 0) for x in torch.__version__.split(".")[:2])
     if (major, minor) < (2, 6):
         raise FlowDPTError(f"{path}: loading it safely needs torch >= 2.6 (this is {torch.__version__}); "
@@ -281,8 +268,7 @@ def require_safe_torch(path: str | Path) -> None:
 
 
 def load_training_state(path: str | Path, device: str | torch.device = "cpu") -> dict[str, Any]:
-    """The optimizer/scheduler/RNG state of a checkpoint, loaded with ``weights_only=True``: a file holding
-    anything but tensors and plain containers (e.g. a pickle that would run code) is refused, not executed."""
+    """A checkpoint's optimizer/scheduler/RNG state, loaded ``weights_only``: a pickle that runs code is refused."""
     require_safe_torch(path)
     try:
         return torch.load(path, map_location=device, weights_only=True)
@@ -293,8 +279,7 @@ def load_training_state(path: str | Path, device: str | torch.device = "cpu") ->
 
 
 def prune_checkpoints(ckdir: Path, keep: int) -> None:
-    """Keep the ``keep`` newest checkpoints, and remove the temp folders and files that killed saves left
-    (called by the run holding the directory's lock, so no save is in progress)."""
+    """Keep the ``keep`` newest checkpoints; remove what killed saves left (the caller holds the run's lock)."""
     for p in _step_dirs(ckdir)[:-keep] if keep > 0 else []:
         shutil.rmtree(p, ignore_errors=True)
     for p in ckdir.glob("step-*.tmp"):
@@ -308,9 +293,8 @@ RUN_FILES = ("checkpoints", "train_config.json", "metrics.jsonl")
 
 
 def claim_run_dir(out: Path, resume: bool, fresh: bool = False) -> None:
-    """Refuse to train into a folder that holds another run unless told to continue it (``resume``) or to
-    replace it (``fresh``, which removes the old run's files first): mixing two runs in one folder makes
-    pruning keep the old run's higher steps and ``latest`` point at them."""
+    """Refuse to train into a folder holding another run unless told to continue it (``resume``) or replace it
+    (``fresh``: its files are removed first): mixed runs make pruning keep the old run's higher steps."""
     out = Path(out)
     if resume and fresh:
         raise FlowDPTError(f"{out}: resume and fresh contradict each other; give one of them")
@@ -330,8 +314,7 @@ def claim_run_dir(out: Path, resume: bool, fresh: bool = False) -> None:
 
 
 def trim_metrics(path: Path, step: int) -> None:
-    """Drop the rows of ``metrics.jsonl`` past ``step`` (what a killed run logged after its last checkpoint,
-    which the resumed run logs again) and rows torn by a kill; the file is rewritten atomically."""
+    """Drop ``metrics.jsonl``'s rows past ``step`` (a killed run's, logged again on resume) and torn ones."""
     path = Path(path)
     if not os.path.lexists(path):
         return

@@ -25,10 +25,9 @@ class DataConfig:
     nearest_domains: list[str] | None = None  # ... only for tasks of these domains (None: every domain)
     late_windows: float = 0.0         # share of windows from the last late_fraction of the history (near-demonstrator)
     late_fraction: float = 0.1        # ... the history's last share that counts as late
-    # task augmentation: share of samples seen through a random orthogonal map of the normalised observations and
-    # a signed permutation of the actions, so the query alone no longer names the policy; off by default: at 0.5
-    # with retrieved contexts it took Kinetix's held-out own-prompt score (the model alone) from 0.00 to 0.50 in
-    # two runs (cpu-kinetix ships it), and on ControlGym and CityLearn it raised no held-out gain
+    # task augmentation: share of samples seen through a random orthogonal map of the normalised observations and a
+    # signed permutation of the actions (the query alone no longer names the policy); off by default: at 0.5 it took
+    # Kinetix's held-out own-prompt score from 0.00 to 0.50 (cpu-kinetix ships it); no gain on ControlGym, CityLearn
     augment: float = 0.0
     augment_domains: list[str] | None = None  # ... only for tasks of these domains (None: every domain)
     distinct_queries: bool = False    # layout cached: each query copy its own query state and target

@@ -1,11 +1,7 @@
-"""The context-use diagnostic of training: per group, the flow loss at growing context sizes.
-
-Position k of a training sequence sees k context transitions, so the loss by position is a curve from the
-query-only loss (k = 0) to the full-context loss (k = L). A group whose curve stays flat has not learned to
-read its context; it acts from the query alone. The loss is noisy per position (random t and x0), so
-positions are pooled in power-of-two buckets (0, 1, 2-3, 4-7, ...) and averaged over the logging interval.
-A NaN position is one the model did not train at (the cached layout trains a sample of prefixes).
-"""
+"""The context-use diagnostic of training: per group, the flow loss at position k, which sees k context transitions
+(a flat curve: the group acts from the query alone). The loss is noisy per position, so positions are pooled in
+power-of-two buckets (0, 1, 2-3, 4-7, ...) over the logging interval; a NaN position is one the model did not
+train at (the cached layout trains a sample of prefixes)."""
 from __future__ import annotations
 
 import numpy as np
@@ -30,8 +26,7 @@ class ContextCurve:
         self.rows: dict[str, np.ndarray] = {}  # per position: rows that had a loss there
 
     def add(self, groups: list[str], counts: list[int], per_position: torch.Tensor) -> None:
-        pp = per_position.float().cpu().numpy()
-        for g, block in zip(groups, np.split(pp, np.cumsum(counts)[:-1])):
+        for g, block in zip(groups, np.split(per_position.float().cpu().numpy(), np.cumsum(counts)[:-1])):
             self.sums[g] = self.sums.get(g, 0.0) + np.nansum(block, 0)
             self.rows[g] = self.rows.get(g, 0) + (~np.isnan(block)).sum(0)
 

@@ -1,13 +1,9 @@
-"""The model-alone context gain on training tasks, tracked while training: does the model read its context?
-
-For fresh windows of each training task, the flow loss at the full context is computed twice: with the
-window's own context, and with the context of another training task of the same group (the task half-way
-round the group's sorted list, the evaluation's "other task" rule). Both forwards draw the same flow noise, so
-their difference is paired. Per domain, ``other - own`` > 0 means the model's action depends on which task's
-transitions it reads; 0 means it acts from the query alone (a memorised per-group policy). Only training
-tasks are read, never held-out ones. The training RNG is left exactly as it was (``torch.random.fork_rng``),
-so a run with the diagnostic trains draw for draw as one without.
-"""
+"""The model-alone context gain on training tasks, tracked while training: does the model read its context? The
+full-context flow loss of fresh windows of each training task, with the window's own context and with that
+of another training task of its group (the evaluation's "other task" rule), under the same flow noise (a paired
+difference). Per domain, ``other - own`` > 0: the action depends on which task's transitions it reads; 0: it
+acts from the query alone. Training tasks only. The training RNG is left as it was (``torch.random.fork_rng``),
+so a run with the diagnostic trains draw for draw as one without."""
 from __future__ import annotations
 
 from typing import Any, Callable
@@ -21,8 +17,7 @@ SEED = 0xC0DE  # the diagnostic's windows and flow noise: the same at every step
 
 
 def other_task_index(tasks: list[Any], ti: int) -> int | None:
-    """The index of the task half-way round ``tasks[ti]``'s group in name order (``halfway_round``, the
-    evaluation's rule), or None if it is alone."""
+    """The index of the task half-way round ``tasks[ti]``'s group in name order (``halfway_round``), or None."""
     same = {t.name: i for i, t in enumerate(tasks) if t.group == tasks[ti].group}
     name = halfway_round(list(same), tasks[ti].name)
     return None if name is None else same[name]
@@ -31,8 +26,7 @@ def other_task_index(tasks: list[Any], ti: int) -> int | None:
 @torch.no_grad()
 def other_context_gain(model: torch.nn.Module, dataset: Any, collate: Callable, device: torch.device,
                        autocast: Callable, per_task: int = 4, chunk: int = 64) -> dict[str, float]:
-    """{domain: mean full-context loss with another task's context minus with its own}, over ``per_task``
-    windows of every training task that has another task in its group (domains without one are left out)."""
+    """{domain: mean full-context loss with another task's context minus with its own}, ``per_task`` windows each."""
     tasks = dataset.tasks
     own, other, domains = [], [], []
     for ti, t in enumerate(tasks):

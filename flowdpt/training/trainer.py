@@ -1,10 +1,7 @@
 """The training loop: AdamW + warmup/cosine, grad clipping, bf16 autocast on CUDA, exact resume, DDP.
-
-Launch on one process with ``flowdpt train`` or on many with ``torchrun --nproc-per-node N -m flowdpt.cli
-train ...``: each rank gets its own seed (so flow noise differs across ranks) and its own shard of every
-epoch's samples. Samples depend only on (seed, epoch, index), and the optimizer, scheduler, step and RNG
-states are checkpointed, so a resumed run continues exactly where it stopped.
-"""
+``flowdpt train``, or ``torchrun --nproc-per-node N -m flowdpt.cli train ...``: each rank has its own seed (its
+own flow noise) and shard of every epoch. Samples depend only on (seed, epoch, index), and the optimizer,
+scheduler, step and RNG states are checkpointed, so a resumed run continues exactly where it stopped."""
 from __future__ import annotations
 
 import json
@@ -45,8 +42,7 @@ def configure_optimizer(model: torch.nn.Module, lr: float, betas, weight_decay: 
     for mod in model.modules():
         for name, p in mod.named_parameters(recurse=False):
             (decay if isinstance(mod, torch.nn.Linear) and name == "weight" else no_decay).append(p)
-    n_all = sum(1 for _ in model.parameters())
-    assert len(decay) + len(no_decay) == n_all, "every parameter must land in exactly one group"
+    assert len(decay) + len(no_decay) == len(list(model.parameters())), "every parameter must land in exactly one group"
     return torch.optim.AdamW([{"params": decay, "weight_decay": weight_decay},
                               {"params": no_decay, "weight_decay": 0.0}], lr=lr, betas=tuple(betas))
 
@@ -76,8 +72,7 @@ def _seed_all(seed: int) -> None:
 
 
 def _rng_state(device: torch.device) -> dict[str, Any]:
-    """Every RNG's state as tensors, ints and tuples only, so that the training state loads with
-    ``torch.load(weights_only=True)`` (no pickle of arbitrary objects, e.g. numpy arrays)."""
+    """Every RNG's state as tensors, ints and tuples only, so the state loads with ``weights_only=True``."""
     kind, keys, pos, has_gauss, cached = np.random.get_state()
     st = {"torch": torch.get_rng_state(), "python": random.getstate(),
           "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
@@ -103,8 +98,7 @@ class Trainer:
         self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
         self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
         if self.distributed and not dist.is_initialized():
-            backend = "nccl" if torch.cuda.is_available() and cfg.device != "cpu" else "gloo"
-            dist.init_process_group(backend)
+            dist.init_process_group("nccl" if torch.cuda.is_available() and cfg.device != "cpu" else "gloo")
         self.rank = dist.get_rank() if self.distributed else 0
         self.world = dist.get_world_size() if self.distributed else 1
         self.device = _device(cfg.device, self.local_rank)
@@ -185,11 +179,10 @@ class Trainer:
 
     def save(self) -> Path | None:
         rng = _rng_state(self.device)
+        states = [rng]
         if self.distributed:
             states = [None] * self.world
             dist.all_gather_object(states, rng)
-        else:
-            states = [rng]
         path = None
         if self.rank == 0:
             state = {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
@@ -203,8 +196,7 @@ class Trainer:
 
     # ------------------------------------------------------------------------------------------- loop
     def _batches(self):
-        spe = len(self.batch_sampler)
-        epoch, skip = divmod(self.step, spe)
+        epoch, skip = divmod(self.step, len(self.batch_sampler))
         while True:
             self.batch_sampler.set_epoch(epoch)
             self.batch_sampler.skip = skip
@@ -219,9 +211,7 @@ class Trainer:
             epoch, skip = epoch + 1, 0
 
     def train(self, resume: bool | None = None, fresh: bool = False) -> Path | None:
-        """``resume``: whether this run continues the folder's run (default: as the Trainer was built; a
-        Trainer that loaded a checkpoint resumes). ``fresh``: replace a run already in the folder. A folder
-        holding a run is refused without one of them."""
+        """``resume``: continue the folder's run (default: as built or loaded); ``fresh``: replace it; else refused."""
         # numpy's BLAS threads (task augmentation's per-sample QR) keep spinning after each call on the cores torch
         # computes on: with Kinetix augmented, one BLAS thread took a step from 0.39 to 0.32 s (0.30 unaugmented)
         with threadpool_limits(limits=1, user_api="blas"):
@@ -244,8 +234,7 @@ class Trainer:
         if cfg.tensorboard and self.rank == 0:
             from torch.utils.tensorboard import SummaryWriter
             tb = SummaryWriter(str(self.out / "tb"))
-        seq = self.layout.tokens_per_sequence(cfg.model)
-        tokens_per_step = cfg.batch_size * seq * self.world
+        tokens_per_step = cfg.batch_size * self.layout.tokens_per_sequence(cfg.model) * self.world
         bar = tqdm(total=cfg.steps, initial=self.step, desc="train", unit="step", disable=not self.progress)
         self.model.train()
         t_last, n_last = time.perf_counter(), self.step
@@ -309,8 +298,7 @@ class Trainer:
 
 
 def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, fresh: bool = False) -> Path | None:
-    """Train and return the final checkpoint directory (on rank 0; None elsewhere). A folder that holds
-    another run is refused unless ``resume`` (continue it) or ``fresh`` (replace it) is given."""
+    """Train; the final checkpoint directory on rank 0, None elsewhere (``resume``, ``fresh``: ``Trainer.train``)."""
     trainer = Trainer(cfg, resume=resume, progress=progress)
     path = trainer.train(resume=resume, fresh=fresh)
     if trainer.distributed:

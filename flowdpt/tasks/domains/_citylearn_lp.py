@@ -8,13 +8,10 @@ For every building b and look-ahead step k = 0..H-1 (step 0 is the time step the
                c_{b,k}, d_{b,k} <= P_b (4.2 - 4 E_{b,k-1} / C_b),  <= P_b   (CityLearn's capacity-power curve)
                0 <= E_{b,k} <= C_b (degraded),  c, d >= 0
 
-where base = non-shiftable load - PV generation, w = electricity price + carbon intensity (the reward's
-weights: the reward is -sum_b max(net_b, 0) (price + carbon)), c/d are grid-side charge/discharge energy
-(CityLearn's battery meters the grid side; the stored energy changes by eta c or d / eta, eta = sqrt of
-the round-trip efficiency). The buildings are independent blocks of one LP. The constraint matrix never
-changes; each re-plan only rewrites the right-hand sides (current stored energy, base load) and the costs,
-so highspy re-solves hot from the previous basis.
-"""
+where base = non-shiftable load - PV generation, w = electricity price + carbon intensity (the reward's weights),
+and c/d are grid-side charge/discharge energy (CityLearn meters the battery on the grid side; eta = sqrt of the
+round-trip efficiency). The buildings are independent blocks of one LP. Each re-plan only rewrites the right-hand
+sides and the costs of a fixed constraint matrix, so highspy re-solves hot from the previous basis."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -38,8 +35,7 @@ class BatteryLP:
     def __init__(self, specs: list[BatterySpec], horizon: int, backend: str = "auto"):
         self.specs, self.H, self.B = specs, int(horizon), len(specs)
         H, B = self.H, self.B
-        n = B * H
-        self.n = n
+        self.n = n = B * H
         # column blocks: c, d, E, g  (each b-major, then k)
         self.ic, self.id, self.iE, self.ig = 0, n, 2 * n, 3 * n
         rows, cols, vals = [], [], []

@@ -1,18 +1,9 @@
-"""Gymnasium adapter for the Industrial Benchmark (``industrial-benchmark-python`` 2.0).
-
-We drive the simulator class ``IDS`` directly and do not use the package's ``IBGym`` (old gym API, global
-seeding). Two things about ``IDS`` need care:
-
-* it draws every random number from numpy's **global** RNG (``np.random.*``) and calls ``np.random.seed``
-  when built. We give each environment its own ``numpy.random.RandomState`` and, for the duration of each
-  call into ``IDS``, point the simulator module's ``np.random`` at it. numpy's global RNG is never read,
-  seeded or advanced, so other code in the process is not disturbed and interleaved environments are
-  independent and reproducible.
-* it calls ``np.float``, which numpy >= 1.24 removed. The simulator module's ``np`` name is bound to a
-  small proxy that forwards everything to numpy and adds ``float``; numpy itself is left untouched.
-
-Both changes are confined to the namespace of the module ``industrial_benchmark_python.IDS``.
-"""
+"""Gymnasium adapter for the Industrial Benchmark (``industrial-benchmark-python`` 2.0), driving the simulator class
+``IDS`` directly (the package's ``IBGym`` has the old gym API and seeds globally). ``IDS`` draws from numpy's
+**global** RNG and calls ``np.random.seed`` when built: each env has its own RandomState, which the simulator
+module's ``np.random`` points at during each call into ``IDS``, so numpy's global RNG is never read, seeded or
+advanced and interleaved environments are independent and reproducible. ``IDS`` also calls ``np.float``, which
+numpy >= 1.24 removed: the module's ``np`` is a proxy that adds it. Both changes stay in that module's namespace."""
 from __future__ import annotations
 
 import contextlib
@@ -32,8 +23,7 @@ OBS_HIGH = np.array([100, 100, 100, 100, 1000, 1000], np.float32)
 
 
 class _NumpyProxy(types.ModuleType):
-    """Stands in for ``numpy`` inside the simulator module: numpy's attributes, plus ``float`` and a
-    switchable ``random``."""
+    """Stands in for ``numpy`` in the simulator module: numpy's attributes, ``float`` and a switchable ``random``."""
 
     float = float  # the alias numpy >= 1.24 removed
 
@@ -129,12 +119,9 @@ class _RandomNamespace:
 
 
 def policy_features(ids: Any) -> np.ndarray:
-    """The privileged input of the PPO demonstrator: the visible six values, the hidden fatigue states,
-    the goldstone (miscalibration) state and the log of the operational-cost buffer, scaled to O(1).
-
-    The demonstrator may read the simulator's true state (DPT's demonstrator knows the task); the learner
-    only ever sees the six visible values.
-    """
+    """The privileged input of the PPO demonstrator (the learner sees only the six visible values): those values,
+    the hidden fatigue states, the goldstone (miscalibration) state and the log of the operational-cost buffer,
+    scaled to O(1)."""
     s = ids.state
     vis = np.array([s["p"], s["v"], s["g"], s["h"]], np.float64) / 100.0
     fc = np.array([s["f"], s["c"]], np.float64) / 100.0

@@ -1,24 +1,15 @@
 """Faster scripted demonstrators for the Meta-World v3 classes whose shipped policies are too slow for 100 steps.
 
-The shipped policies (``metaworld.policies``) work in strict phases: rise to a safe height above the object,
-align in XY, descend, close the gripper slowly, then lift, then move. Each phase starts only when the last one
-has converged, and the 1 cm/step action limit makes every phase cost 10-30 steps, so they typically first
-succeed at step 100-130. The policies here do the same jobs with overlapping phases: they descend while they
-approach, close the gripper hard as soon as the fingers surround the object, and carry the object towards the
-goal while they lift it. Every axis of the action is clipped separately, so a target that is far away on every
-axis moves the hand at full speed (1 cm/step) on all three axes at once.
+The shipped policies work in strict phases (rise, align in XY, descend, close slowly, lift, move), each starting once
+the last has converged, at 1 cm/step: they first succeed at step 100-130. These overlap the phases (descend while
+approaching, close hard once the fingers surround the object, carry it while lifting), and clip each action axis
+separately (a far target: full speed on all three at once). They are **state-feedback** policies (the phase is
+recomputed every step), so they recover from any state the noisy collection leaves them in; they read the true
+goal in ``obs[-3:]``. The constructor defaults are the measured tuned constants (docs/domains/metaworld.md).
 
-They are **state-feedback** policies: each action is a function of the current observation only (the phase
-is recomputed from the positions every step), so they recover from any state the noisy data-collection policy
-leaves them in. They read the full observation with the true goal in ``obs[-3:]`` (privileged information).
-Constructor arguments are the tuned constants (offsets, thresholds); the defaults are the measured ones
-(docs/domains/metaworld.md), kept as arguments so that they can be re-tuned against the same goals.
-
-Observation layout (Meta-World v3): ``obs[0:3]`` hand position, ``obs[3]`` gripper opening (1 open, smaller
-when closed), ``obs[4:7]`` first object position, ``obs[7:11]`` its quaternion, ``obs[11:14]`` second object
-position, ``obs[14:18]`` its quaternion, ``obs[18:36]`` the same 18 entries one step earlier, ``obs[36:39]``
-the goal.
-"""
+Observation (v3): ``obs[0:3]`` hand position, ``obs[3]`` gripper opening (1 open), ``obs[4:7]`` object position,
+``obs[7:11]`` its quaternion, ``obs[11:18]`` a second object's, ``obs[18:36]`` all that one step earlier,
+``obs[36:39]`` the goal."""
 from __future__ import annotations
 
 from typing import Callable
@@ -38,11 +29,9 @@ def _act(hand: Vec, target: Vec, grip: float, gain: float = 25.0) -> np.ndarray:
 
 
 def _lead(obs: np.ndarray, steps: float = 2.0) -> Vec:
-    """Where the hand will be in about ``steps`` steps at its current velocity (from the previous frame).
-
-    The hand trails the commanded (mocap) position by a couple of steps, so steering the *predicted* position
-    stops it on a target instead of overshooting by 1-2 cm.
-    """
+    """Where the hand will be in about ``steps`` steps at its current velocity: the hand trails the commanded
+    (mocap) position by a couple of steps, so steering the *predicted* position stops it on a target instead of
+    overshooting by 1-2 cm."""
     return obs[0:3] + steps * (obs[0:3] - obs[18:21])
 
 
@@ -51,11 +40,9 @@ def _xy(a: Vec, b: Vec) -> float:
 
 
 def _grasp_from_above(hand: Vec, aim: Vec, tol: float, clear: float, slope: float = 1.0) -> np.ndarray:
-    """Descend onto ``aim`` while closing in on it in XY, fingers open; close them once they surround it.
-
-    Above the target the hand stays ``clear + slope * xy-distance`` higher than ``aim`` (never higher than it
-    already is), so it comes down diagonally instead of first aligning and then descending.
-    """
+    """Descend onto ``aim`` while closing in on it in XY, fingers open; close them once they surround it. The hand
+    stays ``clear + slope * xy-distance`` above ``aim`` (never higher than it already is), so it comes down
+    diagonally instead of first aligning and then descending."""
     d = _xy(hand, aim)
     if d < tol and hand[2] < aim[2] + tol:                                   # fingers around it: close
         return _act(hand, aim, CLOSE)
@@ -64,12 +51,9 @@ def _grasp_from_above(hand: Vec, aim: Vec, tol: float, clear: float, slope: floa
 
 
 class PickOutOfHole(Demonstrator):
-    """Grasp the puck in the hole, lift it and carry it to the goal.
-
-    Faster: descends while approaching (staying above the rim of the hole), closes the gripper at full effort
-    as soon as it is at grasp height, and moves straight to the goal once the puck has left the hole instead of
-    first rising to the goal's height.
-    """
+    """Grasp the puck in the hole, lift it and carry it to the goal. Faster: descends while approaching (staying
+    above the rim of the hole), closes the gripper at full effort as soon as it is at grasp height, and moves
+    straight to the goal once the puck has left the hole instead of first rising to the goal's height."""
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         hand, grip, puck, goal = obs[0:3], obs[3], obs[4:7], obs[36:39]
@@ -89,13 +73,10 @@ class PickOutOfHole(Demonstrator):
 
 
 class HandlePull(Demonstrator):
-    """Grasp the handle's grip and pull it straight up.
-
-    Faster: the shipped policy pushes the grip from in front with the closed gripper, slips off every few
-    steps and has a bug in its descend phase (it returns a scalar target, the grip's height on all three axes),
-    so the handle (a damped slide joint) creeps up over 100+ steps. Here the open fingers drop around the grip
-    (a cylinder along x; the fingers close along y), close, and lift it at full speed.
-    """
+    """Grasp the handle's grip and pull it straight up. Faster: the shipped policy pushes the grip from in front with
+    the closed gripper, slips off every few steps and has a bug in its descend phase (it returns a scalar target, the
+    grip's height on all three axes), so the handle (a damped slide joint) creeps up over 100+ steps. Here the open
+    fingers drop around the grip (a cylinder along x; the fingers close along y), close, and lift it at full speed."""
 
     def __init__(self, dz: float = 0.0, closed: float = 0.8, lift: float = 0.3):
         self.dz, self.closed, self.lift = dz, closed, lift
@@ -116,12 +97,10 @@ class HandlePull(Demonstrator):
 
 
 class BinPicking(Demonstrator):
-    """Pick the cube from the red bin, carry it over the walls and lower it into the blue bin.
-
-    Faster: closes at full effort as soon as the fingers are around the cube (the shipped policy waits for a
-    height error the fingers never reach, because the hand cannot go below z = 0.07 here: ~40 steps), lifts
-    only as high as the walls need and heads for the goal bin's floor as soon as the cube is past them.
-    """
+    """Pick the cube from the red bin, carry it over the walls and lower it into the blue bin. Faster: closes at full
+    effort as soon as the fingers are around the cube (the shipped policy waits for a height error the fingers never
+    reach, because the hand cannot go below z = 0.07 here: ~40 steps), lifts only as high as the walls need and heads
+    for the goal bin's floor as soon as the cube is past them."""
 
     BIN = np.array([0.12, 0.7])
 
@@ -156,16 +135,12 @@ class BinPicking(Demonstrator):
 
 
 class DoorLock(Demonstrator):
-    """Push the lock lever on the door down through a quarter turn.
+    """Push the lock lever on the door down through a quarter turn. Faster: the shipped policy rises 30 cm above the
+    lock before it descends, and its pressing phase ends as soon as the hand has slid 2 cm along the lever, so it
+    often stops short and re-approaches from the top. Here the hand goes straight to just above the lever's tip and
+    keeps pushing it down along its arc while it is in contact."""
 
-    Faster: the shipped policy rises 30 cm above the lock before it descends, and its pressing phase ends as
-    soon as the hand has slid 2 cm along the lever, so it often stops short and re-approaches from the top.
-    Here the hand goes straight to just above the lever's tip and keeps pushing it down along its arc while
-    it is in contact.
-    """
-
-    def __init__(self, dx: float = -0.02, dy: float = -0.02, dz: float = 0.04, push: float = 0.12,
-                 grip: float = OPEN):
+    def __init__(self, dx: float = -0.02, dy: float = -0.02, dz: float = 0.04, push: float = 0.12, grip: float = OPEN):
         self.off = np.array([dx, dy, dz])
         self.push, self.grip = push, grip
 
@@ -186,12 +161,9 @@ class DoorLock(Demonstrator):
 
 
 class PegUnplugSide(Demonstrator):
-    """Grasp the peg sticking out of the side of the box and pull it out along +x.
-
-    Faster: the shipped policy rises 20 cm above the peg first, grips with effort 0.1 (the peg slips) and pulls
-    at a quarter of full speed; here the hand drops straight onto the peg, grips at full effort and pulls at
-    full speed towards the goal.
-    """
+    """Grasp the peg sticking out of the side of the box and pull it out along +x. Faster: the shipped policy rises
+    20 cm above the peg first, grips with effort 0.1 (the peg slips) and pulls at a quarter of full speed; here the
+    hand drops straight onto the peg, grips at full effort and pulls at full speed towards the goal."""
 
     def __init__(self, dx: float = -0.02, z: float = 0.15, closed: float = 0.9, clear: float = 0.07):
         self.dx, self.z, self.closed, self.clear = dx, z, closed, clear
@@ -210,12 +182,10 @@ class PegUnplugSide(Demonstrator):
 
 
 class Basketball(Demonstrator):
-    """Grasp the ball, lift it over the hoop and drop it in.
-
-    Faster: the shipped policy rises 30 cm above the ball before it descends, and lifts the ball vertically to
-    the hoop's height before moving towards it; here the hand descends while approaching and moves towards
-    the hoop while lifting (staying 10 cm in front of the rim until the ball is above it).
-    """
+    """Grasp the ball, lift it over the hoop and drop it in. Faster: the shipped policy rises 30 cm above the ball
+    before it descends, and lifts the ball vertically to the hoop's height before moving towards it; here the hand
+    descends while approaching and moves towards the hoop while lifting (staying 10 cm in front of the rim until the
+    ball is above it)."""
 
     def __init__(self, dz: float = 0.01, closed: float = 0.75, back: float = 0.1, rim: float = 0.25):
         self.dz, self.closed, self.back, self.rim = dz, closed, back, rim
@@ -231,12 +201,10 @@ class Basketball(Demonstrator):
 
 
 class Disassemble(Demonstrator):
-    """Grasp the wrench's handle and lift the wrench off its peg.
-
-    Faster: the shipped policy aims the hand lower than it can go (the fingertips reach the table first), so
-    it alternates between "descend" and "lift" and the grip (effort 0.8) slips; here the hand grasps at the
-    height it can reach, grips at full effort and lifts straight up at full speed until the wrench is off.
-    """
+    """Grasp the wrench's handle and lift the wrench off its peg. Faster: the shipped policy aims the hand lower than
+    it can go (the fingertips reach the table first), so it alternates between "descend" and "lift" and the grip
+    (effort 0.8) slips; here the hand grasps at the height it can reach, grips at full effort and lifts straight up
+    at full speed until the wrench is off."""
 
     def __init__(self, dx: float = -0.02, z: float = 0.055, closed: float = 0.8, lift: float = 1.0):
         self.dx, self.z, self.closed, self.lift = dx, z, closed, lift
@@ -252,12 +220,10 @@ class Disassemble(Demonstrator):
 
 
 class BoxClose(Demonstrator):
-    """Grasp the lid by its handle, carry it over the box and put it on.
-
-    Faster: the shipped policy closes its gripper before it is over the handle and then pushes down on it
-    with closed fingers, creeping down at ~3 mm/step for ~40 steps; here the open fingers drop around the
-    handle at full speed, close, and the hand carries the lid straight towards the goal while lifting.
-    """
+    """Grasp the lid by its handle, carry it over the box and put it on. Faster: the shipped policy closes its
+    gripper before it is over the handle and then pushes down on it with closed fingers, creeping down at ~3 mm/step
+    for ~40 steps; here the open fingers drop around the handle at full speed, close, and the hand carries the lid
+    straight towards the goal while lifting."""
 
     def __init__(self, dz: float = 0.06, closed: float = 0.5, carry: float = 0.03, clear: float = 0.06):
         self.dz, self.closed, self.carry, self.clear = dz, closed, carry, clear

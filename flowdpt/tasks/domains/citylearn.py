@@ -1,18 +1,11 @@
 """``citylearn``: CityLearn 2022 challenge districts, one task per 730-hour window, battery control.
 
-Tasks follow the authors' table: ``2022_phase_{1,2}_task_{00..11}`` simulate time steps
-[idx*730, idx*730 + 729] of the 2022 phase 1 / phase 2 datasets (5 buildings each; idx 0-9 train, 10-11
-test) with one central agent (action: the five batteries' charge, as a fraction of capacity). The reward is
-the authors': for each building min(-net_consumption, 0) * price + min(-net_consumption, 0) * carbon
-intensity, summed, i.e. minus the cost plus emissions of the electricity imported.
-
-The demonstrator is a receding-horizon LP with perfect foresight of the window's load, solar generation,
-price and carbon intensity (``_citylearn_lp``), re-planned from the battery states of the environment at
-every call, so it answers for any visited state.
-
-Needs ``citylearn==2.1.2`` (the last release that ships its datasets; later ones download at run time),
-installed with ``--no-deps``: see docs/domains/citylearn.md.
-"""
+As the authors' table: ``2022_phase_{1,2}_task_{00..11}`` simulate time steps [idx*730, idx*730 + 729] of the 2022
+phase 1 / phase 2 datasets (5 buildings; idx 0-9 train, 10-11 test) with one central agent (action: the five
+batteries' charge, as a fraction of capacity); the reward is minus the cost plus emissions of the electricity
+imported. The demonstrator is a receding-horizon LP with perfect foresight of the window's data (``_citylearn_lp``),
+re-planned from the env's battery states at every call, so it answers for any visited state. Needs
+``citylearn==2.1.2`` (the last release that ships its datasets), with ``--no-deps``: see docs/domains/citylearn.md."""
 from __future__ import annotations
 
 import contextlib
@@ -30,8 +23,7 @@ from ..registry import register_family
 
 EXTRA = "citylearn"
 INSTALL_HINT = f"`{INSTALL_ALL}` (CityLearn alone: pip install 'flowdpt[citylearn]' && pip install --no-deps citylearn==2.1.2)"
-DATASETS = {"2022_phase_1": "citylearn_challenge_2022_phase_1",
-            "2022_phase_2": "citylearn_challenge_2022_phase_2"}
+DATASETS = {"2022_phase_1": "citylearn_challenge_2022_phase_1", "2022_phase_2": "citylearn_challenge_2022_phase_2"}
 WINDOW = 730
 N_WINDOWS = 12
 TEST_WINDOWS = (10, 11)
@@ -97,8 +89,7 @@ class CityLearnWindowEnv(gym.Env):
 class LPDemonstrator(Demonstrator):
     """Perfect-foresight receding-horizon LP over the window's data; re-plans from the true battery state."""
 
-    def __init__(self, env: CityLearnWindowEnv, horizon: int = LP_HORIZON, eta: float = LP_ETA,
-                 backend: str = "auto"):
+    def __init__(self, env: CityLearnWindowEnv, horizon: int = LP_HORIZON, eta: float = LP_ETA, backend: str = "auto"):
         from ._citylearn_lp import BatteryLP, BatterySpec
         self.env = env
         base, weight, specs = [], [], []

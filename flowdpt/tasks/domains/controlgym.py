@@ -1,27 +1,17 @@
 """``controlgym``: the reference's 13 ControlGym tasks (controlgym 1.0.0), plus seeded perturbed variants.
 
-* ``controlgym/<name>`` are the reference's tasks under its names (``aircraft_k`` = controlgym ``ack``,
-  ``cable_k`` = ``cmk``, ``pde_X`` = ``X``), with its train/test types. Built as the reference builds them:
-  ``action_limit=10`` and observations clipped to +-1000; PDEs use controlgym's default 10 sensors and
-  8 actuators (the layout the reference's group name ``pde-8-10`` and its expert scores match).
-* The action is the control only. (The reference appended the disturbance to the action, letting the agent
-  and the data set the process noise; here the noise is the environment's, as in controlgym.)
-* ``group`` is ``controlgym-o<obs>-a<act>``: tasks with the same observation and action widths share encoders.
-* The env is a clean Gymnasium env: ``reset(seed=, options=)`` (``options={"state": x0}`` sets the initial
-  state), the 1000-step (PDE: 100/200/500) time limit is reported as ``truncated``, ``info["state"]`` holds
-  the true state. Note controlgym's timing, kept as is: the observation returned by ``step`` is measured at
-  the state *before* the step (``y_t = C x_t + noise``) while ``info["state"]`` is ``x_{t+1}``.
-* The demonstrator is infinite-horizon discrete LQR (the H2-optimal state feedback for controlgym's
-  quadratic cost, cross term included) on the true state, clipped to the action box. Gains come from
-  scipy's Riccati solver, falling back to Riccati value iteration where the solver fails (schrodinger), and
-  to a pseudo-inverse where ``R + B'PB`` is singular.
-* ``controlgym-perturbed/<name>-s<seed>``: the linear tasks with randomly perturbed ``A`` and ``B``,
-  seeded (see :func:`perturbed_system`). Seeds 0-15 of train tasks are train; seeds 1000-1003, and every
-  variant of a test task, are test: held-out systems for in-context identification.
+``controlgym/<name>`` are the reference's tasks under its names (``aircraft_k`` is controlgym's ``ack``,
+``cable_k`` ``cmk``, ``pde_X`` ``X``) and train/test types, built as it builds them: ``action_limit=10``, observations
+clipped to +-1000, PDEs with controlgym's default 10 sensors and 8 actuators (the layout its group ``pde-8-10`` and
+expert scores match). The action is the control only (the reference appended the disturbance to it, letting the
+agent set the process noise). controlgym's timing is kept: ``step``'s observation is measured at the state *before*
+the step (``y_t = C x_t + noise``) while ``info["state"]`` is ``x_{t+1}``. The demonstrator is infinite-horizon
+discrete LQR on the true state (:func:`lqr_gain`). ``controlgym-perturbed/<name>-s<seed>`` perturb ``A`` and ``B``
+(:func:`perturbed_system`): seeds 0-15 of train tasks train; seeds 1000-1003, and every variant of a test task, are
+held-out systems for in-context identification.
 
 ControlGym's own import turns every warning into an error process-wide (``controllers/h2hinf.py``);
-:func:`import_controlgym` undoes that.
-"""
+:func:`import_controlgym` undoes that."""
 from __future__ import annotations
 
 import warnings
@@ -156,15 +146,13 @@ class ControlGymEnv(gym.Env):
 
 
 # ---------------------------------------------------------------------------------------------- demonstrator
-
 def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, S: np.ndarray | None = None,
              *, iterations: int = 5000, tol: float = 1e-10) -> tuple[np.ndarray, str]:
     """Gain K of u = -K x minimising sum x'Qx + u'Ru + 2x'Su under x' = Ax + Bu; returns (K, method).
 
-    scipy's Schur-based Riccati solver first; where it fails (eigenvalues on the unit circle, e.g. the
-    unitary Schrodinger dynamics) the slightly discounted problem, then value iteration on the Riccati
-    difference equation. ``R + B'PB`` is inverted with a pseudo-inverse where it is singular.
-    """
+    scipy's Schur-based Riccati solver first; where it fails (modes no actuator reaches on the unit circle, e.g.
+    the unitary Schrodinger dynamics) the slightly discounted problem, then value iteration on the Riccati
+    difference equation. ``R + B'PB`` is inverted with a pseudo-inverse where it is singular."""
     import scipy.linalg  # here, so importing flowdpt stays cheap
 
     n, m = B.shape
@@ -177,9 +165,7 @@ def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, S: np.n
         except np.linalg.LinAlgError:
             return np.linalg.pinv(M) @ N
 
-    for gamma in (1.0, 0.9999, 0.999, 0.99):
-        # gamma < 1: the discounted problem (sqrt(gamma) A, sqrt(gamma) B), solvable where modes that no
-        # actuator reaches sit on the unit circle (the unitary Schrodinger dynamics)
+    for gamma in (1.0, 0.9999, 0.999, 0.99):  # gamma < 1: the problem of (sqrt(gamma) A, sqrt(gamma) B)
         g = np.sqrt(gamma)
         try:
             with warnings.catch_warnings():
@@ -240,20 +226,16 @@ class LQRDemonstrator(Demonstrator):
 
 
 # ---------------------------------------------------------------------------------------------- variants
-
 def perturbed_system(A: np.ndarray, B: np.ndarray, seed: int, scale: float = PERTURB_SCALE,
                      *, Q=None, R=None, S=None, tries: int = 20) -> tuple[np.ndarray, np.ndarray, int]:
     """A seeded random variant of a discrete-time system (A, B); returns (A', B', draw).
 
     Every mode of A is slowed by its own factor: with A = I + V diag(l_i - 1) V^-1 (A ~ I + dt A_c),
-    A' = I + V diag(s_i (l_i - 1)) V^-1 with s_i ~ U(1 - 2 scale, 1) (conjugate modes share s_i). For s <= 1
-    each eigenvalue moves towards 1 along a chord of the unit disc, so a stable mode stays stable and an
-    unstable one gets milder: the variant keeps the system's structure and stays controllable by LQR.
-    (Where V is ill-conditioned, e.g. Jordan blocks, one factor s scales all modes.) Each actuator's gain is
-    rescaled, B' = B diag(g) with g_j ~ U(1 - 2 scale, 1 + 2 scale), plus elementwise noise of size scale/2.
-    A draw whose clipped-free LQR closed loop is not stable (radius > 1 + 1e-9) is redrawn; ``draw`` tells
-    which draw was kept.
-    """
+    A' = I + V diag(s_i (l_i - 1)) V^-1 with s_i ~ U(1 - 2 scale, 1) (conjugate modes share s_i; where V is
+    ill-conditioned, e.g. Jordan blocks, one s scales all modes). For s <= 1 each eigenvalue moves towards 1 along
+    a chord of the unit disc, so a stable mode stays stable and an unstable one gets milder. B' = B diag(g) with
+    g_j ~ U(1 - 2 scale, 1 + 2 scale), plus elementwise noise of size scale/2. A draw whose clipped-free LQR closed
+    loop is not stable (radius > 1 + 1e-9) is redrawn; ``draw`` tells which draw was kept."""
     n, m = B.shape
     eye = np.eye(n)
     lam, V = np.linalg.eig(A)
@@ -284,7 +266,6 @@ def perturbed_system(A: np.ndarray, B: np.ndarray, seed: int, scale: float = PER
 
 
 # ---------------------------------------------------------------------------------------------- factories
-
 def _make_env(task: Task, seed: int | None) -> gym.Env:
     p = task.params
     env = ControlGymEnv(p["controlgym_id"], seed=seed)
@@ -338,8 +319,7 @@ def _tasks() -> tuple[list[Task], list[Task]]:
 def _register_all() -> None:
     main, perturbed = _tasks()  # reference_task loads the authors' rows first: their reward_scale is kept
     registry.register_family(DOMAIN, main, _make_env, _make_demonstrator, extra=EXTRA, replace=True)
-    registry.register_family(PERTURBED_DOMAIN, perturbed, _make_env, _make_demonstrator, extra=EXTRA,
-                             replace=True)
+    registry.register_family(PERTURBED_DOMAIN, perturbed, _make_env, _make_demonstrator, extra=EXTRA, replace=True)
 
 
 _register_all()

@@ -1,14 +1,9 @@
 """``industrial_benchmark``: the Industrial Benchmark at 21 stationary setpoints (0, 5, ..., 100).
 
-As the authors' tasks: ``industrial-benchmark-{p}-v1``, setpoints <= 75 train, >= 80 test; observation,
-action and reward as in ``_ib_env.IndustrialBenchmarkEnv``, which never touches numpy's global RNG.
-
-The demonstrator is one setpoint-conditioned PPO policy (Stable-Baselines3, trained by
-``scripts/train_ib_demonstrator.py``), shipped as a small numpy MLP (``data/ib/ppo_policy.npz``) that reads
-the simulator's true state, so running it needs neither SB3 nor torch.
-
-Needs ``industrial-benchmark-python`` and scipy (``pip install 'flowdpt[ib]'``).
-"""
+As the authors' tasks: ``industrial-benchmark-{p}-v1``, setpoints <= 75 train, >= 80 test. The demonstrator is one
+setpoint-conditioned SB3 PPO policy (``scripts/train_ib_demonstrator.py``) shipped as a small numpy MLP
+(``data/ib/ppo_policy.npz``) that reads the simulator's true state, so running it needs neither SB3 nor torch.
+Needs ``industrial-benchmark-python`` and scipy (``pip install 'flowdpt[ib]'``)."""
 from __future__ import annotations
 
 from typing import Any

@@ -1,29 +1,15 @@
 """``kinetix``: the authors' 48 hand-designed Kinetix levels (REFERENCE 4.8), symbolic-flat, continuous actions.
 
-Each task is one level file shipped in the ``kinetix-env`` wheel (``kinetix/levels/{s,m,l}/<name>.json``):
-``kinetix/s-h0-weak-thrust-v1`` is ``s/h0_weak_thrust``. The size prefix picks the engine (s: 5 polygons,
-2 circles, 1 joint, 1 thruster; m: 6/3/2/2; l: 12/4/6/2) and the group (``kinetix-s/m/l``), as in the authors'
-table. Observation: ``SYMBOLIC_FLAT`` (s 140, m 247, l 679 numbers): the authors' groups are per size, which fits
-a flat vector of one length per size; the entity observation is a dict of padded arrays our MLP encoders cannot
-take. Action: ``CONTINUOUS``, 6 numbers in [-1, 1] (4 motor bindings, 2 thruster bindings), as the paper's flow
-head needs.
-
-Episodes follow Kinetix's own: 256 steps at most (frame skip 2); the episode ends with +1 when a green shape
-touches a blue one and -1 when a green touches a red one. The return is that success signal alone
-(``dense_reward_scale=0``): the authors' random scores are fractions such as 4/9 and 1/9 and their expert
-scores 1.0, i.e. success-based returns. A level starts from the same state every episode, so ``reset(seed=)``
-only seeds the action space; all variety comes from the policy.
-
-JAX is imported only when an environment is made. The step and reset are compiled once per level size and
-process (each takes 10-25 s on 2 cores) and shared by every level of that size: the level is the reset state,
-not a compiled constant. A persistent compilation cache (``$FLOWDPT_JAX_CACHE``, default
-``~/.cache/flowdpt/jax``) makes later processes reuse the compiled code.
-
-Demonstrators are PPO actors trained here (``flowdpt demonstrators train --env kinetix/<level>``,
-``flowdpt/demonstrators/ppo_jax.py``) and shipped as ``data/kinetix/<level>.npz``; they run in numpy. A level
-without one is catalogued and runnable, collection skips it with one line, and asking for its demonstrator
-says how to train one.
-"""
+Each task is one level file of the ``kinetix-env`` wheel: ``kinetix/s-h0-weak-thrust-v1`` is
+``levels/s/h0_weak_thrust.json``; the size prefix picks the engine and the group (``kinetix-s/m/l``).
+``SYMBOLIC_FLAT`` observations have one length per size (s 140, m 247, l 679), which fits the per-size groups (the
+entity observation is a dict our MLP encoders cannot take); 6 continuous actions in [-1, 1], as the flow head needs.
+Episodes: 256 steps at most, ending +1 when a green shape touches a blue one, -1 when it touches a red one; no dense
+reward (the authors' scores are success-based). A level always starts from the same state, so ``reset(seed=)`` only
+seeds the action space. JAX is imported only when an env is made; step and reset are compiled once per size and
+process (10-25 s each on 2 cores), shared by the size's levels (the level is the reset state, not a constant), and
+cached on disk (``$FLOWDPT_JAX_CACHE``, default ``~/.cache/flowdpt/jax``). Demonstrators: PPO actors trained here
+(``flowdpt demonstrators train``), shipped as ``data/kinetix/<level>.npz``; collection skips a level without one."""
 from __future__ import annotations
 
 import difflib

@@ -1,25 +1,14 @@
 """``metadrive``: the authors' 21 MetaDrive driving tasks (REFERENCE 4.9), headless and offline.
 
-Each task is a procedurally generated 3-lane road (a block string: S straight, C curve, O roundabout,
-T T-intersection) with no traffic; the ``cones_*`` tasks put an accident scene (cones, a warning triangle and a
-broken-down car, or a barrier) on every straight/curve block (``accident_prob=1``). Observation: MetaDrive's
-lidar-state vector with 240 lasers and the 4 nearest vehicles (275 numbers), with the authors' correction
-``obs[10] -> 1 - obs[10]``, ``obs[15] -> 1 - obs[15]``; action: [steering, throttle/brake] in [-1, 1].
-
-One fixed map per task, with stock MetaDrive 0.4.3 (the authors patched MetaDrive to seed the map generator
-separately): ``start_seed=map_seed, num_scenarios=1``, so every reset builds the map -- and the accident scene,
-whose manager MetaDrive reseeds from the same seed -- from the task's map seed. The spawn lane stays random, as
-in the paper: it is drawn from the ``reset(seed=...)`` generator. See docs/domains/metadrive.md.
-
-Demonstrators (``params["demonstrator"]``, chosen per task by measurement): MetaDrive's PPO expert
-(``metadrive.examples.expert``, weights in the wheel), its IDM rule policy, or ``route`` (ours: lane keeping on
-MetaDrive's navigation route, for the roundabouts), all only *asked* for the action in the current state: the
-env keeps its default input policy, so the action passed to ``step`` is the one driven.
-
-MetaDrive is imported only inside the env factory. MetaDrive's first reset would download assets.zip from
-GitHub; headless mode needs none, so the factory turns the asset check into a no-op and makes any download
-attempt raise a FlowDPTError.
-"""
+Each task is a procedurally generated 3-lane road without traffic (blocks: S straight, C curve, O roundabout, T
+T-intersection); ``cones_*`` put an accident scene on every straight/curve block. Observation: the lidar-state
+vector (275 numbers) with the authors' correction ``obs[i] -> 1 - obs[i]`` (i = 10, 15); action: [steering,
+throttle/brake]. One fixed map per task with stock MetaDrive 0.4.3 (the authors patched it to seed the map
+separately): ``start_seed=map_seed, num_scenarios=1``, so every reset rebuilds the map and the accident scene from
+the task's map seed, while the spawn lane, as in the paper, is drawn from the ``reset(seed=...)`` generator.
+Demonstrators (per task, by measurement: MetaDrive's PPO expert, its IDM, or our ``route``) are only *asked* for the
+action: the action passed to ``step`` is the one driven. MetaDrive is imported only in the env factory, with its
+asset download (needless headless) made an error. See docs/domains/metadrive.md."""
 from __future__ import annotations
 
 import math
@@ -50,8 +39,7 @@ SCORES_FILE = "data/metadrive/scores.json"
 
 # task -> (block string, map seed, accident_prob, demonstrator). The authors' def_S / cones_S have no map seed
 # (their map followed the episode seed); we fix scenario 0. cones_C_520 really has 4 curve blocks (the authors'
-# config), unlike def_C_520. Demonstrators: chosen by measurement (scripts/score_table.py --suite metadrive): the
-# roundabouts use "route" because the stock expert leaves the road from spawn lane 2 there and IDM from every lane.
+# config), unlike def_C_520. Demonstrators: measured by scripts/score_table.py --suite metadrive (DEMONSTRATOR_WHY).
 TASKS: dict[str, tuple[str, int, float, str]] = {
     "def_S": ("SSSSSS", 0, 0.0, "expert"),
     "def_C_69": ("CCCCC", 69, 0.0, "expert"),
@@ -116,10 +104,8 @@ _LIVE: "weakref.WeakSet[MetaDriveTaskEnv]" = weakref.WeakSet()
 
 class MetaDriveTaskEnv(gym.Env):
     """One task's fixed map, headless, with the authors' observation correction and a random spawn lane.
-
-    ``info["success"]`` is MetaDrive's ``arrive_dest`` (the collection's success flag). MetaDrive allows one
-    engine per process: a second env while one is open raises; ``close()`` the first.
-    """
+    ``info["success"]`` is MetaDrive's ``arrive_dest``. MetaDrive allows one engine per process: a second env while
+    one is open raises; ``close()`` the first."""
 
     def __init__(self, blocks: str, map_seed: int, accident_prob: float, horizon: int = EPISODE_LENGTH,
                  lane_num: int = LANE_NUM, seed: int | None = None):
@@ -168,8 +154,7 @@ class MetaDriveTaskEnv(gym.Env):
         road_start, road_end = agent_cfg["spawn_lane_index"][:2]
         agent_cfg["spawn_lane_index"] = (road_start, road_end, self.spawn_lane)
         obs, info = self.md.reset(seed=self.map_seed)  # the task's one scenario: map and accident scene
-        info = dict(info, spawn_lane=self.spawn_lane)
-        return _correct(obs), info
+        return _correct(obs), dict(info, spawn_lane=self.spawn_lane)
 
     def step(self, action):
         a = np.clip(np.asarray(action, np.float64).reshape(ACTION_DIM), -1.0, 1.0)
@@ -220,9 +205,8 @@ class ExpertDemonstrator(Demonstrator):
 
 
 class IDMDemonstrator:
-    """MetaDrive's IDM + lane-change rule policy bound to the ego vehicle: only ``act()`` is called, never
-    registered with the engine, so it does not drive. It keeps routing and PID state, so it is rebuilt each
-    episode and must be asked once per step, in order (as the collection does)."""
+    """MetaDrive's IDM + lane-change rule policy on the ego vehicle, only asked (``act()``), never registered with
+    the engine. It keeps routing and PID state: rebuilt each episode, and asked once per step, in order."""
 
     def __init__(self, env: MetaDriveTaskEnv, seed: int = 0):
         from metadrive.policy.idm_policy import IDMPolicy
@@ -249,11 +233,10 @@ def _wrap(angle: float) -> float:
 
 class RouteDemonstrator(Demonstrator):
     """Lane keeping along MetaDrive's navigation route, for the roundabouts, where the stock expert leaves the road
-    from the outer spawn lane and IDM crosses continuous lines. It follows the centre of the route lane the car is
-    in (same lane index on every later road of the route: no traffic, so no lane changes), steering with a
-    Stanley-style law (heading error + offset term + curvature feed-forward) and holding a speed that keeps the
-    lateral acceleration of the next 25 m of lane below ``a_lat``. A pure function of the current state (no memory),
-    so it answers for whatever state the collection's noisy actions led to. Gains: a handful of settings tried on
+    from the outer spawn lane and IDM crosses continuous lines. It follows the centre of the car's route lane (same
+    index on every later road: no traffic, no lane changes) with a Stanley-style law (heading error + offset term +
+    curvature feed-forward), at a speed that keeps the lateral acceleration of the next 25 m below ``a_lat``.
+    Memoryless, so it answers for any state the collection's noisy actions lead to. Gains: a few settings tried on
     def_O_291, one episode per spawn lane (docs/domains/metadrive.md)."""
 
     def __init__(self, env: MetaDriveTaskEnv, offset_gain: float = 4.0, feed_forward: float = 1.5,
@@ -314,13 +297,10 @@ class RouteDemonstrator(Demonstrator):
 
 def make_demonstrator(env: MetaDriveTaskEnv, kind: str,
                       seed: int = 0) -> ExpertDemonstrator | IDMDemonstrator | RouteDemonstrator:
-    if kind == "expert":
-        return ExpertDemonstrator(env)
-    if kind == "idm":
-        return IDMDemonstrator(env, seed=seed)
-    if kind == "route":
-        return RouteDemonstrator(env)
-    raise FlowDPTError(f"unknown MetaDrive demonstrator {kind!r}; expected one of {DEMONSTRATORS}")
+    makers = {"expert": ExpertDemonstrator, "idm": lambda e: IDMDemonstrator(e, seed=seed), "route": RouteDemonstrator}
+    if kind not in makers:
+        raise FlowDPTError(f"unknown MetaDrive demonstrator {kind!r}; expected one of {DEMONSTRATORS}")
+    return makers[kind](env)
 
 
 # ------------------------------------------------------------------------------------------ the task table

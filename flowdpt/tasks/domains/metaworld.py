@@ -1,26 +1,16 @@
 """``metaworld``: the 50 Meta-World v3 manipulation tasks (metaworld 3.1.1) under the Vintix II protocol.
 
-Protocol (see docs/domains/metaworld.md):
+Protocol (docs/domains/metaworld.md): 100-step episodes, the time limit reported as ``truncated``; one goal per env
+instance, **fixed across resets** (``set_task`` once, with the ``rand_vec`` of a deterministic goal table picked by
+``params["goal_index"]`` if set, else ``seed % 50``; Meta-World's gym wrappers, which resample it, are unused); the
+goal **hidden** (the last 3 observation entries are zero); ``info["success"]`` *sticky* (1.0 once solved, so the
+last step's holds the episode's success). The demonstrator is the class's scripted policy shown the true goal
+(privileged, as DPT allows): Meta-World's, or ours (``_metaworld_policies.py``) where that one is too slow.
 
-* 100-step episodes; the time limit is reported as ``truncated``, never ``terminated``.
-* One goal per environment instance, **fixed across resets**: the env calls ``set_task`` once, with one goal
-  (Meta-World's ``rand_vec``: object and goal positions) taken from a deterministic goal table. Which goal is
-  chosen by ``task.params["goal_index"]`` if set, else by the ``seed`` passed to ``make_env`` (``seed % 50``;
-  ``None`` means goal 0). Meta-World's gym wrappers, which resample the goal, are never used.
-* The goal is **hidden**: the last 3 observation entries are zero (ML1/ML45 partial observability).
-* ``info["success"]`` is *sticky*: 1.0 once the task has been solved at any step of the episode, so the last
-  step's info holds the episode's success. ``info["step_success"]`` is Meta-World's own per-step flag.
-* The demonstrator is a scripted policy for the class, fed the agent's observation with the true goal written
-  into its last 3 entries (privileged information, as DPT allows): Meta-World's shipped one, or for the classes
-  where that one is too slow for 100 steps, a faster one of ours (``_metaworld_policies.py``).
-
-Splits: ``metaworld/<class>-v3`` are the ML45 tasks (45 train classes, 5 test classes) with goals from
-``ML45(seed=0)``; ``metaworld-ml1/<class>-v3`` (split ``test``) are the 45 train classes with the held-out goals
-of ``ML1(<class>, seed=0).test_tasks``, none of which is an ML45 goal, for online ML1 evaluation.
-
-The dynamics are Meta-World **v3**. The authors used v2 (a fork on mujoco-py); their v2 names resolve as
-aliases of the v3 tasks, and their metadata stays in ``Task.reference``.
-"""
+``metaworld/<class>-v3`` are the ML45 tasks with goals from ``ML45(seed=0)``; ``metaworld-ml1/<class>-v3`` (test)
+are the 45 train classes with the held-out goals of ``ML1(<class>, seed=0).test_tasks``, for online ML1 evaluation.
+The authors used v2 (a fork on mujoco-py): their v2 names are aliases of the v3 tasks, their metadata kept in
+``Task.reference``."""
 from __future__ import annotations
 
 import importlib.metadata
@@ -92,14 +82,10 @@ def _installed_version() -> str | None:
 
 
 # ---------------------------------------------------------------------------------------------- goal tables
-
 def build_goal_tables() -> dict[str, Any]:
-    """Build both goal tables with Meta-World itself (about 30 s for ML45 plus 1-2 s per ML1 class).
-
-    ``ml45``: for every class, the 50 ``rand_vec`` of ``ML45(seed=0)`` (train tasks for the 45 train classes,
-    test tasks for the 5 test classes). ``ml1-test``: for every ML45 train class, the 50 ``rand_vec`` of
-    ``ML1(<class>, seed=0).test_tasks``. A ``rand_vec`` holds the object and goal positions of one task.
-    """
+    """Build both goal tables with Meta-World itself (about 30 s for ML45 plus 1-2 s per ML1 class): ``ml45``, for
+    every class the 50 ``rand_vec`` of ``ML45(seed=0)`` (its train or test tasks), and ``ml1-test``, for every ML45
+    train class the 50 ``rand_vec`` of ``ML1(<class>, seed=0).test_tasks``."""
     mw = import_metaworld()
     ml45 = mw.ML45(seed=ML45_SEED)
     tables: dict[str, Any] = {"metaworld_version": _installed_version(), "ml45_seed": ML45_SEED,
@@ -147,7 +133,6 @@ def goals(goal_set: str, env_name: str) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------- environment
-
 class MetaWorldTaskEnv(gym.Env):
     """One Meta-World v3 class with one fixed goal, goal-hidden observations and 100-step episodes."""
 
@@ -249,7 +234,6 @@ def _make_demonstrator(task: Task, env: gym.Env) -> MetaWorldExpert:
 
 
 # ---------------------------------------------------------------------------------------------- catalog
-
 def _tasks() -> tuple[list[Task], list[Task]]:
     scores = package_json(SCORES_FILE).get("tasks", {})  # from scripts/score_table.py --suite metaworld --write
     main, ml1 = [], []
@@ -262,9 +246,8 @@ def _tasks() -> tuple[list[Task], list[Task]]:
             s = scores.get(name, {})
             task = Task(
                 name=name, domain=domain, group="metaworld",
-                split="test" if (domain == ML1_DOMAIN or c in ML45_TEST) else "train",
-                obs_dim=OBS_DIM, action_dim=ACTION_DIM, episode_length=EPISODE_LENGTH,
-                reward_scale=1.0, episode_sparsity=2.0,
+                split="test" if (domain == ML1_DOMAIN or c in ML45_TEST) else "train", obs_dim=OBS_DIM,
+                action_dim=ACTION_DIM, episode_length=EPISODE_LENGTH, reward_scale=1.0, episode_sparsity=2.0,
                 random_score=s.get("random_score"), demonstrator_score=s.get("demonstrator_score"),
                 params={"env_name": v3, "goal_set": "ml45" if domain == DOMAIN else "ml1-test",
                         "goal_index": None, "hide_goal": True, "suite": f"metaworld=={SUITE_VERSION}",
@@ -276,10 +259,8 @@ def _tasks() -> tuple[list[Task], list[Task]]:
 
 
 def _supersede(tasks: list[Task]) -> list[Task]:
-    """Unregister the rows whose full name is now an alias of a new task (the authors' ``metaworld/<c>-v2``
-    rows), carrying their ``reference`` over: ``register_family(replace=True)`` only replaces rows of the
-    *same* name.
-    """
+    """Unregister the rows whose full name is now an alias of a new task (the authors' ``metaworld/<c>-v2``), carrying
+    their ``reference`` over: ``register_family(replace=True)`` only replaces rows of the *same* name."""
     out = []
     for t in tasks:
         for a in t.aliases:

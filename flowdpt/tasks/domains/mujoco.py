@@ -1,17 +1,12 @@
 """MuJoCo locomotion (``gymnasium[mujoco]``): the authors' 11 v4 tasks, their v5 versions, and the paper's
 held-out physics variants.
 
-* ``mujoco/<Env>-v4`` is the default: the authors' dataset and checkpoint use v4, whose observation sizes differ
-  from v5 for Ant, Humanoid, HumanoidStandup, Reacher and InvertedDoublePendulum. ``mujoco/<Env>-v5`` are
-  catalogued too (own groups, ``<env>_v5``). Pusher-v4 does not run with mujoco >= 3 (the version Meta-World
-  pins); its row stays for the authors' metadata and making it raises, pointing at Pusher-v5.
-* Test variants (paper appendix C.1): viscosity 0.05 and 0.1, gravity x1.1 and x0.9, written into
-  ``model.opt`` once after ``make`` (reset does not reload the model, so they persist). Same group as the base
-  task, split ``test``. Those that change nothing for an env (``NO_OP_VARIANTS``) are left out.
-* Demonstrators are trained actors shipped as ``data/mujoco/<Env>-v4.npz`` (``flowdpt demonstrators train``);
-  variants use their base task's actor, and so do the v5 tasks (through the v4 view of their state where the
-  layout changed). Where none is shipped, making the demonstrator says how to train one.
-"""
+v4 is the default: the authors' data and checkpoint use it, and its observation sizes differ from v5 for Ant,
+Humanoid(Standup), Reacher and InvertedDoublePendulum. Pusher-v4 does not run with mujoco >= 3 (which Meta-World
+pins): its row stays, and making it raises. Test variants (paper appendix C.1: viscosity 0.05 and 0.1, gravity x1.1
+and x0.9) are written into ``model.opt`` once after ``make`` (reset does not reload the model). Demonstrators are
+trained v4 actors (``data/mujoco/<Env>-v4.npz``), which the variants and v5 tasks share (through the v4 view of
+the state where the layout changed)."""
 from __future__ import annotations
 
 import warnings
@@ -133,10 +128,8 @@ def _make_demonstrator(task: Task, env: gym.Env):
     for c in candidates:
         res = actor_resource(c)
         if res.is_file():
-            actor = NumpyActor.load(res)
-            if c == env_id or same_layout:
-                return actor
-            return V4View(actor, env, base)  # the v4 actor, fed the v4 view of the v5 state
+            actor = NumpyActor.load(res)  # a v4 actor for another layout gets the v4 view of the v5 state
+            return actor if c == env_id or same_layout else V4View(actor, env, base)
     raise FlowDPTError(f"task {task.name!r}: no demonstrator is shipped for {env_id}; train one with "
                        f"`flowdpt demonstrators train --env {candidates[-1]}` and put the .npz in "
                        f"flowdpt/tasks/domains/{WEIGHTS_DIR}/")

@@ -85,8 +85,8 @@ def test_recipe_base_merges_key_by_key(tmp_path):
            "controlgym": {"retrieval_lambda": 0.1}, "sinergym": {"retrieval_lambda": 0.1}}
     assert all(kin.suites[s] == replace(cpu.suites[s], **own.get(s, {})) for s in cpu.suites)  # one key each
     assert kin.suites["industrial_benchmark"].retrieval_lambda == 0.0  # 0 set, the model alone; not unset
-    assert kin.train.data.domain_share == {**cpu.train.data.domain_share, "kinetix": 1.25, "mujoco": 3.0,
-                                           "controlgym": 0.5, "sinergym": 0.25}
+    assert kin.train.data.domain_share == {**cpu.train.data.domain_share, "kinetix": 2.5, "citylearn": 0.75,
+                                           "mujoco": 3.0, "controlgym": 0.5, "sinergym": 0.25}
     assert (kin.train.data.late_windows, kin.train.steps, kin.train.model) == (0.3, 4500, cpu.train.model)
     assert kin.eval.retrieval_lambda == 10 and kin.eval.workers == cpu.eval.workers
     assert (kin.eval.prompt_source, kin.eval.prompt_select, kin.train.data.nearest_windows,

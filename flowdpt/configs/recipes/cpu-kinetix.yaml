@@ -21,12 +21,14 @@ train:
   # augment: half of the Kinetix samples seen through a random orthogonal map of the observations and a signed
   #   permutation of the actions, so the query alone no longer names the level and copying the retrieved
   #   neighbours' actions is what pays (the model alone then reads Kinetix prompts)
-  # domain_share: MuJoCo's share doubled (still learning at 4,500 steps), taken from domains already at their demonstrators
+  # domain_share: MuJoCo's share doubled (still learning at 4,500 steps), taken from domains already at their
+  #   demonstrators; Kinetix's doubled, since augmented levels need the steps (training levels online episode 1
+  #   0.79 -> 1.00), taken from CityLearn, whose training months stay at 0.69-0.73 from 1,500 to 4,500 steps
   data: {late_windows: 0.3, context_query: 0.25, nearest_windows: 0.3, nearest_span: 4,
          nearest_domains: [metaworld, kinetix], augment: 0.5, augment_domains: [kinetix],
-         domain_share: {kinetix: 1.25, mujoco: 3.0, controlgym: 0.5, sinergym: 0.25}}
+         domain_share: {kinetix: 2.5, citylearn: 0.75, mujoco: 3.0, controlgym: 0.5, sinergym: 0.25}}
   steps: 4500                      # keeps collect + train + evaluate within 2 hours on 2 cores
 # Offline prompts: 512 transitions rolled by the demonstrator (a collected history's end mixes in noisy episodes);
 # prompt_select auto reads them as each group was trained; actions mixed with the nearest prompt state's (lambda 10)
 eval: {retrieval_lambda: 10, prompt_source: demonstrator, prompt_size: 512, prompt_select: auto}
-expect: {train_step_s: 0.43}  # measured seconds a step, for --dry-run's estimate
+expect: {train_step_s: 0.46}  # measured seconds a step, for --dry-run's estimate

@@ -2,7 +2,7 @@
 # everything not named here is `cpu`'s (`base`, merged key by key). Measured runs: docs/runs/.
 base: cpu
 name: cpu-kinetix
-description: eight suites (cpu + Kinetix), tiny model, retrieved contexts, Kinetix augmented, retrieval-mixed acting (its mix chosen per suite on training tasks); 83-112 min on 2 CPU cores (measured from a clean clone, docs/REPRODUCE.md)
+description: eight suites (cpu + Kinetix), tiny model, retrieved contexts, Kinetix augmented, retrieval-mixed acting (its mix chosen per suite on training tasks); about 104 min on 2 CPU cores (measured from a clean clone, docs/REPRODUCE.md)
 suites:
   kinetix: {train_episodes: 50, test_episodes: 10, score_episodes: 5, eval_seeds: 2, online_episodes: 2,
             eval_train_tasks: 6, collect_steps_per_s: 400, eval_steps_per_s: 60}
